@@ -1,0 +1,14 @@
+"""MP1 (Sheng et al. 2025): MeanFlow with the dispersive loss and no directional alignment.
+
+Its recipe is MeanFlowSettings' defaults, every quirk a named setting: flow_ratio 0.5, logit-normal(-0.4, 1),
+guidance_w 2.0 (v_hat), adaptive gamma 0.5 / c 1e-3 (mean), dispersive on the first two down stages (max-normalised,
+tau 1, weight 0.5). jvp_mode: forward (torch.func.jvp) by default; 'mp1' is the reference code's
+torch.autograd.functional.jvp(create_graph=True), kept so its cost can be measured.
+"""
+from __future__ import annotations
+
+from omp_bench.meanflow import MeanFlow, MeanFlowSettings
+
+
+class MP1(MeanFlow):
+    Settings = MeanFlowSettings

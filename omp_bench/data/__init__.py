@@ -1,0 +1,1 @@
+"""Demonstrations (expert rollouts -> zarr) and the replay buffer with its sequence sampler."""

@@ -1,0 +1,133 @@
+"""Expert demonstrations -> a cached zarr dataset in the reference layout, generated once per task and settings.
+
+An episode is the expert acting for `episode_length` steps from a seeded reset; it is kept when it has at least
+`min_success_steps` success steps (Meta-World 5, Adroit 10: the references' filters). Seeds run demo_seed,
+demo_seed + 1, ... until enough episodes are accepted, and every accepted seed is stored in meta/episode_seeds,
+so the same settings give byte-identical datasets.
+"""
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+import shutil
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from .. import tasks
+from ..errors import UserError
+from ..store import cache_dir, file_lock, replace_dir
+from .zarr_io import read_dataset, write_dataset
+
+FAMILY_MIN_SUCCESS = {"metaworld": 5, "adroit": 10}
+MAX_ATTEMPTS_FACTOR = 5  # give up after this many rejected episodes per wanted episode
+
+
+@dataclass(frozen=True)
+class DemoSettings:
+    task: str
+    episodes: int = 10
+    points: int = 1024
+    episode_length: int = 200
+    image_size: int | None = None
+    min_success_steps: int | None = None
+    action_repeat: int | None = None
+    seed: int = 0
+
+    @classmethod
+    def from_run(cls, cfg) -> "DemoSettings":
+        return cls(task=cfg.task, episodes=cfg.data.demos, points=cfg.data.points_stored,
+                   episode_length=cfg.env.episode_length, image_size=cfg.env.image_size,
+                   min_success_steps=cfg.data.min_success_steps, action_repeat=cfg.env.action_repeat,
+                   seed=cfg.data.demo_seed)
+
+    def key(self) -> str:
+        blob = json.dumps(self.__dict__, sort_keys=True).encode()
+        return hashlib.sha256(blob).hexdigest()[:10]
+
+    def path(self) -> Path:
+        return cache_dir("demos") / f"{self.task}-{self.episodes}ep-{self.key()}.zarr"
+
+
+def collect_episode(env, seed: int, min_success: int) -> dict[str, np.ndarray] | None:
+    """One expert rollout; None if it fails the success filter."""
+    obs = env.reset(seed)
+    rows: dict[str, list] = {k: [] for k in ("point_cloud", "state", "action", "img", "depth", "full_state")}
+    successes = 0
+    for _ in range(env.episode_length):
+        action = env.expert_action()
+        for key, src in (("point_cloud", "point_cloud"), ("state", "agent_pos"), ("img", "img"),
+                         ("depth", "depth"), ("full_state", "full_state")):
+            if src in obs:
+                rows[key].append(obs[src])
+        rows["action"].append(action)
+        step = env.step(action)
+        obs = step.obs
+        successes += step.success
+    if successes < min_success:
+        return None
+    return {k: np.stack(v) for k, v in rows.items() if v}
+
+
+def generate(settings: DemoSettings, out: Path, progress=None) -> dict:
+    """Roll out the expert until `settings.episodes` episodes pass the filter, then write the dataset at `out`."""
+    from ..config import EnvConfig
+
+    spec = tasks.get(settings.task)
+    min_success = settings.min_success_steps or FAMILY_MIN_SUCCESS[spec.family]
+    env_cfg = EnvConfig(episode_length=settings.episode_length, image_size=settings.image_size,
+                        action_repeat=settings.action_repeat)
+    env = tasks.make_env(settings.task, env_cfg, n_points=settings.points, record=True, color=True)
+    episodes, seeds, rejected = [], [], []
+    seed = settings.seed
+    try:
+        while len(episodes) < settings.episodes:
+            if len(rejected) > MAX_ATTEMPTS_FACTOR * settings.episodes:
+                raise UserError(f"{settings.task}: the expert passed the success filter in only {len(episodes)} of "
+                                f"{len(episodes) + len(rejected)} episodes; wanted {settings.episodes}")
+            ep = collect_episode(env, seed, min_success)
+            (episodes.append(ep), seeds.append(seed)) if ep is not None else rejected.append(seed)
+            seed += 1
+            if progress:
+                progress(len(episodes), settings.episodes)
+    finally:
+        env.close()
+    arrays = {k: np.concatenate([e[k] for e in episodes]) for k in episodes[0]}
+    ends = np.cumsum([len(e["action"]) for e in episodes]).astype(np.int64)
+    write_dataset(out, arrays, ends)
+    info = {"settings": settings.__dict__, "episode_seeds": seeds, "rejected_seeds": rejected}
+    import zarr
+
+    root = zarr.open_group(str(out), mode="a", zarr_format=2)
+    root.attrs["omp_bench"] = info
+    return info
+
+
+def ensure(settings: DemoSettings, progress=None) -> Path:
+    """The cached dataset for these settings, generated once. Concurrent callers wait on a lock; the dataset is
+    written into a temporary folder and renamed into place, so a reader never sees a half-written one."""
+    final = settings.path()
+    if final.exists():
+        return final
+    with file_lock(final.with_suffix(".lock")):
+        if final.exists():
+            return final
+        tmp = final.with_name(f".{final.name}.tmp-{os.getpid()}")
+        shutil.rmtree(tmp, ignore_errors=True)
+        try:
+            generate(settings, tmp, progress)
+            replace_dir(tmp, final)
+        finally:
+            shutil.rmtree(tmp, ignore_errors=True)
+    return final
+
+
+def dataset_for_run(cfg, progress=None) -> Path:
+    """--dataset PATH if given (validated), else the cached expert demos for the run's settings."""
+    if cfg.data.dataset:
+        path = Path(cfg.data.dataset).expanduser()
+        read_dataset(path)  # fails early with a one-line error if missing or corrupt
+        return path
+    return ensure(DemoSettings.from_run(cfg), progress)

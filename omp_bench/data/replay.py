@@ -1,0 +1,93 @@
+"""The replay buffer in memory and the sequence sampler with DP3's padding.
+
+A training sample is a window of `horizon` consecutive steps of one episode: the first `n_obs_steps` observations
+and all `horizon` actions. Windows may start up to n_obs_steps - 1 steps before the episode and end up to
+n_action_steps - 1 steps after it; out-of-episode steps repeat the edge step (the references' padding).
+"""
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from .zarr_io import read_dataset
+
+
+def window_index(episode_ends: np.ndarray, horizon: int, pad_before: int, pad_after: int) -> np.ndarray:
+    """(n_windows, horizon) row indices into the buffer, edge-clamped within each episode."""
+    rows = []
+    start = 0
+    offsets = np.arange(horizon)
+    for end in episode_ends:
+        length = int(end - start)
+        first, last = -pad_before, length - horizon + pad_after
+        for s in range(first, last + 1):
+            rows.append(start + np.clip(s + offsets, 0, length - 1))
+        start = int(end)
+    return np.asarray(rows, dtype=np.int64).reshape(-1, horizon)
+
+
+def holdout_mask(n_episodes: int, ratio: float = 0.02, seed: int = 42) -> np.ndarray:
+    """The references' validation split: round(ratio * n) episodes, at least one, chosen by a fixed seed.
+    Returns True for training episodes."""
+    n_val = min(max(1, round(ratio * n_episodes)), n_episodes - 1)
+    rng = np.random.default_rng(seed)
+    mask = np.ones(n_episodes, dtype=bool)
+    mask[rng.choice(n_episodes, size=n_val, replace=False)] = False
+    return mask
+
+
+class SequenceDataset:
+    """All training windows of a dataset, sampled in shuffled batches from a seeded torch.Generator."""
+
+    def __init__(self, path: Path, horizon: int, n_obs_steps: int, n_action_steps: int, points: int | None = None,
+                 holdout_validation: bool = False):
+        arrays, ends = read_dataset(path)
+        if holdout_validation:
+            keep = holdout_mask(len(ends))
+            starts = np.concatenate([[0], ends[:-1]])
+            rows = np.concatenate([np.arange(s, e) for s, e, k in zip(starts, ends, keep) if k])
+            arrays = {k: v[rows] for k, v in arrays.items()}
+            ends = np.cumsum([e - s for s, e, k in zip(starts, ends, keep) if k])
+        pc = arrays["point_cloud"]
+        if points is not None:
+            if points > pc.shape[1]:
+                raise ValueError(f"train_points {points} > the dataset's {pc.shape[1]} points per cloud")
+            pc = pc[:, :points]  # the stored clouds are in FPS order: a prefix is an FPS subsample
+        self.point_cloud = torch.from_numpy(np.ascontiguousarray(pc[..., :3]))
+        self.state = torch.from_numpy(arrays["state"].astype(np.float32))
+        self.action = torch.from_numpy(arrays["action"].astype(np.float32))
+        self.episode_ends = ends
+        self.n_obs_steps = n_obs_steps
+        self.index = torch.from_numpy(window_index(ends, horizon, n_obs_steps - 1, n_action_steps - 1))
+
+    def __len__(self) -> int:
+        return len(self.index)
+
+    @property
+    def action_dim(self) -> int:
+        return self.action.shape[-1]
+
+    @property
+    def state_dim(self) -> int:
+        return self.state.shape[-1]
+
+    def batch(self, ids: torch.Tensor) -> dict:
+        rows = self.index[ids]  # (B, horizon)
+        obs_rows = rows[:, : self.n_obs_steps]
+        return {"obs": {"point_cloud": self.point_cloud[obs_rows], "agent_pos": self.state[obs_rows]},
+                "action": self.action[rows]}
+
+    def epoch(self, batch_size: int, generator: torch.Generator, steps: int | None = None):
+        """Batches of one epoch: a full shuffled pass (dropping the last partial batch, as DP3's loader keeps it
+        only when it is the sole batch), or `steps` batches when given."""
+        n = len(self)
+        if steps is None:
+            perm = torch.randperm(n, generator=generator)
+            n_batches = max(1, n // batch_size)
+            for i in range(n_batches):
+                yield self.batch(perm[i * batch_size:(i + 1) * batch_size])
+        else:
+            for _ in range(steps):
+                yield self.batch(torch.randint(0, n, (min(batch_size, n),), generator=generator))

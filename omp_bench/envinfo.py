@@ -1,0 +1,41 @@
+"""The environment stack every reported number carries: package versions, device, threads."""
+from __future__ import annotations
+
+import platform
+from importlib import metadata
+
+PACKAGES = ("torch", "numpy", "mujoco", "metaworld", "gymnasium", "gymnasium-robotics", "zarr", "fpsample",
+            "diffusers", "omp-bench")
+
+
+def versions() -> dict[str, str]:
+    out = {"python": platform.python_version()}
+    for name in PACKAGES:
+        try:
+            out[name] = metadata.version(name)
+        except metadata.PackageNotFoundError:
+            out[name] = "missing"
+    return out
+
+
+def device_name(device: str) -> str:
+    import torch
+
+    if str(device).startswith("cuda") and torch.cuda.is_available():
+        return torch.cuda.get_device_name(torch.device(device))
+    return f"cpu ({platform.processor() or platform.machine()}, {__import__('os').cpu_count()} cores)"
+
+
+def stack(device: str) -> dict:
+    import torch
+
+    return {"versions": versions(), "device": str(device), "device_name": device_name(device),
+            "torch_threads": torch.get_num_threads(), "platform": platform.platform()}
+
+
+def resolve_device(requested: str) -> str:
+    import torch
+
+    if requested == "auto":
+        return "cuda" if torch.cuda.is_available() else "cpu"
+    return requested

@@ -1,0 +1,29 @@
+"""The environment interface every family implements, so the evaluator and demo writer never branch on it."""
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Protocol
+
+import numpy as np
+
+
+@dataclass
+class Step:
+    obs: dict[str, np.ndarray]  # point_cloud (P, 6), agent_pos (D,), and with record=True: img, depth, full_state
+    reward: float
+    success: bool  # this step's success flag (info['success'] / goal achieved)
+
+
+class PointCloudEnv(Protocol):
+    episode_length: int
+    action_dim: int
+    state_dim: int
+    n_points: int
+
+    def reset(self, seed: int) -> dict[str, np.ndarray]: ...
+
+    def step(self, action: np.ndarray) -> Step: ...
+
+    def expert_action(self) -> np.ndarray: ...
+
+    def close(self) -> None: ...

@@ -1,0 +1,109 @@
+"""Meta-World v3 tasks (metaworld 3.x) with DP3's point-cloud observation and the scripted experts.
+
+Goal-observable environments are used because the scripted experts read the goal from the last 3 observation
+values (ML-style envs zero it). Every episode is seeded: `seeded_rand_vec` makes the object/goal layout a function
+of `env.seed(s)` only, so an episode is reproducible across processes from its recorded seed.
+"""
+from __future__ import annotations
+
+import numpy as np
+
+from .base import Step
+from .pointcloud import CropBox, DepthCamera, make_cloud
+
+# DP3's camera: corner2 moved to this position (the references' `cam_pos[2] = [0.6, 0.295, 0.8]`), 128 px.
+CAMERA = "corner2"
+CAMERA_POS = (0.6, 0.295, 0.8)
+# Near/far planes, in MuJoCo's units of the model extent (the references' settings).
+ZNEAR, ZFAR = 0.1, 1.5
+# World-frame crop: the table top workspace above the table plane (z = 0), without the floor, walls and the robot
+# base far behind. The references crop in a rotated camera frame; see docs/protocol.md for why this box is used.
+CROP = CropBox(low=(-0.6, 0.25, 0.003), high=(0.6, 1.05, 0.8))
+DEFAULT_IMAGE_SIZE = 128
+MAX_EPISODE_LENGTH = 500  # metaworld's own limit; stepping past it raises
+
+
+def v3_name(task: str) -> str:
+    return f"{task}-v3"
+
+
+def all_tasks() -> list[str]:
+    import metaworld
+
+    return sorted(name[: -len("-v3")] for name in metaworld.ALL_V3_ENVIRONMENTS)
+
+
+class MetaWorldEnv:
+    """One Meta-World task. obs: point_cloud (n_points, 6), agent_pos (9,) = hand, right and left finger pads."""
+
+    state_dim = 9
+    action_dim = 4
+
+    def __init__(self, task: str, n_points: int = 512, image_size: int | None = None, episode_length: int = 200,
+                 success_rule: str | None = None, record: bool = False, color: bool = True):
+        from metaworld import ALL_V3_ENVIRONMENTS_GOAL_OBSERVABLE
+        from metaworld.policies import ENV_POLICY_MAP
+
+        if episode_length > MAX_EPISODE_LENGTH:
+            raise ValueError(f"episode_length {episode_length} > metaworld's limit {MAX_EPISODE_LENGTH}")
+        self.task = task
+        self.n_points = n_points
+        self.episode_length = episode_length
+        self.success_rule = success_rule or "any"
+        self.record = record
+        self.color = color or record
+        self._env = ALL_V3_ENVIRONMENTS_GOAL_OBSERVABLE[f"{v3_name(task)}-goal-observable"](seed=0)
+        self._env._freeze_rand_vec = False
+        self._env.seeded_rand_vec = True
+        self._env.max_path_length = MAX_EPISODE_LENGTH
+        self._expert = ENV_POLICY_MAP[v3_name(task)]()
+        model = self._env.model
+        model.vis.map.znear, model.vis.map.zfar = ZNEAR, ZFAR
+        self.camera = DepthCamera(model, CAMERA, image_size or DEFAULT_IMAGE_SIZE)
+        model.cam_pos[self.camera.cam_id] = CAMERA_POS
+        self._state: np.ndarray | None = None
+        self._t = 0
+
+    # -- observation ------------------------------------------------------------------------------------------
+    def _agent_pos(self) -> np.ndarray:
+        e = self._env
+        return np.concatenate([e._get_site_pos("endEffector"), e._get_site_pos("rightEndEffector"),
+                               e._get_site_pos("leftEndEffector")]).astype(np.float32)
+
+    def observe(self) -> dict[str, np.ndarray]:
+        depth, rgb, points = self.camera.render(self._env.data, rgb=self.color)
+        obs = {"point_cloud": make_cloud(points, rgb, CROP, self.n_points), "agent_pos": self._agent_pos()}
+        if self.record:
+            obs.update(img=rgb, depth=depth, full_state=self._state.astype(np.float32))
+        return obs
+
+    # -- episode ----------------------------------------------------------------------------------------------
+    def reset(self, seed: int) -> dict[str, np.ndarray]:
+        self._env.seed(int(seed))
+        self._state, _ = self._env.reset()
+        self._t = 0
+        return self.observe()
+
+    def step(self, action: np.ndarray) -> Step:
+        if self._t >= self.episode_length:
+            raise RuntimeError(f"episode over: {self.episode_length} steps taken; call reset")
+        action = np.clip(np.asarray(action, dtype=np.float64), -1.0, 1.0)
+        self._state, reward, _, _, info = self._env.step(action)
+        self._t += 1
+        return Step(self.observe(), float(reward), bool(info["success"]))
+
+    def episode_success(self, flags: list[bool]) -> float:
+        """'any': success at any step (default). 'reference': the references checked only the last 2 of every 3
+        executed steps."""
+        if self.success_rule == "any":
+            return float(any(flags))
+        if self.success_rule == "reference":
+            return float(any(f for i, f in enumerate(flags) if i % 3 != 0))
+        raise ValueError(f"unknown Meta-World success_rule {self.success_rule!r}; allowed: any, reference")
+
+    def expert_action(self) -> np.ndarray:
+        return np.asarray(self._expert.get_action(self._state), dtype=np.float32)
+
+    def close(self) -> None:
+        self.camera.close()
+        self._env.close()

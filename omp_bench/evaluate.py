@@ -1,0 +1,67 @@
+"""Seeded rollouts of a policy; success per episode.
+
+The observation window holds the last n_obs_steps observations (the first one repeated at reset, like the
+references' multi-step wrapper); each policy call executes n_action_steps actions. Every episode's seed is recorded,
+so any evaluation can be replayed exactly.
+"""
+from __future__ import annotations
+
+import time
+from collections import deque
+
+import numpy as np
+import torch
+
+from . import tasks
+
+
+def episode_seeds(cfg, n: int, offset: int = 0) -> list[int]:
+    """Evaluation seeds of a run: disjoint from the demo seeds (which start at data.demo_seed, near 0)."""
+    base = cfg.eval.seed_base + 1000 * cfg.seed + offset
+    return [base + i for i in range(n)]
+
+
+def _window_tensor(window: deque, device) -> dict:
+    return {k: torch.from_numpy(np.stack([o[k] for o in window]))[None].to(device) for k in ("point_cloud",
+                                                                                          "agent_pos")}
+
+
+def run_episode(env, policy, seed: int, device) -> dict:
+    obs = env.reset(seed)
+    policy.reset()
+    window = deque([obs] * policy.n_obs_steps, maxlen=policy.n_obs_steps)
+    generator = torch.Generator(device=device).manual_seed(int(seed))
+    flags: list[bool] = []
+    while len(flags) < env.episode_length:
+        actions = policy.predict_action(_window_tensor(window, device), generator=generator)["action"][0]
+        for action in actions.cpu().numpy():
+            if len(flags) >= env.episode_length:
+                break
+            step = env.step(action)
+            window.append(step.obs)
+            flags.append(step.success)
+    return {"seed": int(seed), "success": float(env.episode_success(flags)), "success_steps": int(sum(flags))}
+
+
+class Evaluator:
+    """Holds one environment for all of a run's evaluations (building it costs a renderer and a model)."""
+
+    def __init__(self, cfg, device):
+        self.cfg = cfg
+        self.device = device
+        self.env = tasks.make_env(cfg.task, cfg.env, n_points=cfg.env.points)
+
+    def evaluate(self, policy, seeds: list[int]) -> dict:
+        was_training = policy.training
+        policy.eval()
+        t0 = time.time()
+        episodes = [run_episode(self.env, policy, s, self.device) for s in seeds]
+        policy.train(was_training)
+        successes = [e["success"] for e in episodes]
+        return {"episodes": len(episodes), "successes": float(sum(successes)),
+                "success_rate": float(np.mean(successes)) if episodes else 0.0,
+                "seeds": [e["seed"] for e in episodes], "per_episode": successes,
+                "eval_seconds": round(time.time() - t0, 2)}
+
+    def close(self) -> None:
+        self.env.close()

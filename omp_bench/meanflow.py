@@ -1,0 +1,157 @@
+"""MeanFlow objective (Geng et al. 2025) as MP1 and OMP use it; the core that OMP and MP1 share.
+
+Convention (MeanFlow's, used everywhere but FlowPolicy's module): t = 0 is data x, t = 1 is noise e,
+z_t = (1 - t) x + t e, v = e - x. The network predicts the average velocity u(z, r, t) over [r, t], with
+u = v - (t - r) du/dt. du/dt is the total derivative along the path, either by forward-mode JVP (`derivative:
+jvp`) or by a central finite difference (`derivative: dde`, OMP-DDE). One-step sampling: x = e - u(e, 0, 1).
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+
+from .losses import adaptive_l2, directional_alignment, dispersive
+from .objective import Objective
+
+
+@dataclass
+class MeanFlowSettings:
+    # (t, r) sampling: two logit-normal draws, t the larger; flow_ratio of the batch gets r = t (MP1 0.5)
+    flow_ratio: float = 0.5
+    time_mu: float = -0.4
+    time_sigma: float = 1.0
+    time_scale: float = 1.0  # multiplier of t and r before the sinusoidal embedding
+    # MP1's guidance-like target: v_hat = w v + (1 - w) u(z, t, t); w = 1 is pure MeanFlow
+    guidance_w: float = 2.0
+    # du/dt
+    derivative: str = "jvp"  # jvp | dde
+    jvp_mode: str = "forward"  # forward (torch.func.jvp, no graph) | mp1 (autograd.functional.jvp, create_graph)
+    epsilon: float = 0.005  # DDE step
+    dde_tangent: str = "v_hat"  # the direction DDE moves z along: v_hat (the JVP tangent) or v (the true path)
+    # loss
+    adaptive_gamma: float = 0.5
+    adaptive_c: float = 1e-3
+    adaptive_reduce: str = "mean"  # mean (MP1) | sum (official MeanFlow)
+    lambda_disp: float = 0.5
+    disp_tau: float = 1.0
+    disp_norm: str = "max"  # max (MP1) | dim (original)
+    lambda_da: float = 0.0
+    da_reduce: str = "chunk"  # chunk | step
+    eps_dir: float = 1e-6
+    # inference
+    sample_steps: int = 1
+
+
+class MeanFlow(Objective):
+    Settings = MeanFlowSettings
+    uses_r = True
+
+    def __init__(self, settings: MeanFlowSettings):
+        super().__init__(settings)
+        for name, value, allowed in (("derivative", settings.derivative, ("jvp", "dde")),
+                                     ("jvp_mode", settings.jvp_mode, ("forward", "mp1")),
+                                     ("dde_tangent", settings.dde_tangent, ("v_hat", "v"))):
+            if value not in allowed:
+                raise ValueError(f"unknown {name} {value!r}; allowed: {', '.join(allowed)}")
+
+    @property
+    def nfe(self) -> int:
+        return self.s.sample_steps
+
+    # -- pieces ------------------------------------------------------------------------------------------------
+    def u(self, net, z, r, t, cond, return_features=False):
+        """u(z, r, t | cond); t and r are (B,) and scaled before the embedding."""
+        k = self.s.time_scale
+        return net(z, t * k, cond, r=r * k, return_features=return_features)
+
+    def sample_times(self, batch: int, device) -> tuple[torch.Tensor, torch.Tensor]:
+        s = torch.sigmoid(torch.randn(batch, 2, device=device) * self.s.time_sigma + self.s.time_mu)
+        t, r = s.max(dim=1).values, s.min(dim=1).values
+        r = torch.where(torch.rand(batch, device=device) < self.s.flow_ratio, t, r)
+        return t, r
+
+    def dudt(self, net, z, r, t, cond, tangent):
+        """Total derivative of u along (dz, dr, dt) = (tangent, 0, 1), without a graph (it enters a detached
+        target). JVP: forward mode; DDE: central difference of step epsilon, clamped to [0, 1]."""
+        cond = cond.detach()
+        if self.s.derivative == "jvp":
+            def fn(z_, r_, t_):
+                return self.u(net, z_, r_, t_, cond)
+
+            with torch.no_grad():
+                _, d = torch.func.jvp(fn, (z, r, t), (tangent, torch.zeros_like(r), torch.ones_like(t)))
+            return d
+        eps = self.s.epsilon
+        with torch.no_grad():
+            t_hi, t_lo = (t + eps).clamp(max=1.0), (t - eps).clamp(min=0.0)
+            view = (-1,) + (1,) * (z.dim() - 1)
+            z_hi = z + (t_hi - t).view(view) * tangent
+            z_lo = z + (t_lo - t).view(view) * tangent
+            return (self.u(net, z_hi, r, t_hi, cond) - self.u(net, z_lo, r, t_lo, cond)) / (t_hi - t_lo).view(view)
+
+    def target(self, net, z, r, t, cond, v):
+        """The detached regression target u_tgt = v_hat - (t - r) du/dt, plus u itself (with gradient) and the
+        features of the gradient-carrying pass (for the dispersive loss)."""
+        view = (-1,) + (1,) * (z.dim() - 1)
+        if self.s.guidance_w != 1.0:
+            with torch.no_grad():
+                u_tt = self.u(net, z, t, t, cond.detach())
+            v_hat = self.s.guidance_w * v + (1.0 - self.s.guidance_w) * u_tt
+        else:
+            v_hat = v
+        h = (t - r).clamp(0.0, 1.0).view(view)
+        if self.s.derivative == "jvp" and self.s.jvp_mode == "mp1":
+            # MP1's code: double-backward JVP whose primal output is the u that is trained (its graph is kept).
+            captured = {}
+
+            def fn(z_, r_, t_):
+                out, feats = self.u(net, z_, r_, t_, cond, return_features=True)
+                captured["features"] = feats
+                return out
+
+            u, d = torch.autograd.functional.jvp(fn, (z, r, t), (v_hat, torch.zeros_like(r), torch.ones_like(t)),
+                                                 create_graph=True)
+            return u, (v_hat - h * d).detach(), captured["features"]
+        tangent = v_hat if self.s.dde_tangent == "v_hat" or self.s.derivative == "jvp" else v
+        moving = (t > r)
+        d = torch.zeros_like(z)
+        if moving.any():  # samples with r = t have (t - r) = 0: their derivative is never used
+            idx = moving.nonzero(as_tuple=True)[0]
+            d[idx] = self.dudt(net, z[idx], r[idx], t[idx], cond[idx], tangent[idx])
+        u, feats = self.u(net, z, r, t, cond, return_features=True)
+        return u, (v_hat - h * d).detach(), feats
+
+    # -- objective ---------------------------------------------------------------------------------------------
+    def loss(self, net, x, cond):
+        s = self.s
+        e = torch.randn_like(x)
+        t, r = self.sample_times(x.shape[0], x.device)
+        view = (-1,) + (1,) * (x.dim() - 1)
+        z = (1 - t.view(view)) * x + t.view(view) * e
+        v = e - x
+        u, u_tgt, feats = self.target(net, z, r, t, cond, v)
+        l_mse = adaptive_l2(u - u_tgt, s.adaptive_gamma, s.adaptive_c, s.adaptive_reduce)
+        total = l_mse
+        metrics = {"loss_mse": l_mse.item()}
+        if s.lambda_disp:
+            l_disp = dispersive(feats, s.disp_tau, s.disp_norm)
+            total = total + s.lambda_disp * l_disp
+            metrics["loss_disp"] = l_disp.item()
+        if s.lambda_da:
+            l_da = directional_alignment(u, v, s.eps_dir, s.da_reduce)
+            total = total + s.lambda_da * l_da
+            metrics["loss_da"] = l_da.item()
+        metrics["loss"] = total.item()
+        return total, metrics
+
+    @torch.no_grad()
+    def sample(self, net, noise, cond):
+        """k-step average-velocity sampler on linspace(1, 0, k + 1); k = 1 is x = e - u(e, 0, 1)."""
+        z = noise
+        times = torch.linspace(1.0, 0.0, self.s.sample_steps + 1, device=noise.device)
+        for t_, r_ in zip(times[:-1], times[1:]):
+            t = t_.expand(z.shape[0])
+            r = r_.expand(z.shape[0])
+            z = z - (t_ - r_) * self.u(net, z, r, t, cond)
+        return z

@@ -1,0 +1,98 @@
+"""The one Policy: DP3's point-cloud encoder + a ConditionalUnet1D, trained and sampled by an Objective.
+
+The trainer, evaluator and profilers use only this interface: compute_loss(batch), predict_action(obs), reset(),
+nfe, and save/load of weights + config. They never branch on the method.
+"""
+from __future__ import annotations
+
+from pathlib import Path
+
+import torch
+from torch import nn
+
+from .nn.conv import resolve_conv_impl
+from .nn.normalizer import LimitsNormalizer
+from .nn.pointnet import DP3Encoder
+from .nn.unet1d import ConditionalUnet1D
+
+
+class Policy(nn.Module):
+    def __init__(self, objective, action_dim: int, state_dim: int, horizon_cfg, net_cfg, device="cpu"):
+        super().__init__()
+        self.objective = objective
+        self.horizon = horizon_cfg.horizon
+        self.n_obs_steps = horizon_cfg.n_obs_steps
+        self.n_action_steps = horizon_cfg.n_action_steps
+        if self.n_obs_steps - 1 + self.n_action_steps > self.horizon:
+            raise ValueError(f"n_obs_steps - 1 + n_action_steps = {self.n_obs_steps - 1 + self.n_action_steps} "
+                             f"exceeds horizon {self.horizon}")
+        self.action_dim = action_dim
+        self.encoder = DP3Encoder(state_dim, net_cfg.pointnet_dims, net_cfg.pointcloud_feature_dim,
+                                  net_cfg.state_mlp_dims, net_cfg.use_pc_color)
+        self.unet = ConditionalUnet1D(action_dim, self.encoder.out_dim * self.n_obs_steps, net_cfg.down_dims,
+                                      net_cfg.kernel_size, net_cfg.n_groups, net_cfg.step_embed_dim,
+                                      net_cfg.blocks_per_stage, net_cfg.mid_blocks,
+                                      use_r_embedding=objective.uses_r,
+                                      conv_impl=resolve_conv_impl(net_cfg.conv_impl, device))
+        pc_dim = 6 if net_cfg.use_pc_color else 3
+        self.norm = nn.ModuleDict({"action": LimitsNormalizer(action_dim), "agent_pos": LimitsNormalizer(state_dim),
+                                   "point_cloud": LimitsNormalizer(pc_dim)})
+        self.pc_dim = pc_dim
+
+    @property
+    def nfe(self) -> int:
+        return self.objective.nfe
+
+    @property
+    def device(self) -> torch.device:
+        return next(self.parameters()).device
+
+    def fit_normalizers(self, action: torch.Tensor, agent_pos: torch.Tensor, point_cloud: torch.Tensor) -> None:
+        self.norm["action"].fit(action)
+        self.norm["agent_pos"].fit(agent_pos)
+        self.norm["point_cloud"].fit(point_cloud[..., : self.pc_dim])
+
+    def encode(self, obs: dict) -> torch.Tensor:
+        """obs: point_cloud (B, To, P, C), agent_pos (B, To, D) -> global condition (B, To * F)."""
+        pc = self.norm["point_cloud"].normalize(obs["point_cloud"][..., : self.pc_dim])
+        pos = self.norm["agent_pos"].normalize(obs["agent_pos"])
+        b, to = pos.shape[:2]
+        feats = self.encoder(pc.flatten(0, 1), pos.flatten(0, 1))
+        return feats.reshape(b, to * feats.shape[-1])
+
+    def compute_loss(self, batch: dict) -> tuple[torch.Tensor, dict]:
+        cond = self.encode(batch["obs"])
+        x = self.norm["action"].normalize(batch["action"])
+        return self.objective.loss(self.unet, x, cond)
+
+    @torch.no_grad()
+    def predict_action(self, obs: dict, generator: torch.Generator | None = None) -> dict:
+        """obs window -> {'action': the n_action_steps to execute (B, Na, A), 'action_pred': the chunk}."""
+        cond = self.encode(obs)
+        b = cond.shape[0]
+        noise = torch.randn(b, self.horizon, self.action_dim, device=cond.device, generator=generator)
+        chunk = self.norm["action"].unnormalize(self.objective.sample(self.unet, noise, cond))
+        start = self.n_obs_steps - 1
+        return {"action": chunk[:, start:start + self.n_action_steps], "action_pred": chunk}
+
+    def reset(self) -> None:
+        """The policy is stateless between calls; the evaluator keeps the observation window."""
+
+    # -- persistence -------------------------------------------------------------------------------------------
+    def export(self, path: Path, config: dict) -> None:
+        """Weights (safetensors, no pickle) + the resolved config, enough to rebuild with `load_policy`."""
+        from safetensors.torch import save_file
+
+        from .store import atomic_write_yaml
+
+        path = Path(path)
+        path.mkdir(parents=True, exist_ok=True)
+        save_file({k: v.contiguous() for k, v in self.state_dict().items()}, str(path / "model.safetensors"))
+        atomic_write_yaml(path / "config.yaml", config)
+
+
+def build_policy(cfg, action_dim: int, state_dim: int, device) -> Policy:
+    from . import methods
+
+    objective = methods.get(cfg.method).build(cfg.objective)
+    return Policy(objective, action_dim, state_dim, cfg.horizon, cfg.network, device).to(device)

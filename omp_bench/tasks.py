@@ -1,0 +1,67 @@
+"""Task names (`metaworld-<task>`, `adroit-<task>`), their families and difficulty groups, and the env factory."""
+from __future__ import annotations
+
+from dataclasses import dataclass
+from functools import lru_cache
+
+from .errors import unknown
+
+# Seo et al. 2022 difficulty split of all 50 Meta-World tasks; the paper's 34 are marked in PAPER_METAWORLD.
+METAWORLD_GROUPS = {
+    "easy": ["button-press", "button-press-topdown", "button-press-topdown-wall", "button-press-wall",
+             "coffee-button", "dial-turn", "door-close", "door-lock", "door-open", "door-unlock", "drawer-close",
+             "drawer-open", "faucet-close", "faucet-open", "handle-press", "handle-press-side", "handle-pull",
+             "handle-pull-side", "lever-pull", "plate-slide", "plate-slide-back", "plate-slide-back-side",
+             "plate-slide-side", "reach", "reach-wall", "window-close", "window-open", "peg-unplug-side"],
+    "medium": ["basketball", "bin-picking", "box-close", "coffee-pull", "coffee-push", "hammer", "peg-insert-side",
+               "push-wall", "soccer", "sweep", "sweep-into"],
+    "hard": ["assembly", "hand-insert", "pick-out-of-hole", "pick-place", "push", "push-back"],
+    "very-hard": ["shelf-place", "disassemble", "stick-pull", "stick-push", "pick-place-wall"],
+}
+NOT_IN_PAPER = {"button-press-topdown", "button-press-topdown-wall", "coffee-button", "door-lock", "drawer-open",
+                "handle-press-side", "handle-pull-side", "basketball", "bin-picking", "box-close", "coffee-push",
+                "push-wall", "sweep", "sweep-into", "pick-out-of-hole", "push-back"}
+ADROIT_TASKS = ["hammer", "door", "pen"]
+
+
+@dataclass(frozen=True)
+class TaskSpec:
+    name: str  # e.g. metaworld-reach
+    family: str  # metaworld | adroit
+    env_task: str  # the family's own name, e.g. reach
+    group: str  # easy | medium | hard | very-hard for Meta-World; the task itself for Adroit
+    in_paper: bool
+
+
+@lru_cache(maxsize=1)
+def registry() -> dict[str, TaskSpec]:
+    out = {}
+    for group, names in METAWORLD_GROUPS.items():
+        for t in names:
+            out[f"metaworld-{t}"] = TaskSpec(f"metaworld-{t}", "metaworld", t, group, t not in NOT_IN_PAPER)
+    for t in ADROIT_TASKS:
+        out[f"adroit-{t}"] = TaskSpec(f"adroit-{t}", "adroit", t, t, True)
+    return out
+
+
+def get(name: str) -> TaskSpec:
+    reg = registry()
+    if name not in reg:
+        raise unknown("task", name, reg)
+    return reg[name]
+
+
+def make_env(name: str, env_cfg, n_points: int, record: bool = False, color: bool = False):
+    """Build the task's environment with the point-cloud observation (`envs.base.PointCloudEnv`)."""
+    spec = get(name)
+    if spec.family == "metaworld":
+        from .envs.metaworld import MetaWorldEnv
+
+        return MetaWorldEnv(spec.env_task, n_points=n_points, image_size=env_cfg.image_size,
+                            episode_length=env_cfg.episode_length, success_rule=env_cfg.success_rule,
+                            record=record, color=color)
+    from .envs.adroit import AdroitEnv
+
+    return AdroitEnv(spec.env_task, n_points=n_points, image_size=env_cfg.image_size,
+                     episode_length=env_cfg.episode_length, success_rule=env_cfg.success_rule,
+                     action_repeat=env_cfg.action_repeat, record=record, color=color)

@@ -1,0 +1,185 @@
+"""One benchmark run: demos -> training with EMA -> periodic evaluation of the EMA model -> checkpoints and logs.
+
+Reads top to bottom. Evaluation "at epoch e" happens after e completed epochs, for e = 0, eval_every, ..., epochs.
+The latest checkpoint is written right after each evaluation line, and records the last evaluated epoch, so a
+restarted run drops any evaluation line written after that checkpoint and continues without repeating or losing
+an evaluation.
+"""
+from __future__ import annotations
+
+import random
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from . import envinfo, store
+from .config import RunConfig, from_dict
+from .data.demos import dataset_for_run
+from .data.replay import SequenceDataset
+from .errors import UserError
+from .evaluate import Evaluator, episode_seeds
+from .nn.ema import EMA
+from .policy import build_policy
+
+
+def prepare_run_dir(cfg: RunConfig, run_dir: Path) -> None:
+    """Write config.yaml, or check that an existing run folder holds the same config (refuse otherwise)."""
+    run_dir.mkdir(parents=True, exist_ok=True)
+    path = run_dir / "config.yaml"
+    h = cfg.config_hash()
+    if path.exists():
+        old = store.load_yaml_safe(path)
+        if old.get("config_hash") != h:
+            raise UserError(f"run folder {run_dir} holds a different config (hash {old.get('config_hash')} != {h}); "
+                            f"use another --out or remove the folder")
+        return
+    store.atomic_write_yaml(path, {"config_hash": h, "config": cfg.to_dict()})
+
+
+def load_checkpoint(path: Path) -> dict:
+    try:
+        return torch.load(path, map_location="cpu", weights_only=True)
+    except Exception as exc:
+        raise UserError(f"corrupt checkpoint {path}: {type(exc).__name__}: {str(exc).splitlines()[0][:200]}") \
+            from None
+
+
+def save_checkpoint(path: Path, policy, ema, optimizer, scheduler, gen, epoch: int, step: int, last_eval: int,
+                    best: float) -> None:
+    store.atomic_torch_save({
+        "policy": policy.state_dict(), "ema": ema.state_dict(), "optimizer": optimizer.state_dict(),
+        "scheduler": scheduler.state_dict(), "sampler_rng": gen.get_state(), "torch_rng": torch.get_rng_state(),
+        "epoch": epoch, "step": step, "last_eval": last_eval, "best_success": best}, path)
+
+
+def seed_everything(seed: int) -> torch.Generator:
+    random.seed(seed)
+    np.random.seed(seed)
+    torch.manual_seed(seed)
+    return torch.Generator().manual_seed(seed)
+
+
+def run(cfg: RunConfig, run_dir: Path, show_progress: bool = True, on_event=None) -> dict:
+    """Train one run to completion (resuming if its folder has a checkpoint). Returns the final status."""
+    from diffusers.optimization import get_cosine_schedule_with_warmup
+
+    torch.set_num_threads(cfg.train.threads)
+    run_dir = Path(run_dir)
+    prepare_run_dir(cfg, run_dir)
+    device = envinfo.resolve_device(cfg.train.device)
+    store.atomic_write_json(run_dir / "environment.json", envinfo.stack(device))
+    store.write_status(run_dir, state="running", config_hash=cfg.config_hash(), error=None)
+    say = on_event or (lambda **kw: None)
+
+    data_path = dataset_for_run(cfg)
+    ds = SequenceDataset(data_path, cfg.horizon.horizon, cfg.horizon.n_obs_steps, cfg.horizon.n_action_steps,
+                         points=cfg.train.train_points, holdout_validation=cfg.data.holdout_validation)
+    gen = seed_everything(cfg.seed)
+    policy = build_policy(cfg, ds.action_dim, ds.state_dim, device)
+    policy.fit_normalizers(ds.action, ds.state, ds.point_cloud)
+    ema = EMA(policy, cfg.train.ema_power, cfg.train.ema_max)
+    optimizer = torch.optim.AdamW(policy.parameters(), lr=cfg.train.lr, betas=tuple(cfg.train.betas),
+                                  weight_decay=cfg.train.weight_decay)
+    steps_per_epoch = cfg.train.steps_per_epoch or max(1, len(ds) // cfg.train.batch_size)
+    epochs = cfg.epochs
+    scheduler = get_cosine_schedule_with_warmup(optimizer, cfg.train.warmup_steps, epochs * steps_per_epoch)
+
+    ckpt_dir = run_dir / "checkpoints"
+    epoch, step, last_eval, best = 0, 0, -1, -1.0
+    if (ckpt_dir / "latest.pt").exists():
+        ck = load_checkpoint(ckpt_dir / "latest.pt")
+        policy.load_state_dict(ck["policy"])
+        ema.load_state_dict(ck["ema"])
+        optimizer.load_state_dict(ck["optimizer"])
+        scheduler.load_state_dict(ck["scheduler"])
+        gen.set_state(ck["sampler_rng"])
+        torch.set_rng_state(ck["torch_rng"])
+        epoch, step, last_eval, best = ck["epoch"], ck["step"], ck["last_eval"], ck["best_success"]
+        # evaluation lines written after this checkpoint would be repeated: drop them
+        kept = [r for r in store.read_jsonl(run_dir / "eval.jsonl") if r["epoch"] <= last_eval]
+        store.rewrite_jsonl(run_dir / "eval.jsonl", kept)
+        say(kind="resume", epoch=epoch)
+
+    evaluator = Evaluator(cfg, device)
+    ckpt_every = cfg.train.checkpoint_every or cfg.train.eval_every
+    progress = _progress(show_progress, epochs, epoch, cfg)
+    last_success = None
+    try:
+        while True:
+            if (epoch % cfg.train.eval_every == 0 or epoch == epochs) and epoch > last_eval:
+                ema_policy = ema.sync(policy)
+                seeds = episode_seeds(cfg, cfg.eval.episodes, offset=0)  # the same seeds at every evaluation: comparable across epochs
+                rec = {"epoch": epoch, "step": step, **evaluator.evaluate(ema_policy, seeds)}
+                store.append_jsonl(run_dir / "eval.jsonl", rec)
+                last_eval, last_success = epoch, rec["success_rate"]
+                if rec["success_rate"] > best:
+                    best = rec["success_rate"]
+                    store.atomic_torch_save({"policy": ema_policy.state_dict(), "epoch": epoch,
+                                             "success_rate": best}, ckpt_dir / "best.pt")
+                save_checkpoint(ckpt_dir / "latest.pt", policy, ema, optimizer, scheduler, gen, epoch, step,
+                                last_eval, best)
+                say(kind="eval", epoch=epoch, success=rec["success_rate"])
+            elif epoch % ckpt_every == 0 and epoch > 0:
+                save_checkpoint(ckpt_dir / "latest.pt", policy, ema, optimizer, scheduler, gen, epoch, step,
+                                last_eval, best)
+            store.write_status(run_dir, epoch=epoch, epochs=epochs, last_success=last_success, best_success=best)
+            if epoch >= epochs:
+                break
+            t0 = time.time()
+            for batch in ds.epoch(cfg.train.batch_size, gen, cfg.train.steps_per_epoch):
+                batch = _to(batch, device)
+                loss, metrics = policy.compute_loss(batch)
+                optimizer.zero_grad(set_to_none=True)
+                loss.backward()
+                torch.nn.utils.clip_grad_norm_(policy.parameters(), cfg.train.grad_clip)
+                optimizer.step()
+                scheduler.step()
+                ema.step(policy)
+                step += 1
+                if step % cfg.train.log_every == 0:
+                    store.append_jsonl(run_dir / "train.jsonl", {"step": step, "epoch": epoch,
+                                                                 "lr": scheduler.get_last_lr()[0], **metrics})
+            epoch += 1
+            progress.advance(metrics.get("loss"), last_success, (time.time() - t0) / steps_per_epoch)
+            say(kind="epoch", epoch=epoch, loss=metrics.get("loss"))
+    finally:
+        progress.close()
+        evaluator.close()
+    policy_export = run_dir / "export"
+    ema.sync(policy).export(policy_export, cfg.to_dict())
+    store.write_status(run_dir, state="done", epoch=epoch, epochs=epochs, best_success=best)
+    return store.read_status(run_dir)
+
+
+def _to(batch: dict, device) -> dict:
+    return {k: _to(v, device) if isinstance(v, dict) else v.to(device, non_blocking=True) for k, v in batch.items()}
+
+
+class _progress:
+    """A rich progress bar with the loss and the last success rate (silent when disabled)."""
+
+    def __init__(self, enabled: bool, epochs: int, start: int, cfg):
+        self.bar = None
+        if not enabled:
+            return
+        from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeRemainingColumn
+
+        self.bar = Progress(TextColumn(f"[bold]{cfg.method}[/] {cfg.task} seed {cfg.seed}"), BarColumn(),
+                            MofNCompleteColumn(), TextColumn("{task.fields[info]}"), TimeRemainingColumn())
+        self.bar.start()
+        self.task = self.bar.add_task("train", total=epochs, completed=start, info="")
+
+    def advance(self, loss, success, step_s):
+        if self.bar:
+            s = "-" if success is None else f"{success:.0%}"
+            self.bar.update(self.task, advance=1, info=f"loss {loss:.4f} | success {s} | {step_s:.2f}s/step")
+
+    def close(self):
+        if self.bar:
+            self.bar.stop()
+
+
+def config_of(run_dir: Path) -> RunConfig:
+    return from_dict(store.load_yaml_safe(Path(run_dir) / "config.yaml")["config"])

@@ -1,0 +1,76 @@
+import numpy as np
+import pytest
+import torch
+import zarr
+
+from omp_bench.data.replay import SequenceDataset, window_index
+from omp_bench.data.zarr_io import read_dataset, write_dataset
+from omp_bench.errors import UserError
+from omp_bench.nn.normalizer import LimitsNormalizer
+
+
+def test_normalizer_round_trips_and_maps_to_unit_box():
+    x = torch.randn(500, 5) * torch.tensor([1.0, 10.0, 0.1, 3.0, 0.0]) + 2.0  # last dimension constant
+    n = LimitsNormalizer(5).fit(x)
+    y = n.normalize(x)
+    assert torch.allclose(y[:, :4].min(0).values, torch.full((4,), -1.0), atol=1e-5)
+    assert torch.allclose(y[:, :4].max(0).values, torch.full((4,), 1.0), atol=1e-5)
+    assert torch.allclose(y[:, 4], torch.zeros(500))  # constant dimension -> midpoint
+    torch.testing.assert_close(n.unnormalize(y), x, rtol=1e-5, atol=1e-5)
+
+
+@pytest.mark.slow
+def test_dataset_has_the_reference_layout(smoke_dataset):
+    root = zarr.open_group(str(smoke_dataset), mode="r")
+    assert root.metadata.zarr_format == 2  # DP3/FlowPolicy/MP1 read it with zarr 2.12
+    assert set(root["data"].array_keys()) == {"point_cloud", "state", "action", "img", "depth", "full_state"}
+    assert set(root["meta"].array_keys()) == {"episode_ends"}
+    d = root["data"]
+    expected = {"point_cloud": np.float32, "state": np.float32, "action": np.float32, "img": np.uint8,
+                "depth": np.float32, "full_state": np.float32}
+    for key, dtype in expected.items():
+        assert d[key].dtype == dtype, key
+        assert d[key].chunks[0] == 100 and d[key].chunks[1:] == d[key].shape[1:], key
+        comp = d[key].compressors[0]
+        assert (comp.cname, comp.clevel, comp.shuffle) == ("zstd", 3, 1)
+    n = d["action"].shape[0]
+    assert d["point_cloud"].shape[1:] == (256, 6) and d["img"].shape[1:] == (128, 128, 3)
+    ends = root["meta"]["episode_ends"][...]
+    assert ends.dtype == np.int64 and ends[-1] == n and np.all(np.diff(ends) > 0)
+    assert list(ends) == [100, 200]  # cumulative end indices of two 100-step episodes
+
+
+def test_window_index_pads_with_edge_steps():
+    idx = window_index(np.array([3, 5]), horizon=4, pad_before=1, pad_after=2)
+    # episode 0 = rows 0..2; windows start at -1 .. 3-4+2=1
+    assert idx[:3].tolist() == [[0, 0, 1, 2], [0, 1, 2, 2], [1, 2, 2, 2]]
+    assert all(r.min() >= 3 for r in idx[3:])  # never crosses into the other episode
+
+
+def test_sequence_dataset_batches(tmp_path):
+    n = 30
+    arrays = {"point_cloud": np.random.rand(n, 16, 6).astype(np.float32),
+              "state": np.arange(n, dtype=np.float32)[:, None].repeat(3, 1),
+              "action": np.arange(n, dtype=np.float32)[:, None].repeat(2, 1)}
+    write_dataset(tmp_path / "d.zarr", arrays, np.array([10, 30]))
+    ds = SequenceDataset(tmp_path / "d.zarr", horizon=4, n_obs_steps=2, n_action_steps=3, points=8)
+    b = ds.batch(torch.tensor([0, 5]))
+    assert b["obs"]["point_cloud"].shape == (2, 2, 8, 3)
+    assert b["action"].shape == (2, 4, 2)
+    # actions are consecutive rows, observations the first two of them
+    a = b["action"][1, :, 0]
+    assert torch.all(a[1:] - a[:-1] == 1)
+    assert torch.equal(b["obs"]["agent_pos"][1, :, 0], a[:2])
+
+
+def test_missing_and_corrupt_datasets_give_one_line_errors(tmp_path):
+    with pytest.raises(UserError, match="missing dataset"):
+        read_dataset(tmp_path / "nope.zarr")
+    (tmp_path / "bad.zarr").mkdir()
+    (tmp_path / "bad.zarr" / "junk").write_text("x")
+    with pytest.raises(UserError, match="corrupt dataset"):
+        read_dataset(tmp_path / "bad.zarr")
+    write_dataset(tmp_path / "short.zarr", {"point_cloud": np.zeros((5, 4, 6), np.float32),
+                                           "state": np.zeros((5, 2), np.float32)}, np.array([5]))
+    with pytest.raises(UserError, match="missing action"):
+        read_dataset(tmp_path / "short.zarr")

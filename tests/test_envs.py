@@ -1,0 +1,32 @@
+import numpy as np
+import pytest
+
+from omp_bench.config import EnvConfig
+from omp_bench.envs.metaworld import CROP
+from omp_bench import tasks
+
+pytestmark = pytest.mark.slow
+
+
+def test_metaworld_point_cloud_size_crop_and_change():
+    env = tasks.make_env("metaworld-drawer-close", EnvConfig(episode_length=50), n_points=512)
+    try:
+        obs = env.reset(seed=3)
+        pc = obs["point_cloud"]
+        assert pc.shape == (512, 6) and pc.dtype == np.float32
+        assert obs["agent_pos"].shape == (9,)
+        nonzero = np.any(pc[:, :3] != 0, axis=1)
+        assert nonzero.all(), "the crop keeps more than 512 points: no zero padding expected"
+        assert CROP.mask(pc[:, :3].astype(np.float64)).all()
+        for _ in range(15):  # the arm moves: the cloud must change
+            step = env.step(env.expert_action())
+        moved = step.obs["point_cloud"]
+        assert np.abs(np.sort(moved[:, 2]) - np.sort(pc[:, 2])).max() > 0.01
+        # another seed lays the scene out differently
+        other = env.reset(seed=4)["point_cloud"]
+        assert not np.allclose(np.sort(other[:, 0]), np.sort(pc[:, 0]))
+        # the same seed reproduces the same observation
+        again = env.reset(seed=3)["point_cloud"]
+        np.testing.assert_array_equal(again, pc)
+    finally:
+        env.close()

@@ -1,0 +1,90 @@
+import torch
+
+from omp_bench import methods
+from omp_bench.losses import adaptive_l2, directional_alignment
+from omp_bench.meanflow import MeanFlow, MeanFlowSettings
+from omp_bench.nn.unet1d import ConditionalUnet1D
+
+
+def small_unet(**kw):
+    torch.manual_seed(0)
+    return ConditionalUnet1D(4, 16, (16, 32, 64), kernel_size=3, n_groups=4, step_embed_dim=16, blocks_per_stage=1,
+                             mid_blocks=1, use_r_embedding=True, **kw)
+
+
+def test_jvp_and_dde_targets_agree():
+    net = small_unet()
+    torch.manual_seed(1)
+    b = 16
+    z, v, cond = torch.randn(b, 4, 4), torch.randn(b, 4, 4), torch.randn(b, 16)
+    t = torch.rand(b) * 0.8 + 0.1
+    r = t * torch.rand(b)
+    targets = {}
+    for derivative in ("jvp", "dde"):
+        obj = MeanFlow(MeanFlowSettings(derivative=derivative, epsilon=0.005, guidance_w=1.0))
+        _, u_tgt, _ = obj.target(net, z, r, t, cond, v)
+        targets[derivative] = u_tgt
+    rel = (targets["jvp"] - targets["dde"]).norm() / targets["jvp"].norm()
+    assert rel < 1e-3, rel
+    # and the derivative is not trivially zero: the target differs from v
+    assert (targets["jvp"] - v).norm() / v.norm() > 1e-2
+
+
+def test_forward_and_mp1_double_backward_jvp_give_the_same_target():
+    net = small_unet()
+    torch.manual_seed(2)
+    b = 8
+    z, v, cond = torch.randn(b, 4, 4), torch.randn(b, 4, 4), torch.randn(b, 16)
+    t, r = torch.full((b,), 0.7), torch.full((b,), 0.2)
+    out = {}
+    for mode in ("forward", "mp1"):
+        torch.manual_seed(3)
+        obj = MeanFlow(MeanFlowSettings(jvp_mode=mode, guidance_w=2.0))
+        u, tgt, feats = obj.target(net, z, r, t, cond, v)
+        out[mode] = (u, tgt)
+        assert u.requires_grad and not tgt.requires_grad and len(feats) == 2
+    torch.testing.assert_close(out["forward"][1], out["mp1"][1], rtol=1e-4, atol=1e-5)
+    torch.testing.assert_close(out["forward"][0], out["mp1"][0])
+
+
+def test_directional_alignment_gradient_does_not_starve_for_slow_targets():
+    """As ||v|| -> 0 the MSE gradient on a misaligned u vanishes with it; DA's does not."""
+    angle = torch.tensor(1.0)
+    grads = {}
+    for scale in (1.0, 1e-2, 1e-4):
+        v = scale * torch.tensor([[1.0, 0.0]])
+        u = (scale * torch.stack([angle.cos(), angle.sin()])[None]).requires_grad_(True)
+        (g_mse,) = torch.autograd.grad(((u - v) ** 2).mean(), u)
+        u2 = torch.stack([angle.cos(), angle.sin()])[None].requires_grad_(True)  # same u norm for DA
+        (g_da,) = torch.autograd.grad(directional_alignment(u2, v), u2)
+        grads[scale] = (g_mse.norm().item(), g_da.norm().item())
+    assert grads[1e-4][0] < 1e-3 * grads[1.0][0]  # MSE starves
+    assert abs(grads[1e-4][1] - grads[1.0][1]) < 0.05 * grads[1.0][1]  # DA does not
+    assert grads[1e-4][1] > 0.1
+
+
+def test_adaptive_weight_is_detached_and_bounded():
+    err = torch.randn(8, 4, 4, requires_grad=True)
+    loss = adaptive_l2(err, gamma=0.5, c=1e-3)
+    loss.backward()
+    d = err.detach().flatten(1).pow(2).mean(1)
+    expected = (d / (d + 1e-3).sqrt()).mean()
+    torch.testing.assert_close(loss.detach(), expected)
+
+
+def test_unknown_objective_setting_is_refused():
+    import pytest
+
+    from omp_bench.errors import UserError
+
+    with pytest.raises(UserError, match="lambda_daa"):
+        methods.get("omp-dde").objective_settings({"lambda_daa": 1.0})
+
+
+def test_one_step_sample_calls_the_network_nfe_times():
+    net = small_unet()
+    calls = []
+    net.register_forward_hook(lambda *a: calls.append(1))
+    obj = MeanFlow(MeanFlowSettings())
+    obj.sample(net, torch.randn(2, 4, 4), torch.randn(2, 16))
+    assert len(calls) == obj.nfe == 1

@@ -1,0 +1,87 @@
+import subprocess
+import sys
+
+import pytest
+
+from omp_bench import store, train
+from omp_bench.config import resolve
+
+pytestmark = pytest.mark.slow
+
+
+class Stop(Exception):
+    pass
+
+
+def test_run_stopped_after_first_evaluation_resumes_without_repeating_or_losing(tmp_path, smoke_dataset):
+    cfg = resolve("omp-dde", "metaworld-drawer-close", 0, "smoke", {"train": {"epochs": 3}})
+    run_dir = tmp_path / "run"
+
+    def stop_after_first_eval(kind, **kw):
+        if kind == "eval" and kw["epoch"] == 1:
+            raise Stop
+
+    with pytest.raises(Stop):
+        train.run(cfg, run_dir, show_progress=False, on_event=stop_after_first_eval)
+    evals = store.read_jsonl(run_dir / "eval.jsonl")
+    assert [r["epoch"] for r in evals] == [0, 1]
+    assert store.read_status(run_dir)["state"] == "running"
+
+    resumed = []
+    status = train.run(cfg, run_dir, show_progress=False, on_event=lambda kind, **kw: resumed.append((kind, kw)))
+    assert ("resume", {"epoch": 1}) in resumed
+    evals = store.read_jsonl(run_dir / "eval.jsonl")
+    assert [r["epoch"] for r in evals] == [0, 1, 2, 3]
+    assert [r["step"] for r in evals] == [0, 5, 10, 15]  # training continued from its step count
+    assert status["state"] == "done"
+    assert all(len(r["seeds"]) == r["episodes"] == 2 for r in evals)
+    assert (run_dir / "checkpoints" / "best.pt").exists() and (run_dir / "export" / "model.safetensors").exists()
+
+
+def test_a_line_written_after_the_last_checkpoint_is_dropped_on_resume(tmp_path, smoke_dataset):
+    """A kill between the evaluation line and its checkpoint must not leave a duplicate."""
+    cfg = resolve("omp-dde", "metaworld-drawer-close", 0, "smoke", {"train": {"epochs": 2}})
+    run_dir = tmp_path / "run"
+
+    def stop(kind, **kw):
+        if kind == "eval" and kw["epoch"] == 1:
+            raise Stop
+
+    with pytest.raises(Stop):
+        train.run(cfg, run_dir, show_progress=False, on_event=stop)
+    store.append_jsonl(run_dir / "eval.jsonl", {"epoch": 2, "step": 10, "success_rate": 0.0})  # orphan line
+    train.run(cfg, run_dir, show_progress=False)
+    assert [r["epoch"] for r in store.read_jsonl(run_dir / "eval.jsonl")] == [0, 1, 2]
+
+
+def test_corrupt_checkpoint_is_a_clear_error(tmp_path):
+    from omp_bench.errors import UserError
+
+    bad = tmp_path / "latest.pt"
+    bad.write_bytes(b"not a checkpoint")
+    with pytest.raises(UserError, match="corrupt checkpoint"):
+        train.load_checkpoint(bad)
+
+
+def cli(*args):
+    return subprocess.run([sys.executable, "-m", "omp_bench.cli", *args], capture_output=True, text=True,
+                          timeout=120)
+
+
+@pytest.mark.parametrize("args, needle", [
+    (["train", "--method", "omp-xyz", "--task", "metaworld-reach"], "unknown method 'omp-xyz'"),
+    (["train", "--method", "omp-dde", "--task", "metaworld-nope"], "unknown task 'metaworld-nope'"),
+    (["train", "--method", "omp-dde", "--task", "metaworld-reach", "--set", "train.epochz=3"], "epochz"),
+    (["train", "--method", "omp-dde", "--task", "metaworld-reach", "--set", "train.epochs"], "malformed --set"),
+    (["train", "--method", "omp-dde", "--task", "metaworld-reach", "--set", "objective.lambda_daa=1"],
+     "lambda_daa"),
+    (["train", "--method", "omp-dde", "--task", "metaworld-reach", "--profile", "fast"], "unknown profile 'fast'"),
+    (["train", "--method", "omp-dde", "--task", "metaworld-reach", "--dataset", "/nonexistent.zarr"],
+     "missing dataset"),
+])
+def test_bad_input_is_one_line_exit_2(tmp_path, args, needle):
+    res = cli(*args, "--out", str(tmp_path / "run"))
+    assert res.returncode == 2, res.stderr
+    err = res.stderr.strip()
+    assert needle in err and "Traceback" not in err
+    assert len(err.splitlines()) == 1, err
