@@ -119,6 +119,130 @@ def list_tasks():
     console.print(table)
 
 
+def _methods_arg(value: str) -> list[str]:
+    from . import methods
+
+    names = methods.names() if value == "all" else [m.strip() for m in value.split(",") if m.strip()]
+    for name in names:
+        methods.get(name)
+    return names
+
+
+def _ints(value: str) -> list[int]:
+    try:
+        return [int(v) for v in value.split(",") if v.strip()]
+    except ValueError:
+        raise UserError(f"expected a comma-separated list of integers, got {value!r}") from None
+
+
+@app.command("profile-memory")
+def profile_memory(methods_: str = typer.Option("omp-jvp,omp-dde,mp1", "--methods", help="Methods, or 'all'."),
+                   task: str = typer.Option("adroit-hammer", help="Task whose action/state sizes are used."),
+                   horizons: str = typer.Option("4,16", help="Prediction horizons."),
+                   points: str = typer.Option("512,1024", help="Points per cloud."),
+                   batch: int = typer.Option(128, help="Batch size."),
+                   profile: str = typer.Option("paper", help="Profile whose network is measured."),
+                   jvp_modes: str = typer.Option("forward,mp1", help="JVP forms for JVP methods: forward, mp1."),
+                   device: str = typer.Option("auto", help="cuda, cpu, ..."),
+                   out: Path = typer.Option(Path("results/bench/memory.json"), help="JSON for `table --memory`.")):
+    """Training memory of one step per configuration, each in a fresh subprocess."""
+    from . import envinfo, methods, profiling, tasks
+
+    tasks.get(task)
+    dev = envinfo.resolve_device(device)
+    modes = [m.strip() for m in jvp_modes.split(",") if m.strip()]
+    for m in modes:
+        if m not in ("forward", "mp1"):
+            raise UserError(f"unknown jvp mode {m!r}; allowed: forward, mp1")
+    rows = []
+    for method in _methods_arg(methods_):
+        is_jvp = methods.get(method).objective_settings({}).get("derivative") == "jvp"
+        for mode in (modes if is_jvp else [None]):
+            over = {"objective": {"jvp_mode": mode}} if mode else None
+            for h in _ints(horizons):
+                for p in _ints(points):
+                    with console.status(f"{method} {mode or ''} horizon {h} points {p} ..."):
+                        r = profiling.memory_in_subprocess(method, task, h, p, batch, profile, dev, over)
+                    if mode:
+                        r.method = f"{method} ({mode} JVP)"
+                    rows.append(r)
+    head = profiling.header(dev, batch=batch)
+    head.update(profile=profile, task=task)
+    profiling.save_json(out, head, rows)
+    cols = [("method", "method"), ("horizon", "horizon"), ("points", "points"), ("params_m", "params (M)"),
+            ("saved_for_backward_mb", "saved for backward (MB)"),
+            ("peak_allocated_mb" if dev.startswith("cuda") else "peak_rss_above_baseline_mb",
+             "peak allocated (MB)" if dev.startswith("cuda") else "peak RSS above baseline (MB)"),
+            ("step_seconds", "step (s)")]
+    from dataclasses import asdict
+
+    md = profiling.markdown(head, [asdict(r) for r in rows], cols)
+    from .store import atomic_write_text
+
+    atomic_write_text(out.with_suffix(".md"), md)
+    print(md)
+    console.print(f"wrote {out} and {out.with_suffix('.md')}")
+
+
+@app.command("profile-latency")
+def profile_latency(methods_: str = typer.Option("all", "--methods", help="Methods, or 'all'."),
+                    task: str = typer.Option("metaworld-reach", help="Task whose sizes are used."),
+                    profile: str = typer.Option("paper", help="Profile whose network is measured."),
+                    calls: int = typer.Option(50, help="Timed calls per method (after warm-up)."),
+                    warmup: int = typer.Option(10, help="Warm-up calls."),
+                    compile_: bool = typer.Option(False, "--compile", help="torch.compile the UNet."),
+                    device: str = typer.Option("auto", help="cuda, cpu, ..."),
+                    out: Path = typer.Option(Path("results/bench/latency.json"), help="JSON output.")):
+    """Time to produce one action chunk at batch 1: median and p90, encoder and sampler, control frequency."""
+    from dataclasses import asdict
+
+    from . import envinfo, profiling, tasks
+    from .store import atomic_write_text
+
+    tasks.get(task)
+    dev = envinfo.resolve_device(device)
+    rows = []
+    for method in _methods_arg(methods_):
+        with console.status(f"timing {method} ..."):
+            rows.append(profiling.measure_latency(method, task, profile, dev, calls, warmup, compile_))
+    head = profiling.header(dev, batch=1, compiled=compile_)
+    head.update(profile=profile, calls=calls, warmup=warmup)
+    profiling.save_json(out, head, rows)
+    cols = [("method", "method"), ("nfe", "NFE"), ("params_m", "params (M)"), ("median_ms", "median (ms)"),
+            ("p90_ms", "p90 (ms)"), ("encoder_ms", "encoder (ms)"), ("sampler_ms", "sampler (ms)"),
+            ("single_forward_ms", "one UNet forward (ms)"), ("chunk_hz", "chunks/s"), ("actions_hz", "actions/s")]
+    md = profiling.markdown(head, [asdict(r) for r in rows], cols)
+    atomic_write_text(out.with_suffix(".md"), md)
+    print(md)
+
+
+@app.command("profile-train-step")
+def profile_train_step(method: str = typer.Option("omp-dde", help="Method."),
+                       profiles: str = typer.Option("paper,quick", help="Profiles whose networks are timed."),
+                       batch: int = typer.Option(128, help="Batch size."),
+                       points: int = typer.Option(512, help="Points per cloud."),
+                       steps: int = typer.Option(3, help="Timed steps per configuration."),
+                       out: Path = typer.Option(Path("results/bench/train_step.md"), help="Markdown output.")):
+    """Training-step time with nn.Conv1d against the unfold form, side by side in one process."""
+    from dataclasses import asdict
+
+    from . import profiling
+    from .store import atomic_write_text
+
+    rows = []
+    for prof in [p.strip() for p in profiles.split(",") if p.strip()]:
+        for impl in ("torch", "unfold"):
+            with console.status(f"{prof} {impl} ..."):
+                rows.append(asdict(profiling.measure_train_step(method, "metaworld-reach", prof, impl, batch,
+                                                                points, steps)))
+    head = profiling.header("cpu", batch=batch)
+    head.update(method=method, points=points)
+    md = profiling.markdown(head, rows, [("network", "network"), ("conv_impl", "conv"), ("params_m", "params (M)"),
+                                         ("step_seconds", "step (s)"), ("encoder_share", "encoder share")])
+    atomic_write_text(out, md)
+    print(md)
+
+
 def main() -> None:
     try:
         app(standalone_mode=True)

@@ -51,6 +51,16 @@ def get(name: str) -> TaskSpec:
     return reg[name]
 
 
+# (action_dim, state_dim) per task, known without building the environment (for profilers and planning).
+ADROIT_DIMS = {"hammer": (26, 24), "door": (28, 24), "pen": (24, 24)}
+METAWORLD_DIMS = (4, 9)
+
+
+def dims(name: str) -> tuple[int, int]:
+    spec = get(name)
+    return METAWORLD_DIMS if spec.family == "metaworld" else ADROIT_DIMS[spec.env_task]
+
+
 def make_env(name: str, env_cfg, n_points: int, record: bool = False, color: bool = False):
     """Build the task's environment with the point-cloud observation (`envs.base.PointCloudEnv`)."""
     spec = get(name)

@@ -1,0 +1,271 @@
+"""Training memory and inference latency, measured honestly on any device.
+
+Memory: one training step per configuration, each in a fresh subprocess (so one configuration's allocator state
+cannot leak into the next). On CUDA: peak allocated and reserved memory (reset before, synchronised after). On
+CPU: peak resident memory above the process's level just before the step, and, on every device, the bytes autograd
+saves for backward (counted once per storage with saved-tensor hooks), which does not depend on the device.
+
+Latency: the time to produce one action chunk from an observation window at batch 1, median and p90 over many
+calls after warm-up, with CUDA synchronisation around every timed call; split into encoder and sampler.
+"""
+from __future__ import annotations
+
+import json
+import os
+import resource
+import subprocess
+import sys
+import time
+from dataclasses import asdict, dataclass
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from . import envinfo, tasks
+from .config import resolve
+
+
+def synthetic_batch(cfg, batch: int, points: int, device) -> dict:
+    """A batch shaped like the task's data (random values: memory and time do not depend on them)."""
+    action_dim, state_dim = tasks.dims(cfg.task)
+    h = cfg.horizon
+    g = torch.Generator().manual_seed(0)
+    return {"obs": {"point_cloud": torch.rand(batch, h.n_obs_steps, points, 3, generator=g).to(device),
+                    "agent_pos": torch.rand(batch, h.n_obs_steps, state_dim, generator=g).to(device)},
+            "action": torch.rand(batch, h.horizon, action_dim, generator=g).to(device) * 2 - 1}
+
+
+def build(cfg, device):
+    from .policy import build_policy
+
+    action_dim, state_dim = tasks.dims(cfg.task)
+    policy = build_policy(cfg, action_dim, state_dim, device)
+    # normalisers fitted on a batch so that inputs are in range, as after fitting on a dataset
+    b = synthetic_batch(cfg, 8, 64, "cpu")
+    policy.fit_normalizers(b["action"], b["obs"]["agent_pos"], b["obs"]["point_cloud"])
+    return policy.to(device)
+
+
+def sync(device) -> None:
+    if torch.device(device).type == "cuda":
+        torch.cuda.synchronize(device)
+
+
+class SavedTensorCounter:
+    """Counts the bytes autograd saves for backward, each storage once."""
+
+    def __init__(self):
+        self.bytes = 0
+        self._seen: set[int] = set()
+
+    def pack(self, t: torch.Tensor):
+        try:
+            key = t.untyped_storage().data_ptr()
+            size = t.untyped_storage().nbytes()
+        except (RuntimeError, NotImplementedError):  # e.g. tensors without storage (functorch wrappers)
+            key, size = id(t), t.numel() * t.element_size()
+        if key not in self._seen:
+            self._seen.add(key)
+            self.bytes += size
+        return t
+
+    @staticmethod
+    def unpack(t):
+        return t
+
+    def hooks(self):
+        return torch.autograd.graph.saved_tensors_hooks(self.pack, self.unpack)
+
+
+def rss_peak_bytes() -> int:
+    """The process's peak resident set size so far (Linux reports ru_maxrss in KiB)."""
+    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss * 1024
+
+
+def current_rss_bytes() -> int:
+    with open("/proc/self/statm") as f:
+        return int(f.read().split()[1]) * os.sysconf("SC_PAGE_SIZE")
+
+
+@dataclass
+class MemoryResult:
+    method: str
+    task: str
+    horizon: int
+    points: int
+    batch: int
+    device: str
+    params_m: float
+    step_seconds: float
+    saved_for_backward_mb: float
+    peak_allocated_mb: float | None = None  # CUDA
+    peak_reserved_mb: float | None = None  # CUDA
+    peak_rss_above_baseline_mb: float | None = None  # CPU
+
+
+def measure_step_memory(method: str, task: str, horizon: int, points: int, batch: int, profile: str,
+                        device: str, overrides: dict | None = None) -> MemoryResult:
+    """One training step (forward, backward, optimiser) of one configuration, in this process."""
+    torch.set_num_threads(int(os.environ.get("OMP_BENCH_THREADS", "1")))
+    n_act = min(3, horizon - 1) if horizon <= 4 else horizon // 2
+    cfg = resolve(method, task, 0, profile, {"horizon": {"horizon": horizon, "n_action_steps": n_act},
+                                             **(overrides or {})})
+    policy = build(cfg, device)
+    opt = torch.optim.AdamW(policy.parameters(), lr=1e-4)
+    b = synthetic_batch(cfg, batch, points, device)
+    is_cuda = torch.device(device).type == "cuda"
+    counter = SavedTensorCounter()
+    if is_cuda:
+        sync(device)
+        torch.cuda.reset_peak_memory_stats(device)
+    baseline_rss = current_rss_bytes()
+    t0 = time.perf_counter()
+    with counter.hooks():
+        loss, _ = policy.compute_loss(b)
+    loss.backward()
+    opt.step()
+    sync(device)
+    seconds = time.perf_counter() - t0
+    res = MemoryResult(method, task, horizon, points, batch, str(device),
+                       sum(p.numel() for p in policy.parameters()) / 1e6, seconds, counter.bytes / 2**20)
+    if is_cuda:
+        res.peak_allocated_mb = torch.cuda.max_memory_allocated(device) / 2**20
+        res.peak_reserved_mb = torch.cuda.max_memory_reserved(device) / 2**20
+    else:
+        res.peak_rss_above_baseline_mb = max(0, rss_peak_bytes() - baseline_rss) / 2**20
+    return res
+
+
+def memory_in_subprocess(method, task, horizon, points, batch, profile, device, overrides=None) -> MemoryResult:
+    """Run measure_step_memory in a fresh interpreter and return its result."""
+    args = json.dumps({"method": method, "task": task, "horizon": horizon, "points": points, "batch": batch,
+                       "profile": profile, "device": device, "overrides": overrides or {}})
+    code = ("import json,sys; from dataclasses import asdict; from omp_bench.profiling import measure_step_memory;"
+            "a=json.loads(sys.argv[1]); print('RESULT', json.dumps(asdict(measure_step_memory(**a))))")
+    out = subprocess.run([sys.executable, "-c", code, args], capture_output=True, text=True)
+    if out.returncode != 0:
+        raise RuntimeError(f"memory probe failed for {method} h{horizon} p{points}: {out.stderr.strip()[-500:]}")
+    line = next(l for l in out.stdout.splitlines() if l.startswith("RESULT "))
+    return MemoryResult(**json.loads(line[len("RESULT "):]))
+
+
+# -- latency ----------------------------------------------------------------------------------------------------
+def time_calls(fn, device, calls: int, warmup: int) -> np.ndarray:
+    """Seconds per call, synchronising the device before and after every timed call."""
+    for _ in range(warmup):
+        fn()
+    out = np.empty(calls)
+    for i in range(calls):
+        sync(device)
+        t0 = time.perf_counter()
+        fn()
+        sync(device)
+        out[i] = time.perf_counter() - t0
+    return out
+
+
+@dataclass
+class LatencyResult:
+    method: str
+    nfe: int
+    params_m: float
+    median_ms: float
+    p90_ms: float
+    encoder_ms: float
+    sampler_ms: float
+    single_forward_ms: float  # one bare UNet call: the floor of a one-step policy
+    chunk_hz: float  # action chunks per second
+    actions_hz: float  # executed actions per second (chunk_hz * n_action_steps)
+
+
+def measure_latency(method: str, task: str, profile: str, device: str, calls: int = 50, warmup: int = 10,
+                    compile_: bool = False, points: int | None = None) -> LatencyResult:
+    torch.set_num_threads(int(os.environ.get("OMP_BENCH_THREADS", "1")))
+    cfg = resolve(method, task, 0, profile)
+    policy = build(cfg, device).eval()
+    if compile_:
+        policy.unet = torch.compile(policy.unet)
+    pts = points or cfg.env.points
+    obs = synthetic_batch(cfg, 1, pts, device)["obs"]
+    with torch.no_grad():
+        total = time_calls(lambda: policy.predict_action(obs), device, calls, warmup)
+        enc = time_calls(lambda: policy.encode(obs), device, calls, warmup)
+        cond = policy.encode(obs)
+        noise = torch.randn(1, policy.horizon, policy.action_dim, device=device)
+        samp = time_calls(lambda: policy.objective.sample(policy.unet, noise, cond), device, calls, warmup)
+        t = torch.ones(1, device=device)
+        fwd = time_calls(lambda: policy.unet(noise, t, cond, r=t if policy.objective.uses_r else None), device,
+                         calls, warmup)
+    med = float(np.median(total))
+    return LatencyResult(method, policy.nfe, sum(p.numel() for p in policy.parameters()) / 1e6, med * 1e3,
+                         float(np.percentile(total, 90)) * 1e3, float(np.median(enc)) * 1e3,
+                         float(np.median(samp)) * 1e3, float(np.median(fwd)) * 1e3, 1.0 / med,
+                         policy.n_action_steps / med)
+
+
+def header(device: str, dtype: str = "float32", batch: int | None = None, compiled: bool | None = None) -> dict:
+    h = {"device": envinfo.device_name(device), "dtype": dtype, "torch": torch.__version__,
+         "threads": int(os.environ.get("OMP_BENCH_THREADS", "1"))}
+    if batch is not None:
+        h["batch"] = batch
+    if compiled is not None:
+        h["torch.compile"] = compiled
+    return h
+
+
+def save_json(path: Path, header_: dict, rows: list) -> None:
+    from .store import atomic_write_json
+
+    atomic_write_json(path, {"header": header_, "rows": [asdict(r) for r in rows]})
+
+
+def markdown(header_: dict, rows: list[dict], columns: list[tuple[str, str]]) -> str:
+    """A Markdown table with a one-line header saying how the numbers were obtained."""
+    head = ", ".join(f"{k}: {v}" for k, v in header_.items())
+    lines = [f"_{head}_", "", "| " + " | ".join(t for _, t in columns) + " |",
+             "|" + "---|" * len(columns)]
+    for r in rows:
+        cells = []
+        for key, _ in columns:
+            v = r.get(key)
+            cells.append("-" if v is None else f"{v:.2f}" if isinstance(v, float) else str(v))
+        lines.append("| " + " | ".join(cells) + " |")
+    return "\n".join(lines) + "\n"
+
+
+# -- training-step speed: the convolution's two forms, and the encoder's share -----------------------------------
+@dataclass
+class StepTimeResult:
+    network: str
+    conv_impl: str
+    params_m: float
+    batch: int
+    step_seconds: float  # median over timed steps
+    encoder_share: float  # fraction of a step's forward + backward spent in the point-cloud encoder
+
+
+def measure_train_step(method: str, task: str, profile: str, conv_impl: str, batch: int, points: int,
+                       steps: int = 3, device: str = "cpu") -> StepTimeResult:
+    torch.set_num_threads(int(os.environ.get("OMP_BENCH_THREADS", "1")))
+    cfg = resolve(method, task, 0, profile, {"network": {"conv_impl": conv_impl}})
+    policy = build(cfg, device)
+    opt = torch.optim.AdamW(policy.parameters(), lr=1e-4)
+    b = synthetic_batch(cfg, batch, points, device)
+
+    def step():
+        loss, _ = policy.compute_loss(b)
+        opt.zero_grad(set_to_none=True)
+        loss.backward()
+        opt.step()
+
+    times = time_calls(step, device, steps, warmup=1)
+
+    def encoder_fwd_bwd():
+        policy.encode(b["obs"]).sum().backward()
+
+    enc = time_calls(encoder_fwd_bwd, device, steps, warmup=1)
+    med = float(np.median(times))
+    return StepTimeResult(f"{profile} {tuple(cfg.network.down_dims)}", conv_impl,
+                          sum(p.numel() for p in policy.parameters()) / 1e6, batch, med,
+                          float(np.median(enc)) / med)

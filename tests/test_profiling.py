@@ -1,0 +1,50 @@
+import torch
+
+from omp_bench import profiling
+from omp_bench.nn.conv import UnfoldConv1d
+
+
+def test_unfold_conv_equals_conv1d_in_values_and_gradients():
+    torch.manual_seed(0)
+    for k, pad in ((5, 2), (3, 1), (1, 0)):
+        ref = torch.nn.Conv1d(16, 24, k, padding=pad)
+        fast = UnfoldConv1d(16, 24, k, padding=pad)
+        fast.load_state_dict(ref.state_dict())
+        x1 = torch.randn(4, 16, 7, requires_grad=True)
+        x2 = x1.detach().clone().requires_grad_(True)
+        y1, y2 = ref(x1), fast(x2)
+        torch.testing.assert_close(y1, y2, rtol=1e-5, atol=1e-5)
+        g = torch.randn_like(y1)
+        y1.backward(g)
+        y2.backward(g)
+        torch.testing.assert_close(x1.grad, x2.grad, rtol=1e-5, atol=1e-5)
+        torch.testing.assert_close(ref.weight.grad, fast.weight.grad, rtol=1e-4, atol=1e-5)
+        torch.testing.assert_close(ref.bias.grad, fast.bias.grad, rtol=1e-4, atol=1e-5)
+
+
+def test_saved_tensor_counter_sees_a_known_allocation():
+    counter = profiling.SavedTensorCounter()
+    w = torch.randn(1000, 1000, requires_grad=True)  # 4 MB, saved by the multiplication
+    x = torch.randn(1000, 1000)
+    with counter.hooks():
+        (w * x).sum()
+    # w * x saves x (4 MB) for w's gradient; x needs no gradient, so w is not saved
+    assert counter.bytes == 4_000_000
+    with counter.hooks():
+        (w * x).sum()  # the same storage again is not counted twice
+    assert counter.bytes == 4_000_000
+
+
+def test_rss_probe_sees_a_known_allocation():
+    before = profiling.current_rss_bytes()
+    big = torch.ones(64 * 2**20 // 4)  # 64 MiB, touched
+    assert profiling.rss_peak_bytes() - before >= 60 * 2**20
+    del big
+
+
+def test_latency_timer_synchronises_around_every_call(monkeypatch):
+    events = []
+    monkeypatch.setattr(profiling, "sync", lambda device: events.append("sync"))
+    times = profiling.time_calls(lambda: events.append("call"), "cuda", calls=3, warmup=1)
+    assert len(times) == 3
+    assert events == ["call"] + ["sync", "call", "sync"] * 3
