@@ -1,0 +1,100 @@
+"""The study's figures: training curves, speed versus success (the paper's first figure) and the distribution of
+the demonstrations' action-velocity magnitudes (its evidence for gradient starvation). PNG and PDF."""
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+
+from . import store, tables
+from .errors import UserError
+from .plots import pyplot, save_figure
+
+
+def training_curves(results: Path, out: Path, experiment: str | None = None) -> list[Path]:
+    """Success against epoch, mean and std band over seeds, one panel per task, one line per method/variant."""
+    runs = tables.collect(results, experiment)
+    if not runs:
+        raise UserError(f"no runs under {results}")
+    plt = pyplot()
+    task_names = sorted({r.task for r in runs})
+    cols = min(4, len(task_names))
+    rows_n = int(np.ceil(len(task_names) / cols))
+    fig, axes = plt.subplots(rows_n, cols, figsize=(4 * cols, 3 * rows_n), squeeze=False)
+    for ax, task in zip(axes.flat, task_names):
+        by_key: dict[str, list[dict[int, float]]] = {}
+        for r in runs:
+            if r.task != task:
+                continue
+            label = tables.METHOD_DISPLAY.get(r.method, r.method) + (f" {r.variant}" if r.variant else "")
+            curve = {e["epoch"]: 100 * e["success_rate"] for e in store.read_jsonl(r.path / "eval.jsonl")}
+            by_key.setdefault(label, []).append(curve)
+        for label, curves in sorted(by_key.items()):
+            epochs = sorted(set().union(*curves))
+            values = np.array([[c.get(e, np.nan) for e in epochs] for c in curves])
+            mean, std = np.nanmean(values, 0), np.nanstd(values, 0)
+            ax.plot(epochs, mean, label=f"{label} ({len(curves)} seeds)")
+            ax.fill_between(epochs, mean - std, mean + std, alpha=0.2)
+        ax.set_title(task, fontsize=9)
+        ax.set_xlabel("epoch")
+        ax.set_ylabel("success (%)")
+        ax.set_ylim(-5, 105)
+        ax.legend(fontsize=6)
+    for ax in list(axes.flat)[len(task_names):]:
+        ax.axis("off")
+    fig.tight_layout()
+    return save_figure(fig, Path(out) / "curves")
+
+
+def speed_success(results: Path, latency_json: Path, out: Path, experiment: str | None = None,
+                  score: str = "top5") -> list[Path]:
+    """Control frequency (chunks/s from the latency profiler) against average success; marker size = std."""
+    if not Path(latency_json).exists():
+        raise UserError(f"missing file: {latency_json}; run `omp-bench profile-latency` first")
+    lat = json.loads(Path(latency_json).read_text())
+    hz = {r["method"]: r["chunk_hz"] for r in lat["rows"]}
+    rows, _ = tables.build_rows("main", tables.collect(results, experiment, score), with_paper=False)
+    plt = pyplot()
+    fig, ax = plt.subplots(figsize=(5, 4))
+    for r in rows:
+        cell = r.cells["average"]
+        if cell.mean is None or r.method not in hz:
+            continue
+        ax.scatter(hz[r.method], cell.mean, s=40 + 40 * (cell.std or 0), alpha=0.7)
+        ax.annotate(f"{r.label} (NFE {r.nfe})", (hz[r.method], cell.mean), fontsize=7, xytext=(4, 4),
+                    textcoords="offset points")
+    ax.set_xscale("log")
+    ax.set_xlabel(f"control frequency (action chunks / s), {lat['header'].get('device')}")
+    ax.set_ylabel(f"average success (%), {score}")
+    fig.tight_layout()
+    return save_figure(fig, Path(out) / "speed_success")
+
+
+def velocity_magnitudes(action: np.ndarray, episode_ends: np.ndarray, family: str) -> np.ndarray:
+    """Per-step action-velocity magnitudes, normalised by the task's maximum. Meta-World actions are end-effector
+    displacements (a velocity): ||a[:3]||. Adroit actions are joint targets: ||a_{t+1} - a_t|| within episodes."""
+    if family == "metaworld":
+        v = np.linalg.norm(action[:, :3], axis=1)
+    else:
+        starts = np.concatenate([[0], episode_ends[:-1]])
+        v = np.concatenate([np.linalg.norm(np.diff(action[s:e], axis=0), axis=1)
+                            for s, e in zip(starts, episode_ends)])
+    return v / max(float(v.max()), 1e-12)
+
+
+def velocity_distribution(datasets: dict[str, Path], out: Path) -> list[Path]:
+    from . import tasks
+    from .data.zarr_io import read_dataset
+
+    plt = pyplot()
+    fig, axes = plt.subplots(1, len(datasets), figsize=(3.2 * len(datasets), 2.8), squeeze=False)
+    for ax, (task, path) in zip(axes[0], datasets.items()):
+        arrays, ends = read_dataset(path, keys=("action",))
+        v = velocity_magnitudes(arrays["action"], ends, tasks.get(task).family)
+        ax.hist(v, bins=40, density=True, color="#1f77b4", alpha=0.8)
+        ax.set_title(f"{task}\n{(v < 0.4).mean():.0%} of steps below 0.4", fontsize=8)
+        ax.set_xlabel("normalised velocity magnitude")
+    axes[0][0].set_ylabel("density")
+    fig.tight_layout()
+    return save_figure(fig, Path(out) / "velocity")

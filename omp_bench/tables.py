@@ -1,0 +1,463 @@
+"""Evaluation logs -> the paper's tables (Markdown, LaTeX with booktabs, CSV), beside the paper's own numbers.
+
+Aggregation, in this order: each run's score from its eval.jsonl (`scoring`, top-5 by default); per task the mean
+and std over seeds; per column (an Adroit task, a Meta-World difficulty group) the mean of the task means and the
+mean of the task stds (the references' convention); "Average" the task-weighted mean over all tasks present. A
+column whose tasks are not all present is marked with the count it covers, never silently averaged over fewer.
+"""
+from __future__ import annotations
+
+import csv
+import math
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from . import scoring, store, tasks
+from .config import PROJECT_ROOT
+from .errors import UserError
+
+PAPER_DIR = PROJECT_ROOT / "results" / "paper"
+METHOD_DISPLAY = {"dp3": "DP3", "simple-dp3": "Simple DP3", "flowpolicy": "FlowPolicy", "mp1": "MP1",
+                  "omp-jvp": "OMP-JVP", "omp-dde": "OMP-DDE"}
+PAPER_ROW_ORDER = ["DP", "AdaFlow", "CP", "DP3", "Simple DP3", "FlowPolicy", "MP1", "OMP-JVP", "OMP-DDE"]
+LOSS_VARIANTS = ["full", "-L_DA", "-L_dis", "-L_dis-L_DA"]
+
+
+@dataclass(frozen=True)
+class Column:
+    key: str  # the paper CSV's prefix, e.g. mw_easy
+    title: str
+    tasks: tuple[str, ...]
+
+
+def paper_columns() -> list[Column]:
+    reg = tasks.registry()
+    groups = {g: tuple(n for n, s in reg.items() if s.family == "metaworld" and s.group == g and s.in_paper)
+              for g in ("easy", "medium", "hard", "very-hard")}
+    return [Column("hammer", "Hammer", ("adroit-hammer",)), Column("door", "Door", ("adroit-door",)),
+            Column("pen", "Pen", ("adroit-pen",)),
+            Column("mw_easy", f"Easy ({len(groups['easy'])})", groups["easy"]),
+            Column("mw_medium", f"Medium ({len(groups['medium'])})", groups["medium"]),
+            Column("mw_hard", f"Hard ({len(groups['hard'])})", groups["hard"]),
+            Column("mw_very_hard", f"Very Hard ({len(groups['very-hard'])})", groups["very-hard"])]
+
+
+# -- reading runs ---------------------------------------------------------------------------------------------
+@dataclass
+class RunScore:
+    method: str
+    variant: str  # "" for the default settings
+    task: str
+    seed: int
+    score: float | None  # None: no evaluation yet
+    evaluations: int
+    path: Path
+
+
+def parse_run_path(rel: Path) -> tuple[str, str, str, int] | None:
+    """<method>[/<variant>]/<task>/seed<k> (relative to the experiment folder) -> its parts."""
+    parts = rel.parts
+    if len(parts) not in (3, 4) or not parts[-1].startswith("seed"):
+        return None
+    try:
+        seed = int(parts[-1][4:])
+    except ValueError:
+        return None
+    variant = parts[1] if len(parts) == 4 else ""
+    return parts[0], variant, parts[-2], seed
+
+
+def collect(results: Path, experiment: str | None = None, score: str = "top5") -> list[RunScore]:
+    """Every run folder under results[/experiment] with its score."""
+    results = Path(results)
+    if not results.exists():
+        raise UserError(f"missing results folder: {results}")
+    experiments = [results / experiment] if experiment else [p for p in sorted(results.iterdir()) if p.is_dir()]
+    if experiment and not experiments[0].exists():
+        raise UserError(f"unknown experiment {experiment!r} in {results}; found: "
+                        f"{', '.join(sorted(p.name for p in results.iterdir() if p.is_dir()))}")
+    runs = []
+    for exp in experiments:
+        for cfg_path in sorted(exp.rglob("config.yaml")):
+            parsed = parse_run_path(cfg_path.parent.relative_to(exp))
+            if parsed is None:
+                continue
+            evals = store.read_jsonl(cfg_path.parent / "eval.jsonl")
+            value = scoring.score(evals, score) if evals else None
+            runs.append(RunScore(*parsed, value, len(evals), cfg_path.parent))
+    return runs
+
+
+# -- aggregation ----------------------------------------------------------------------------------------------
+@dataclass
+class Cell:
+    mean: float | None = None
+    std: float | None = None
+    tasks_present: int = 0
+    tasks_expected: int = 0
+    seeds: tuple[int, ...] = ()
+    missing_seeds: bool = False
+    paper_mean: float | None = None
+    paper_std: float | None = None
+    bold: bool = False
+
+    @property
+    def complete(self) -> bool:
+        return self.tasks_present == self.tasks_expected and not self.missing_seeds
+
+
+@dataclass
+class Row:
+    label: str
+    method: str
+    variant: str
+    nfe: str
+    cells: dict[str, Cell] = field(default_factory=dict)
+    paper_average_printed: float | None = None
+    paper_average_recomputed: float | None = None
+
+
+def task_stats(runs: list[RunScore]) -> dict[str, tuple[float, float, tuple[int, ...]]]:
+    """task -> (mean, std over seeds, seeds), scores in percent. Runs without evaluations are left out."""
+    by_task: dict[str, dict[int, float]] = {}
+    for r in runs:
+        if r.score is not None:
+            by_task.setdefault(r.task, {})[r.seed] = 100.0 * r.score
+    return {t: (float(np.mean(list(s.values()))), float(np.std(list(s.values()))), tuple(sorted(s)))
+            for t, s in by_task.items()}
+
+
+def aggregate(runs: list[RunScore], columns: list[Column], seeds: tuple[int, ...] | None = None) -> dict[str, Cell]:
+    stats = task_stats(runs)
+    expected_seeds = tuple(sorted(seeds)) if seeds else tuple(sorted({s for _, _, ss in stats.values() for s in ss}))
+    cells = {}
+    all_present = []
+    for col in columns:
+        present = [t for t in col.tasks if t in stats]
+        cell = Cell(tasks_present=len(present), tasks_expected=len(col.tasks), seeds=expected_seeds)
+        if present:
+            cell.mean = float(np.mean([stats[t][0] for t in present]))
+            cell.std = float(np.mean([stats[t][1] for t in present]))
+            cell.missing_seeds = any(stats[t][2] != expected_seeds for t in present)
+        cells[col.key] = cell
+        all_present += present
+    avg = Cell(tasks_present=len(all_present), tasks_expected=sum(len(c.tasks) for c in columns),
+               seeds=expected_seeds)
+    if all_present:
+        avg.mean = float(np.mean([stats[t][0] for t in all_present]))  # task-weighted
+        avg.std = float(np.mean([stats[t][1] for t in all_present]))
+        avg.missing_seeds = any(cells[c.key].missing_seeds for c in columns)
+    cells["average"] = avg
+    return cells
+
+
+# -- the paper's numbers --------------------------------------------------------------------------------------
+def read_paper_csv(name: str) -> list[dict]:
+    path = PAPER_DIR / name
+    if not path.exists():
+        raise UserError(f"missing file: {path} (the paper's tables as data)")
+    with open(path) as f:
+        return list(csv.DictReader(f))
+
+
+def _num(v: str | None) -> float | None:
+    return None if v in (None, "") else float(v)
+
+
+def recomputed_average(row: dict, columns: list[Column]) -> float:
+    """The paper's Average recomputed from its group columns, task-weighted."""
+    total = sum(len(c.tasks) for c in columns)
+    return sum(len(c.tasks) * float(row[f"{c.key}_mean"]) for c in columns) / total
+
+
+# -- tables ---------------------------------------------------------------------------------------------------
+TABLES = {
+    # kind: (paper csv, the csv column naming the variant, variants shown per method)
+    "main": ("main_results.csv", "variant", None),
+    "ablation": ("main_results.csv", "variant", LOSS_VARIANTS),
+    "epsilon": ("epsilon_sensitivity.csv", "epsilon", None),
+    "horizon": ("horizon_sensitivity.csv", "horizon_setting", None),
+}
+
+
+def normalise_variant(kind: str, variant: str) -> str:
+    """A run folder's variant name -> the paper's label for it."""
+    v = variant.strip()
+    if kind in ("main", "ablation"):
+        aliases = {"": "full", "full": "full", "no-da": "-L_DA", "-l_da": "-L_DA", "no-disp": "-L_dis",
+                   "-l_dis": "-L_dis", "no-da-no-disp": "-L_dis-L_DA", "-l_dis-l_da": "-L_dis-L_DA",
+                   "no-disp-no-da": "-L_dis-L_DA", "-l_da-l_dis": "-L_dis-L_DA"}
+        return aliases.get(v.lower(), v)
+    if kind == "epsilon":
+        for prefix in ("epsilon-", "epsilon=", "eps-", "eps="):
+            if v.startswith(prefix):
+                v = v[len(prefix):]
+        try:
+            return repr(float(v)) if v else "0.005"
+        except ValueError:
+            return v
+    return v or "short"
+
+
+def build_rows(kind: str, runs: list[RunScore], with_paper: bool, seeds=None) -> tuple[list[Row], list[Column]]:
+    from . import methods
+
+    if kind not in TABLES:
+        raise UserError(f"unknown table {kind!r}; allowed: {', '.join(TABLES)}")
+    csv_name, variant_col, shown_variants = TABLES[kind]
+    columns = paper_columns()
+    paper = read_paper_csv(csv_name)
+    if kind in ("main", "ablation"):
+        paper = [r for r in paper if (r["table"] == "main") == (kind == "main") or (kind == "ablation"
+                                                                                     and r["variant"] == "full")]
+    measured: dict[tuple[str, str], list[RunScore]] = {}
+    for r in runs:
+        key = (METHOD_DISPLAY.get(r.method, r.method), normalise_variant(kind, r.variant))
+        measured.setdefault(key, []).append(r)
+
+    def paper_key(row: dict) -> tuple[str, str]:
+        v = row[variant_col] if variant_col in row else ""
+        if kind == "epsilon":
+            v = repr(float(v))
+        if kind == "main":
+            v = "full"
+        return row["method"], v or "full"
+
+    keys: list[tuple[str, str]] = []
+    if with_paper:
+        paper_sorted = sorted(paper, key=lambda r: PAPER_ROW_ORDER.index(r["method"])
+                              if r["method"] in PAPER_ROW_ORDER else 99)
+        keys = [paper_key(r) for r in paper_sorted]
+    for k in sorted(measured, key=lambda k: (PAPER_ROW_ORDER.index(k[0]) if k[0] in PAPER_ROW_ORDER else 99, k[1])):
+        if kind == "main" and k[1] != "full":
+            continue
+        if shown_variants and k[1] not in shown_variants:
+            continue
+        if k not in keys:
+            keys.append(k)
+    paper_by_key = {paper_key(r): r for r in paper}
+    reverse = {v: k for k, v in METHOD_DISPLAY.items()}
+    rows = []
+    for method_label, variant in keys:
+        runs_k = measured.get((method_label, variant), [])
+        method = reverse.get(method_label, method_label)
+        nfe = ""
+        p = paper_by_key.get((method_label, variant))
+        if runs_k:
+            nfe = str(_nfe_of_runs(runs_k))
+        elif p is not None:
+            nfe = p.get("nfe") or "-"
+        elif method in methods.REGISTRY:
+            nfe = str(methods.get(method).nfe)
+        label = method_label if kind == "main" or variant in ("full", "") else f"{method_label} {variant}"
+        if kind == "epsilon":
+            label = f"{method_label} eps={variant}"
+        if kind == "horizon":
+            label = f"{method_label} {variant}"
+        row = Row(label, method, variant, nfe, aggregate(runs_k, columns, seeds) if runs_k else
+                  {c.key: Cell(tasks_expected=len(c.tasks)) for c in columns} | {"average": Cell(
+                      tasks_expected=sum(len(c.tasks) for c in columns))})
+        if p is not None and with_paper:
+            for c in columns:
+                row.cells[c.key].paper_mean = _num(p[f"{c.key}_mean"])
+                row.cells[c.key].paper_std = _num(p[f"{c.key}_std"])
+            row.cells["average"].paper_mean = _num(p["average_mean"])
+            row.cells["average"].paper_std = _num(p["average_std"])
+            row.paper_average_printed = _num(p["average_mean"])
+            row.paper_average_recomputed = recomputed_average(p, columns)
+        rows.append(row)
+    for key in [c.key for c in columns] + ["average"]:
+        values = [r.cells[key].mean for r in rows if r.cells[key].mean is not None]
+        if values:
+            best = max(values)
+            for r in rows:
+                if r.cells[key].mean is not None and abs(r.cells[key].mean - best) < 1e-9:
+                    r.cells[key].bold = True
+    return rows, columns
+
+
+def _nfe_of_runs(runs: list[RunScore]) -> int:
+    from .train import config_of
+    from . import methods
+
+    cfg = config_of(runs[0].path)
+    return methods.get(cfg.method).build(cfg.objective).nfe
+
+
+AVERAGE_FLAG_TOLERANCE = 0.1  # the paper prints one decimal; recomputing from rounded groups moves it < 0.1
+
+
+def flagged_averages(rows: list[Row]) -> list[str]:
+    out = []
+    for r in rows:
+        if r.paper_average_printed is None:
+            continue
+        if abs(r.paper_average_printed - r.paper_average_recomputed) > AVERAGE_FLAG_TOLERANCE:
+            out.append(f"{r.label}: the paper prints Average {r.paper_average_printed:.1f}, its group columns give "
+                       f"{r.paper_average_recomputed:.1f}")
+    return out
+
+
+# -- rendering ------------------------------------------------------------------------------------------------
+def _fmt(value: float | None, std: float | None) -> str:
+    if value is None:
+        return "-"
+    return f"{value:.1f} ± {std:.1f}" if std is not None else f"{value:.1f}"
+
+
+def cell_text(cell: Cell, with_paper: bool, fmt: str) -> str:
+    pm = "$\\pm$" if fmt == "latex" else "±"
+    if cell.mean is None:
+        text = "-"
+    else:
+        text = f"{cell.mean:.1f}{pm}{cell.std:.1f}" if fmt == "latex" else _fmt(cell.mean, cell.std)
+        if cell.bold:
+            text = f"\\textbf{{{text}}}" if fmt == "latex" else f"**{text}**"
+        if cell.tasks_present < cell.tasks_expected:
+            text += f" ({cell.tasks_present}/{cell.tasks_expected} tasks)"
+        if cell.missing_seeds:
+            text += "†"
+    if with_paper and cell.paper_mean is not None:
+        diff = "" if cell.mean is None else f", {cell.mean - cell.paper_mean:+.1f}"
+        ps = f"{cell.paper_mean:g}{pm}{cell.paper_std:g}" if cell.paper_std is not None else f"{cell.paper_mean:g}"
+        text += f" [paper {ps}{diff}]"
+    return text
+
+
+def render(rows: list[Row], columns: list[Column], fmt: str, with_paper: bool, caption: str) -> str:
+    headers = ["Method", "NFE"] + [c.title for c in columns] + ["Average"]
+    keys = [c.key for c in columns] + ["average"]
+    body = [[r.label, r.nfe] + [cell_text(r.cells[k], with_paper, fmt) for k in keys] for r in rows]
+    if fmt == "markdown":
+        lines = ["| " + " | ".join(headers) + " |", "|" + "---|" * len(headers)]
+        lines += ["| " + " | ".join(row) + " |" for row in body]
+        return "\n".join(lines) + "\n\n" + caption + "\n"
+    if fmt == "csv":
+        import io
+
+        buf = io.StringIO()
+        w = csv.writer(buf)
+        w.writerow(["method", "variant", "nfe"] + [f"{k}_{s}" for k in keys for s in ("mean", "std", "tasks")])
+        for r in rows:
+            w.writerow([r.method, r.variant, r.nfe] + [x for k in keys for x in (
+                "" if r.cells[k].mean is None else f"{r.cells[k].mean:.2f}",
+                "" if r.cells[k].std is None else f"{r.cells[k].std:.2f}",
+                f"{r.cells[k].tasks_present}/{r.cells[k].tasks_expected}")])
+        return buf.getvalue()
+    if fmt == "latex":
+        adroit = [c for c in columns if not c.key.startswith("mw_")]
+        mw = [c for c in columns if c.key.startswith("mw_")]
+        spec = "@{}" + "c" * len(headers) + "@{}"
+        lines = ["\\begin{table*}[ht]", "\\centering", "\\scriptsize", f"\\begin{{tabular}}{{{spec}}}", "\\toprule",
+                 "\\multirow{2}{*}{Methods} & \\multirow{2}{*}{NFE} & "
+                 f"\\multicolumn{{{len(adroit)}}}{{c}}{{Adroit}} & \\multicolumn{{{len(mw)}}}{{c}}{{Meta-World}} & "
+                 "\\multirow{2}{*}{\\textbf{Average}} \\\\",
+                 " & & " + " & ".join(c.title for c in columns) + " & \\\\ \\midrule"]
+        for row in body:
+            lines.append(" & ".join(_latex_escape(x) for x in row) + " \\\\")
+        lines += ["\\bottomrule", "\\end{tabular}", f"\\caption{{{_latex_escape(caption)}}}", "\\end{table*}"]
+        return "\n".join(lines) + "\n"
+    raise UserError(f"unknown format {fmt!r}; allowed: markdown, latex, csv")
+
+
+def _latex_escape(s: str) -> str:
+    if "\\textbf" in s or "$" in s:
+        return s.replace("±", "$\\pm$").replace("†", "$^\\dagger$").replace("%", "\\%")
+    return s.replace("_", "\\_").replace("%", "\\%").replace("±", "$\\pm$").replace("†", "$^\\dagger$")
+
+
+def caption_for(kind: str, runs: list[RunScore], score: str, rows: list[Row], with_paper: bool) -> str:
+    seeds = sorted({r.seed for r in runs})
+    n_tasks = len({r.task for r in runs})
+    parts = [f"Success rate (%), {kind} table: mean ± std over seeds {seeds or '-'} of each run's `{score}` score "
+             f"from its evaluation log; {len(runs)} runs over {n_tasks} tasks."]
+    if any(r.cells[k].tasks_present < r.cells[k].tasks_expected for r in rows for k in r.cells
+           if r.cells[k].mean is not None):
+        parts.append("(k/n tasks): the cell covers only k of its n tasks.")
+    if any(c.missing_seeds for r in rows for c in r.cells.values()):
+        parts.append("†: some tasks lack seeds.")
+    env = _environment_line(runs)
+    if env:
+        parts.append(env)
+    if with_paper:
+        parts.append("[paper x, d]: the published value and measured minus published.")
+        parts += [f"Flag: {f}." for f in flagged_averages(rows)]
+    return " ".join(parts)
+
+
+def _environment_line(runs: list[RunScore]) -> str:
+    import json
+
+    stacks = set()
+    for r in runs:
+        p = r.path / "environment.json"
+        if p.exists():
+            try:
+                e = json.loads(p.read_text())
+            except json.JSONDecodeError:
+                continue
+            v = e.get("versions", {})
+            stacks.add(f"{e.get('device_name', e.get('device'))}; torch {v.get('torch')}, mujoco {v.get('mujoco')}, "
+                       f"metaworld {v.get('metaworld')}, gymnasium-robotics {v.get('gymnasium-robotics')}")
+    return ("Stack: " + " | ".join(sorted(stacks)) + ".") if stacks else ""
+
+
+def make_table(results: Path, kind: str = "main", fmt: str = "markdown", with_paper: bool = False,
+               score: str = "top5", experiment: str | None = None, seeds=None) -> str:
+    runs = collect(results, experiment, score)
+    rows, columns = build_rows(kind, runs, with_paper, seeds)
+    return render(rows, columns, fmt, with_paper, caption_for(kind, runs, score, rows, with_paper))
+
+
+def per_task_table(results: Path, score: str = "top5", experiment: str | None = None, fmt: str = "markdown") -> str:
+    """Every task (rows) x method/variant (columns): mean ± std over seeds."""
+    runs = collect(results, experiment, score)
+    keys = sorted({(r.method, r.variant) for r in runs})
+    heads = [f"{METHOD_DISPLAY.get(m, m)}{' ' + v if v else ''}" for m, v in keys]
+    stats = {k: task_stats([r for r in runs if (r.method, r.variant) == k]) for k in keys}
+    task_names = sorted({r.task for r in runs})
+    rows = [[t] + [_fmt(*stats[k][t][:2]) if t in stats[k] else "-" for k in keys] for t in task_names]
+    if fmt == "csv":
+        import io
+
+        buf = io.StringIO()
+        w = csv.writer(buf)
+        w.writerow(["task"] + heads)
+        w.writerows(rows)
+        return buf.getvalue()
+    lines = ["| Task | " + " | ".join(heads) + " |", "|" + "---|" * (len(heads) + 1)]
+    lines += ["| " + " | ".join(r) + " |" for r in rows]
+    return "\n".join(lines) + f"\n\nPer-task success (%), `{score}` score, mean ± std over seeds.\n"
+
+
+def memory_table(path: Path, fmt: str = "markdown") -> str:
+    """The profiler's memory JSON beside the paper's training-memory table."""
+    import json
+
+    if not Path(path).exists():
+        raise UserError(f"missing file: {path}; run `omp-bench profile-memory` first")
+    data = json.loads(Path(path).read_text())
+    head = data["header"]
+    key = "peak_allocated_mb" if data["rows"] and data["rows"][0].get("peak_allocated_mb") is not None \
+        else "peak_rss_above_baseline_mb"
+    by = {}
+    for r in data["rows"]:
+        by.setdefault((r["task"], r["points"], r["horizon"]), {})[r["method"]] = r
+    paper = {(r["task"], int(r["point_cloud_points"]), int(r["prediction_horizon"])): r
+             for r in read_paper_csv("training_memory.csv")}
+    lines = ["| Task | Points | Horizon | method | peak (MB) | saved for backward (MB) | step (s) | paper (GB, RTX 4090) |",
+             "|---|---|---|---|---|---|---|---|"]
+    for (task, pts, hor), methods_ in sorted(by.items()):
+        p = paper.get((task, pts, hor))
+        for m, r in methods_.items():
+            pv = "-"
+            if p is not None and m.startswith("omp-jvp"):
+                pv = p["omp_jvp_gb"]
+            elif p is not None and m.startswith("omp-dde"):
+                pv = p["omp_dde_gb"]
+            lines.append(f"| {task} | {pts} | {hor} | {m} | {r[key]:.0f} | {r['saved_for_backward_mb']:.0f} | "
+                         f"{r['step_seconds']:.2f} | {pv} |")
+    h = ", ".join(f"{k}: {v}" for k, v in head.items())
+    return "\n".join(lines) + f"\n\nTraining memory of one step ({h}); peak = {key}.\n"

@@ -1,0 +1,79 @@
+"""Tables from synthetic results folders: aggregation order, missing seeds/tasks, the paper's flagged averages."""
+import json
+
+import pytest
+
+from omp_bench import tables
+from omp_bench.store import atomic_write_yaml
+
+
+def make_run(root, method, task, seed, rates, variant=""):
+    d = root / "exp" / method / variant / task / f"seed{seed}" if variant else root / "exp" / method / task / f"seed{seed}"
+    d.mkdir(parents=True)
+    from omp_bench.config import resolve
+
+    cfg = resolve(method, task, seed, "smoke")
+    atomic_write_yaml(d / "config.yaml", {"config_hash": cfg.config_hash(), "config": cfg.to_dict()})
+    with open(d / "eval.jsonl", "w") as f:
+        for i, r in enumerate(rates):
+            f.write(json.dumps({"epoch": i, "success_rate": r, "episodes": 20}) + "\n")
+    return d
+
+
+def test_aggregation_is_run_score_then_seeds_then_task_weighted(tmp_path):
+    # two easy tasks; top-5 of [0, .2, .4, .6, .8, 1.0] = 0.6 and of [.5]*6 = 0.5
+    make_run(tmp_path, "omp-dde", "metaworld-reach", 0, [0, .2, .4, .6, .8, 1.0])
+    make_run(tmp_path, "omp-dde", "metaworld-reach", 10, [.5] * 6)
+    make_run(tmp_path, "omp-dde", "metaworld-door-open", 0, [1.0] * 6)
+    make_run(tmp_path, "omp-dde", "metaworld-door-open", 10, [1.0] * 6)
+    make_run(tmp_path, "omp-dde", "adroit-door", 0, [.1] * 6)
+    make_run(tmp_path, "omp-dde", "adroit-door", 10, [.3] * 6)
+    runs = tables.collect(tmp_path / "", "exp")
+    rows, cols = tables.build_rows("main", runs, with_paper=False)
+    (row,) = rows
+    easy = row.cells["mw_easy"]
+    assert easy.mean == pytest.approx((55.0 + 100.0) / 2)  # reach: mean(60, 50) = 55
+    assert easy.std == pytest.approx((5.0 + 0.0) / 2)  # mean of per-task stds over seeds
+    assert (easy.tasks_present, easy.tasks_expected) == (2, 21)
+    assert row.cells["door"].mean == pytest.approx(20.0) and row.cells["door"].std == pytest.approx(10.0)
+    # Average is task-weighted over the tasks present: (55 + 100 + 20) / 3
+    assert row.cells["average"].mean == pytest.approx(175.0 / 3)
+    text = tables.render(rows, cols, "markdown", False, "cap")
+    assert "(2/21 tasks)" in text  # never silently averaged over fewer
+
+
+def test_missing_seed_is_marked(tmp_path):
+    make_run(tmp_path, "mp1", "metaworld-reach", 0, [1.0])
+    make_run(tmp_path, "mp1", "metaworld-reach", 10, [1.0])
+    make_run(tmp_path, "mp1", "metaworld-door-open", 0, [1.0])
+    rows, cols = tables.build_rows("main", tables.collect(tmp_path, "exp"), with_paper=False)
+    assert rows[0].cells["mw_easy"].missing_seeds
+    assert "†" in tables.render(rows, cols, "markdown", False, "cap")
+
+
+def test_missing_task_leaves_the_cell_empty(tmp_path):
+    make_run(tmp_path, "mp1", "metaworld-reach", 0, [1.0])
+    rows, _ = tables.build_rows("main", tables.collect(tmp_path, "exp"), with_paper=False)
+    assert rows[0].cells["hammer"].mean is None and rows[0].cells["mw_hard"].mean is None
+
+
+def test_paper_layout_and_flagged_average(tmp_path):
+    make_run(tmp_path, "omp-jvp", "metaworld-reach", 0, [1.0])
+    rows, cols = tables.build_rows("main", tables.collect(tmp_path, "exp"), with_paper=True)
+    assert [r.label for r in rows] == ["DP", "AdaFlow", "CP", "DP3", "Simple DP3", "FlowPolicy", "MP1",
+                                       "OMP-JVP", "OMP-DDE"]
+    assert [c.title for c in cols] == ["Hammer", "Door", "Pen", "Easy (21)", "Medium (4)", "Hard (4)",
+                                       "Very Hard (5)"]
+    flags = tables.flagged_averages(rows)
+    assert any(f.startswith("OMP-JVP") and "82.3" in f and "82.7" in f for f in flags)
+    assert not any(f.startswith("MP1") for f in flags)  # 78.9 recomputes to 78.9
+    latex = tables.render(rows, cols, "latex", True, tables.caption_for("main", [], "top5", rows, True))
+    assert "\\toprule" in latex and "\\multicolumn{3}{c}{Adroit}" in latex and "\\multicolumn{4}{c}{Meta-World}" in latex
+    assert latex.index("DP3") < latex.index("MP1") < latex.index("OMP-JVP") < latex.index("OMP-DDE")
+
+
+def test_ablation_variants_map_to_paper_rows(tmp_path):
+    make_run(tmp_path, "omp-dde", "metaworld-reach", 0, [0.5], variant="no-da")
+    rows, _ = tables.build_rows("ablation", tables.collect(tmp_path, "exp"), with_paper=True)
+    row = next(r for r in rows if r.method == "omp-dde" and r.variant == "-L_DA")
+    assert row.cells["mw_easy"].mean == 50.0 and row.cells["mw_easy"].paper_mean == 86.1
