@@ -55,6 +55,9 @@ class EnvConfig:
     # Adroit: "end" = goal achieved at the end (mean of the last two flags, the references); "any" = any step
     success_rule: str | None = None
     action_repeat: int | None = None  # None: family default (Adroit references: 2; Meta-World 1)
+    # Meta-World point-cloud frame: "reference" (the references' camera-based frame and crop, so their datasets and
+    # ours match) or "world" (table top at z = 0, a world-frame crop)
+    pc_frame: str = "reference"
 
 
 @dataclass
@@ -114,8 +117,7 @@ class RunConfig:
 
     def config_hash(self) -> str:
         """Identity of a run: changes whenever any setting that can change its result changes."""
-        blob = json.dumps(self.to_dict(), sort_keys=True, default=str).encode()
-        return hashlib.sha256(blob).hexdigest()[:16]
+        return hash_of(self.to_dict())
 
     @property
     def family(self) -> str:
@@ -124,6 +126,12 @@ class RunConfig:
     @property
     def epochs(self) -> int:
         return self.train.epochs_adroit if self.family == "adroit" else self.train.epochs
+
+
+def hash_of(config_dict: dict) -> str:
+    """RunConfig.config_hash of a config's to_dict() (a sweep hashes hundreds of dicts without rebuilding them)."""
+    blob = json.dumps(config_dict, sort_keys=True, default=str).encode()
+    return hashlib.sha256(blob).hexdigest()[:16]
 
 
 def _merge_into(obj: Any, updates: dict, where: str) -> None:

@@ -69,7 +69,7 @@ def make_env(name: str, env_cfg, n_points: int, record: bool = False, color: boo
 
         return MetaWorldEnv(spec.env_task, n_points=n_points, image_size=env_cfg.image_size,
                             episode_length=env_cfg.episode_length, success_rule=env_cfg.success_rule,
-                            record=record, color=color)
+                            record=record, color=color, frame=env_cfg.pc_frame)
     from .envs.adroit import AdroitEnv
 
     return AdroitEnv(spec.env_task, n_points=n_points, image_size=env_cfg.image_size,

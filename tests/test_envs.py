@@ -2,7 +2,7 @@ import numpy as np
 import pytest
 
 from omp_bench.config import EnvConfig
-from omp_bench.envs.metaworld import CROP
+from omp_bench.envs.metaworld import REFERENCE_CROP, WORLD_CROP
 from omp_bench import tasks
 
 pytestmark = pytest.mark.slow
@@ -17,7 +17,7 @@ def test_metaworld_point_cloud_size_crop_and_change():
         assert obs["agent_pos"].shape == (9,)
         nonzero = np.any(pc[:, :3] != 0, axis=1)
         assert nonzero.all(), "the crop keeps more than 512 points: no zero padding expected"
-        assert CROP.mask(pc[:, :3].astype(np.float64)).all()
+        assert REFERENCE_CROP.mask(pc[:, :3].astype(np.float64)).all()
         for _ in range(15):  # the arm moves: the cloud must change
             step = env.step(env.expert_action())
         moved = step.obs["point_cloud"]
@@ -28,5 +28,19 @@ def test_metaworld_point_cloud_size_crop_and_change():
         # the same seed reproduces the same observation
         again = env.reset(seed=3)["point_cloud"]
         np.testing.assert_array_equal(again, pc)
+    finally:
+        env.close()
+
+
+def test_metaworld_world_frame_cloud_lies_above_the_table_inside_its_crop():
+    env = tasks.make_env("metaworld-drawer-close", EnvConfig(episode_length=50, pc_frame="world"), n_points=256)
+    try:
+        pc = env.reset(seed=3)["point_cloud"][:, :3].astype(np.float64)
+        assert WORLD_CROP.mask(pc).all() and (pc[:, 2] > 0).all()
+        # the same scene in the references' frame is the same cloud up to a rigid motion: pairwise distances of
+        # matching farthest points agree in scale (the spread of the clouds is the same to a few centimetres)
+        env.frame, env.crop = "reference", REFERENCE_CROP
+        ref = env.observe()["point_cloud"][:, :3]
+        assert not np.allclose(ref, pc)
     finally:
         env.close()

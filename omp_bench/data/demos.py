@@ -35,13 +35,14 @@ class DemoSettings:
     min_success_steps: int | None = None
     action_repeat: int | None = None
     seed: int = 0
+    pc_frame: str = "reference"
 
     @classmethod
     def from_run(cls, cfg) -> "DemoSettings":
         return cls(task=cfg.task, episodes=cfg.data.demos, points=cfg.data.points_stored,
                    episode_length=cfg.env.episode_length, image_size=cfg.env.image_size,
                    min_success_steps=cfg.data.min_success_steps, action_repeat=cfg.env.action_repeat,
-                   seed=cfg.data.demo_seed)
+                   seed=cfg.data.demo_seed, pc_frame=cfg.env.pc_frame)
 
     def key(self) -> str:
         blob = json.dumps(self.__dict__, sort_keys=True).encode()
@@ -78,7 +79,7 @@ def generate(settings: DemoSettings, out: Path, progress=None) -> dict:
     spec = tasks.get(settings.task)
     min_success = settings.min_success_steps or FAMILY_MIN_SUCCESS[spec.family]
     env_cfg = EnvConfig(episode_length=settings.episode_length, image_size=settings.image_size,
-                        action_repeat=settings.action_repeat)
+                        action_repeat=settings.action_repeat, pc_frame=settings.pc_frame)
     env = tasks.make_env(settings.task, env_cfg, n_points=settings.points, record=True, color=True)
     episodes, seeds, rejected = [], [], []
     seed = settings.seed

@@ -9,16 +9,35 @@ from __future__ import annotations
 import numpy as np
 
 from .base import Step
-from .pointcloud import CropBox, DepthCamera, make_cloud
+from .pointcloud import CropBox, DepthCamera, camera_points, make_cloud
 
 # DP3's camera: corner2 moved to this position (the references' `cam_pos[2] = [0.6, 0.295, 0.8]`), 128 px.
 CAMERA = "corner2"
 CAMERA_POS = (0.6, 0.295, 0.8)
 # Near/far planes, in MuJoCo's units of the model extent (the references' settings).
 ZNEAR, ZFAR = 0.1, 1.5
-# World-frame crop: the table top workspace above the table plane (z = 0), without the floor, walls and the robot
-# base far behind. The references crop in a rotated camera frame; see docs/protocol.md for why this box is used.
-CROP = CropBox(low=(-0.6, 0.25, 0.003), high=(0.6, 1.05, 0.8))
+
+
+def _rx(deg):
+    a = np.deg2rad(deg)
+    return np.array([[1, 0, 0], [0, np.cos(a), np.sin(a)], [0, -np.sin(a), np.cos(a)]])
+
+
+def _ry(deg):
+    a = np.deg2rad(deg)
+    return np.array([[np.cos(a), 0, np.sin(a)], [0, 1, 0], [-np.sin(a), 0, np.cos(a)]])
+
+
+# The references' frame (DP3's Meta-World wrapper, kept by FlowPolicy and MP1): their point-cloud generator meant to
+# take camera points to the world but read the pose of camera 0 ('topview': identity orientation, at the origin),
+# so their clouds are corner2's camera frame (OpenGL axes), then rotated by Rx(61.4) Ry(-7) and cropped there.
+# Reproduced exactly, so datasets made by their scripts and ours share one frame.
+REFERENCE_ROTATION = _rx(61.4) @ _ry(-7.0)
+REFERENCE_CROP = CropBox(low=(-0.5, -1.5, -0.795), high=(1.0, -0.4, 100.0))
+# The world frame (table top at z = 0): the workspace above the table plane, without floor and background.
+WORLD_CROP = CropBox(low=(-0.6, 0.25, 0.003), high=(0.6, 1.05, 0.8))
+CROP = REFERENCE_CROP
+FRAMES = ("reference", "world")
 DEFAULT_IMAGE_SIZE = 128
 MAX_EPISODE_LENGTH = 500  # metaworld's own limit; stepping past it raises
 
@@ -40,7 +59,8 @@ class MetaWorldEnv:
     action_dim = 4
 
     def __init__(self, task: str, n_points: int = 512, image_size: int | None = None, episode_length: int = 200,
-                 success_rule: str | None = None, record: bool = False, color: bool = True):
+                 success_rule: str | None = None, record: bool = False, color: bool = True,
+                 frame: str | None = None):
         from metaworld import ALL_V3_ENVIRONMENTS_GOAL_OBSERVABLE
         from metaworld.policies import ENV_POLICY_MAP
 
@@ -50,6 +70,10 @@ class MetaWorldEnv:
         self.n_points = n_points
         self.episode_length = episode_length
         self.success_rule = success_rule or "any"
+        self.frame = frame or "reference"
+        if self.frame not in FRAMES:
+            raise ValueError(f"unknown Meta-World point-cloud frame {self.frame!r}; allowed: {', '.join(FRAMES)}")
+        self.crop = REFERENCE_CROP if self.frame == "reference" else WORLD_CROP
         self.record = record
         self.color = color or record
         self._env = ALL_V3_ENVIRONMENTS_GOAL_OBSERVABLE[f"{v3_name(task)}-goal-observable"](seed=0)
@@ -71,11 +95,16 @@ class MetaWorldEnv:
                                e._get_site_pos("leftEndEffector")]).astype(np.float32)
 
     def observe(self) -> dict[str, np.ndarray]:
-        depth, rgb, points = self.camera.render(self._env.data, rgb=self.color)
-        obs = {"point_cloud": make_cloud(points, rgb, CROP, self.n_points), "agent_pos": self._agent_pos()}
+        depth, rgb, world = self.camera.render(self._env.data, rgb=self.color)
+        points = world if self.frame == "world" else self.reference_points(depth)
+        obs = {"point_cloud": make_cloud(points, rgb, self.crop, self.n_points),
+               "agent_pos": self._agent_pos()}
         if self.record:
             obs.update(img=rgb, depth=depth, full_state=self._state.astype(np.float32))
         return obs
+
+    def reference_points(self, depth: np.ndarray) -> np.ndarray:
+        return camera_points(depth, self.camera.fovy, principal="dp3") @ REFERENCE_ROTATION.T
 
     # -- episode ----------------------------------------------------------------------------------------------
     def reset(self, seed: int) -> dict[str, np.ndarray]:

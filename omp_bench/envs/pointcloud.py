@@ -26,15 +26,26 @@ class CropBox:
         return np.all((xyz > np.asarray(self.low)) & (xyz < np.asarray(self.high)), axis=-1)
 
 
-def backproject(depth: np.ndarray, fovy_deg: float, cam_pos: np.ndarray, cam_mat: np.ndarray) -> np.ndarray:
-    """(H, W) metric depth -> (H*W, 3) world points (row-major pixel order)."""
+def camera_points(depth: np.ndarray, fovy_deg: float, principal: str = "centre") -> np.ndarray:
+    """(H, W) metric depth -> (H*W, 3) points in the camera's MuJoCo/OpenGL frame (x right, y up, looking along -z),
+    row-major pixel order. principal='centre' puts the principal point at the image centre ((W-1)/2, (H-1)/2);
+    'dp3' at (W/2, H/2), as the references' Open3D intrinsics did (a half-pixel shift)."""
     h, w = depth.shape
     f = h / (2.0 * np.tan(np.deg2rad(fovy_deg) / 2.0))
+    cx, cy = ((w - 1) / 2.0, (h - 1) / 2.0) if principal == "centre" else (w / 2.0, h / 2.0)
     u, v = np.meshgrid(np.arange(w, dtype=np.float64), np.arange(h, dtype=np.float64))
-    x = (u - (w - 1) / 2.0) * depth / f
-    y = -(v - (h - 1) / 2.0) * depth / f  # image rows grow downwards, camera +y is up
-    cam = np.stack([x, y, -depth], axis=-1).reshape(-1, 3)
-    return cam @ cam_mat.reshape(3, 3).T + cam_pos
+    x = (u - cx) * depth / f
+    y = -(v - cy) * depth / f  # image rows grow downwards, camera +y is up
+    return np.stack([x, y, -depth], axis=-1).reshape(-1, 3)
+
+
+def to_world(points: np.ndarray, cam_pos: np.ndarray, cam_mat: np.ndarray) -> np.ndarray:
+    return points @ np.asarray(cam_mat).reshape(3, 3).T + cam_pos
+
+
+def backproject(depth: np.ndarray, fovy_deg: float, cam_pos: np.ndarray, cam_mat: np.ndarray) -> np.ndarray:
+    """(H, W) metric depth -> (H*W, 3) world points."""
+    return to_world(camera_points(depth, fovy_deg), cam_pos, cam_mat)
 
 
 def farthest_point_sample(xyz: np.ndarray, n: int, start_idx: int = 0) -> np.ndarray:
@@ -85,9 +96,14 @@ class DepthCamera:
                          mujoco.mjtRndFlag.mjRND_SKYBOX):
                 r.scene.flags[flag] = False
             image = r.render().copy()
-        points = backproject(depth, float(self.model.cam_fovy[self.cam_id]), data.cam_xpos[self.cam_id],
-                             data.cam_xmat[self.cam_id])
-        return depth, image, points
+        return depth, image, self.world_points(depth, data)
+
+    @property
+    def fovy(self) -> float:
+        return float(self.model.cam_fovy[self.cam_id])
+
+    def world_points(self, depth: np.ndarray, data: mujoco.MjData) -> np.ndarray:
+        return backproject(depth, self.fovy, data.cam_xpos[self.cam_id], data.cam_xmat[self.cam_id])
 
     def close(self) -> None:
         if self.renderer is not None:
