@@ -20,6 +20,10 @@ app = typer.Typer(add_completion=False, no_args_is_help=True, pretty_exceptions_
                   help="Train, evaluate and compare one-step generative robot policies from 3D point clouds.")
 list_app = typer.Typer(no_args_is_help=True, help="List tasks, suites or methods.")
 app.add_typer(list_app, name="list")
+prelim_app = typer.Typer(no_args_is_help=True, help="The paper's preliminary experiments (docs/prelim.md).")
+app.add_typer(prelim_app, name="prelim")
+experts_app = typer.Typer(no_args_is_help=True, help="Install and measure the expert policies.")
+app.add_typer(experts_app, name="experts")
 console = Console()
 RESULTS = Path("results/runs")
 
@@ -243,11 +247,359 @@ def profile_train_step(method: str = typer.Option("omp-dde", help="Method."),
     print(md)
 
 
+@app.command()
+def table(results: Path = typer.Option(Path("results/runs"), help="Results folder."),
+          experiment: Optional[str] = typer.Option(None, help="One experiment folder (default: all)."),
+          ablation: bool = typer.Option(False, "--ablation", help="The loss-ablation block."),
+          epsilon: bool = typer.Option(False, "--epsilon", help="The OMP-DDE epsilon table."),
+          horizon: bool = typer.Option(False, "--horizon", help="The action-chunk horizon table."),
+          memory: bool = typer.Option(False, "--memory", help="The training-memory table (profiler output)."),
+          per_task: bool = typer.Option(False, "--per-task", help="Every task's own row."),
+          paper: bool = typer.Option(False, "--paper", help="The published numbers beside each cell."),
+          score: str = typer.Option("top5", help="Per-run score: top5, max, last, last-K."),
+          fmt: str = typer.Option("markdown", "--format", help="markdown, latex or csv."),
+          memory_json: Path = typer.Option(Path("results/bench/memory.json"), help="For --memory."),
+          out: Optional[Path] = typer.Option(None, help="Write the table here as well.")):
+    """The paper's tables from the results folder's evaluation logs."""
+    from . import tables
+    from .store import atomic_write_text
+
+    chosen = [k for k, on in (("ablation", ablation), ("epsilon", epsilon), ("horizon", horizon)) if on]
+    if len(chosen) + memory + per_task > 1:
+        raise UserError("choose at most one of --ablation, --epsilon, --horizon, --memory, --per-task")
+    if fmt not in ("markdown", "latex", "csv"):
+        raise UserError(f"unknown format {fmt!r}; allowed: markdown, latex, csv")
+    if memory:
+        text = tables.memory_table(memory_json, fmt)
+    elif per_task:
+        text = tables.per_task_table(results, score, experiment, fmt)
+    else:
+        text = tables.make_table(results, chosen[0] if chosen else "main", fmt, paper, score, experiment)
+    if out:
+        atomic_write_text(out, text)
+    print(text)
+
+
+@app.command()
+def plot(kind: str = typer.Argument(..., help="curves, speed-success or velocity."),
+         results: Path = typer.Option(Path("results/runs"), help="Results folder."),
+         experiment: Optional[str] = typer.Option(None, help="One experiment folder."),
+         latency_json: Path = typer.Option(Path("results/bench/latency.json"), help="For speed-success."),
+         tasks_: str = typer.Option("metaworld-plate-slide,metaworld-reach,metaworld-door-open,adroit-door",
+                                    "--tasks", help="For velocity: tasks whose demos are plotted."),
+         out: Path = typer.Option(Path("results/figures"), help="Output folder.")):
+    """Figures: training curves, speed vs success, demonstration velocity magnitudes (PNG + PDF)."""
+    from . import figures
+
+    if kind == "curves":
+        paths = figures.training_curves(results, out, experiment)
+    elif kind == "speed-success":
+        paths = figures.speed_success(results, latency_json, out, experiment)
+    elif kind == "velocity":
+        from . import config
+        from .data.demos import DemoSettings, ensure
+
+        names = [t.strip() for t in tasks_.split(",") if t.strip()]
+        datasets = {}
+        for t in names:
+            cfg = config.resolve("omp-dde", t, 0, "paper")
+            with console.status(f"demos for {t} ..."):
+                datasets[t] = ensure(DemoSettings.from_run(cfg))
+        paths = figures.velocity_distribution(datasets, out)
+    else:
+        raise UserError(f"unknown plot {kind!r}; allowed: curves, speed-success, velocity")
+    for p in paths:
+        console.print(f"wrote {p}")
+
+
+@list_app.command("suites")
+def list_suites():
+    """The task suites (suites/*.yaml) with their groups and task counts."""
+    from . import suites
+
+    table = Table(title="suites")
+    for col in ("suite", "tasks", "groups", "description"):
+        table.add_column(col)
+    for name in suites.available_suites():
+        s = suites.load_suite(name)
+        groups = ", ".join(f"{g} {len(ts)}" for g, ts in s.groups.items())
+        table.add_row(name, str(len(s.tasks)), groups, s.description)
+    console.print(table)
+
+
+@app.command()
+def show(task: str = typer.Option(..., help="Task name, e.g. adroit-door (omp-bench list tasks)."),
+         out: Path = typer.Option(Path("pc.png"), help="Image file to write (png, pdf, svg, jpg)."),
+         seed: int = typer.Option(0, help="Episode seed."),
+         points: int = typer.Option(1024, help="Points in the cloud."),
+         steps: int = typer.Option(0, help="Expert steps taken before the picture."),
+         image_size: Optional[int] = typer.Option(None, help="Camera resolution (default: the family's).")):
+    """Draw one observation: the camera image beside three views of its point cloud."""
+    from .show import show as show_fn
+
+    with console.status(f"rendering {task} ..."):
+        path = show_fn(task, out, seed=seed, points=points, steps=steps, image_size=image_size)
+    console.print(f"wrote {path}")
+
+
+@experts_app.command("install")
+def experts_install(from_: Optional[Path] = typer.Option(None, "--from", help="Copy from this folder instead of "
+                                                         "downloading (it holds <task>-v0.pickle files).")):
+    """Install the DAPG Adroit experts into the cache, checking their pinned SHA-256 before anything is written."""
+    from .envs import experts
+
+    where = str(from_) if from_ else f"{experts.REPOSITORY}@{experts.COMMIT[:7]}"
+    with console.status(f"installing the DAPG experts from {where} ..."):
+        paths = experts.install(from_)
+    for p in paths:
+        console.print(f"installed {p} (SHA-256 verified)")
+
+
+@experts_app.command("report")
+def experts_report(episodes: int = typer.Option(5, help="Seeded episodes per task (seeds 0..N-1)."),
+                   tasks_: Optional[str] = typer.Option(None, "--tasks", help="Comma-separated tasks (default: "
+                                                        "all 50 Meta-World + 3 Adroit)."),
+                   doc: Path = typer.Option(Path("docs/experts.md"), help="Markdown file to write the table into."),
+                   write: bool = typer.Option(True, help="Write the table into --doc (else print only).")):
+    """Measure every expert's success over seeded episodes; write the table into docs/experts.md."""
+    import platform
+    import time
+
+    from . import expert_report, tasks
+
+    if episodes < 1:
+        raise UserError(f"--episodes must be >= 1, got {episodes}")
+    names = [t.strip() for t in tasks_.split(",") if t.strip()] if tasks_ else expert_report.all_task_names()
+    for t in names:
+        tasks.get(t)
+    rows = []
+    for i, t in enumerate(names, 1):
+        with console.status(f"[{i}/{len(names)}] {t}: {episodes} expert episodes ..."):
+            rows.append(expert_report.measure(t, episodes))
+        r = rows[-1]
+        console.print(f"{t}: success {r.success_rate:.0%}, accepted {r.accepted}/{r.episodes}, "
+                      f"{r.seconds_per_episode:.1f} s/episode")
+    note = (f"Measured by `omp-bench experts report --episodes {episodes}` on {time.strftime('%Y-%m-%d')}, "
+            f"{platform.machine()} CPU ({os.cpu_count()} cores), one thread; 200-step episodes (Adroit: 100 "
+            "decisions of 2 simulator steps), seeds 0..N-1.")
+    if write:
+        expert_report.write_report(rows, doc, note)
+        console.print(f"wrote the table into {doc}")
+    else:
+        print(expert_report.markdown_table(rows))
+
+
+def _list_of(value: str, kind: type, what: str) -> list:
+    try:
+        return [kind(v) for v in value.split(",") if v.strip()]
+    except ValueError:
+        raise UserError(f"{what}: expected a comma-separated list of {kind.__name__}s, got {value!r}") from None
+
+
+PRELIM_OUT = Path("results/prelim")
+
+
+@prelim_app.command("starvation")
+def prelim_starvation(out: Path = typer.Option(PRELIM_OUT, help="Folder for starvation.md/.json and the figure."),
+                      magnitudes: str = typer.Option("1.0,0.01", help="Target magnitudes rho*."),
+                      directions: int = typer.Option(5, help="Target directions (one path each)."),
+                      steps: int = typer.Option(1000, help="Gradient steps (the paper: 1,000)."),
+                      optimizer: str = typer.Option("sgd", help="sgd (the paper's gradient descent) or adam."),
+                      lr: float = typer.Option(0.005, help="Learning rate, the same for both losses."),
+                      lambda_da: float = typer.Option(1.0, help="Weight of directional alignment."),
+                      init_norm: float = typer.Option(1.0, help="Start vector: init_norm * (1, 0)."),
+                      threshold: float = typer.Option(5.0, help="Angular error (deg) counted as converged."),
+                      window: int = typer.Option(100, help="Steps over which the starvation ratio is taken."),
+                      seed: int = typer.Option(0, help="Seed of the target directions.")):
+    """Gradient starvation: a 2-D vector regressed to targets of magnitude 1.0 and 0.01, MSE vs MSE + DA."""
+    import torch
+
+    from .prelim import starvation
+
+    torch.set_num_threads(1)
+    s = starvation.StarvationSettings(magnitudes=tuple(_list_of(magnitudes, float, "--magnitudes")),
+                                      directions=directions, steps=steps, optimizer=optimizer, lr=lr,
+                                      lambda_da=lambda_da, init_norm=init_norm, threshold_deg=threshold,
+                                      window=window, seed=seed)
+    files = starvation.write(starvation.run(s), out)
+    print(files[0].read_text())
+    console.print("wrote " + ", ".join(map(str, files)))
+
+
+@prelim_app.command("spectral")
+def prelim_spectral(out: Path = typer.Option(PRELIM_OUT, help="Folder for the table, JSON and figure."),
+                    budgets: str = typer.Option("200,1000,2000", help="Training steps at which to measure."),
+                    time_embed: str = typer.Option("sinusoidal", help="How tau, t, r enter: sinusoidal or raw."),
+                    methods_: str = typer.Option("flow,meanflow,omp", "--methods", help="flow, meanflow, omp."),
+                    derivative: str = typer.Option("dde", help="du/dt of MeanFlow and OMP: dde or jvp."),
+                    batch: int = typer.Option(32, help="Trajectories per training step."),
+                    lr: float = typer.Option(1e-3, help="Adam learning rate (all methods)."),
+                    hidden: int = typer.Option(64, help="MLP width."),
+                    layers: int = typer.Option(3, help="MLP layers."),
+                    horizon: int = typer.Option(32, help="Samples per 1 s trajectory."),
+                    flow_steps: int = typer.Option(10, help="Euler steps of the vanilla multi-step policy."),
+                    lambda_da: float = typer.Option(1.0, help="OMP's weight of directional alignment."),
+                    seed: int = typer.Option(0, help="Seed of weights, data and noise."),
+                    name: Optional[str] = typer.Option(None, help="File stem (default spectral[-raw]).")):
+    """Magnitude response |H(f)| of vanilla flow matching, MeanFlow and OMP trained on a sum of sines."""
+    import torch
+
+    from .prelim import spectral
+
+    torch.set_num_threads(1)
+    s = spectral.SpectralSettings(budgets=tuple(_list_of(budgets, int, "--budgets")), time_embed=time_embed,
+                                  methods=tuple(m.strip() for m in methods_.split(",") if m.strip()),
+                                  derivative=derivative, batch=batch, lr=lr, hidden=hidden, layers=layers,
+                                  horizon=horizon, flow_steps=flow_steps, lambda_da=lambda_da, seed=seed)
+    s.validate()
+
+    def progress(method, step, r):
+        console.print(f"{method:9s} {step:6d} steps  |H| " + " ".join(f"{r['H'][f]:.2f}" for f in s.freqs)
+                      + f"  ({r['seconds']:.0f} s)", highlight=False)
+
+    stem = name or ("spectral" if time_embed == "sinusoidal" else f"spectral-{time_embed}")
+    files = spectral.write(spectral.run(s, progress), out, stem)
+    print(files[0].read_text())
+    console.print("wrote " + ", ".join(map(str, files)))
+
+
+@app.command("run")
+def run_sweep(suite: Optional[str] = typer.Option(None, help="Task suite (omp-bench list suites), e.g. metaworld-hard."),
+              tasks_: Optional[str] = typer.Option(None, "--tasks", help="Comma-separated tasks (instead of, or "
+                                                   "within, --suite)."),
+              methods_: str = typer.Option(..., "--methods", help="Comma-separated methods, or 'all'."),
+              seeds: str = typer.Option("0,10,20", help="Comma-separated run seeds."),
+              profile: str = typer.Option("paper", help="Protocol profile: paper, quick or smoke."),
+              grid: Optional[str] = typer.Option(None, help="Ablation grid (suites/ablations/): loss, epsilon, "
+                                                 "horizon."),
+              set_: Optional[List[str]] = typer.Option(None, "--set", help="Override a setting for every run: "
+                                                       "section.key=value (repeatable)."),
+              results: Path = typer.Option(RESULTS, "--results", help="Results folder."),
+              experiment: Optional[str] = typer.Option(None, help="Experiment folder name (default: the suite, "
+                                                       "the grid and a non-paper profile)."),
+              dry_run: bool = typer.Option(False, "--dry-run", help="Print the plan; run nothing."),
+              workers: Optional[int] = typer.Option(None, help="Runs at once (default: one per GPU, else 1; "
+                                                    "Slurm: the array parallelism)."),
+              executor: str = typer.Option("local", help="local, slurm (submitit) or ray."),
+              partition: Optional[str] = typer.Option(None, help="Slurm partition."),
+              time_min: Optional[int] = typer.Option(None, "--time", help="Slurm time limit per run, minutes "
+                                                     "(a run past it is requeued and resumes)."),
+              gpus: Optional[int] = typer.Option(None, help="GPUs per run (slurm, ray)."),
+              cluster: Optional[str] = typer.Option(None, help="submitit cluster: slurm (default), local or debug "
+                                                    "(try the Slurm path without Slurm)."),
+              ray_address: Optional[str] = typer.Option(None, help="Ray cluster address (default: start Ray "
+                                                        "here)."),
+              no_wait: bool = typer.Option(False, "--no-wait", help="Slurm: submit and return; follow with "
+                                           "omp-bench status."),
+              tensorboard: bool = typer.Option(False, help="Also log loss and success to RUN/tensorboard.")):
+    """Run a sweep: suite x methods x seeds (x grid). Finished runs are skipped, unfinished ones resume."""
+    import time
+
+    from . import config, executors, sweep
+
+    t0 = time.perf_counter()
+    spec = sweep.SweepSpec(methods=_methods_arg(methods_), seeds=_ints(seeds), suite=suite,
+                           tasks=[t.strip() for t in tasks_.split(",") if t.strip()] if tasks_ else None,
+                           profile=profile, grid=grid, overrides=config.parse_set(set_), results=results,
+                           experiment=experiment)
+    runs = sweep.plan(spec)
+    actions = {r.rel: sweep.action_of(r) for r in runs}
+    n = {a: sum(1 for x, _ in actions.values() if x == a) for a in ("run", "resume", "skip", "conflict")}
+    line = (f"{len(runs)} runs in {results / spec.experiment_name()}: {n['run']} to run, {n['resume']} to resume, "
+            f"{n['skip']} done (skipped), {n['conflict']} refused")
+    if dry_run:
+        _print_plan(runs, actions, spec)
+        console.print(f"{line}  [dim](planned in {time.perf_counter() - t0:.2f} s)[/]", highlight=False)
+        return
+    if tensorboard:
+        from .worker import require_tensorboard
+
+        require_tensorboard()
+    if no_wait and executor != "slurm":
+        raise UserError(f"--no-wait applies to --executor slurm only, not {executor!r}")
+    exe = executors.make(executor, workers=workers, folder=results / spec.experiment_name() / ".submitit",
+                         tensorboard=tensorboard, partition=partition, time_min=time_min, gpus=gpus,
+                         cluster=cluster, address=ray_address)
+    console.print(f"{line}; executor {executor}", highlight=False)
+    summary = sweep.execute(runs, spec, exe, console, wait=not no_wait)
+    if no_wait:
+        console.print(f"submitted {len(exe.jobs)} jobs ({', '.join(exe.job_ids[:3])}...); "
+                      f"follow with: omp-bench status --results {results} --experiment {spec.experiment_name()}")
+        return
+    for rel, message in {**summary.errors, **summary.conflicts}.items():
+        console.print(f"[red]{rel}[/]: {message}", highlight=False)
+    console.print(f"{summary.count('done')} done, {summary.count('failed')} failed, "
+                  f"{summary.count('stopped')} stopped, {summary.count('busy')} busy elsewhere, "
+                  f"{summary.skipped} skipped, {len(summary.conflicts)} refused in {summary.seconds:.0f} s "
+                  f"(omp-bench status --experiment {spec.experiment_name()})", highlight=False)
+    if not summary.ok:
+        raise typer.Exit(1)
+
+
+def _print_plan(runs, actions, spec) -> None:
+    """One row per method / variant / task, its seeds with what the sweep would do with each."""
+    from rich.markup import escape
+
+    style = {"run": "cyan", "resume": "yellow", "skip": "green", "conflict": "magenta"}
+    title = (f"plan: {spec.experiment_name()} (profile {spec.profile}"
+             + (f", grid {spec.grid}" if spec.grid else "") + ")")
+    table = Table(title=title, caption=escape(f"folders: {spec.results / spec.experiment_name()}/<method>"
+                                              f"[/<variant>]/<task>/seed<k>; run = new, skip = done"))
+    cols = ["method"] + (["variant"] if spec.grid else []) + ["task", "epochs", "seeds"]
+    for col in cols:
+        table.add_column(col, justify="right" if col == "epochs" else "left", no_wrap=True)
+    rows: dict[tuple, list] = {}
+    for r in runs:
+        rows.setdefault((r.method, r.variant, r.task, r.epochs), []).append(r)
+    for (method, variant, task, epochs), group in rows.items():
+        seeds = "  ".join(f"{r.seed} [{style[actions[r.rel][0]]}]{actions[r.rel][0]}[/]" for r in group)
+        table.add_row(method, *([variant] if spec.grid else []), task, str(epochs), seeds)
+    _wide().print(table)
+    for rel, (action, message) in actions.items():
+        if message:
+            console.print(f"[magenta]{rel}[/]: {message}", highlight=False)
+
+
+@app.command()
+def status(results: Path = typer.Option(RESULTS, "--results", help="Results folder."),
+           experiment: Optional[str] = typer.Option(None, help="One experiment (default: all)."),
+           all_: bool = typer.Option(False, "--all", help="List every run, not only running / failed ones.")):
+    """Where sweeps stand: runs queued / running / done / failed per experiment, the running runs' epoch and last
+    success, an ETA."""
+    from . import progress
+
+    _wide().print(progress.render(progress.collect(results, experiment), show_all=all_))
+
+
+def _wide() -> Console:
+    """The console, or, when the output is piped (a log, a file), one wide enough for whole run names."""
+    return console if console.is_terminal else Console(width=max(console.width, 140))
+
+
+@app.command("eval")
+def eval_cmd(run: Path = typer.Option(..., "--run", help="Run folder."),
+             episodes: int = typer.Option(100, help="Fresh seeded episodes."),
+             checkpoint: str = typer.Option("best", help="best (the best training evaluation) or last."),
+             device: Optional[str] = typer.Option(None, help="cuda, cpu ... (default: the run's device setting).")):
+    """Re-evaluate a run's fixed checkpoint on fresh seeds; writes RUN/reeval-<checkpoint>.json."""
+    from . import reeval
+
+    with console.status(f"re-evaluating {run} ({checkpoint}) ...") as st:
+        result = reeval.reevaluate(run, episodes, checkpoint, device,
+                                   progress=lambda k, n: st.update(f"re-evaluating {run}: {k}/{n} episodes"))
+    console.print(f"{checkpoint} checkpoint (epoch {result['checkpoint_epoch']}): success "
+                  f"{result['success_rate']:.1%} over {result['episodes']} fresh episodes (seeds "
+                  f"{result['seeds'][0]}..{result['seeds'][-1]}) on {result['environment']['device_name']}; "
+                  f"wrote {Path(run) / f'reeval-{checkpoint}.json'}", highlight=False)
+
+
 def main() -> None:
     try:
         app(standalone_mode=True)
     except UserError as exc:
-        Console(stderr=True).print(f"[red]error:[/] {exc}", highlight=False, soft_wrap=True)
+        from rich.markup import escape  # a message may hold brackets: pip install 'omp-bench[ray]'
+
+        Console(stderr=True).print(f"[red]error:[/] {escape(str(exc))}", highlight=False, soft_wrap=True)
         sys.exit(2)
     except KeyboardInterrupt:
         Console(stderr=True).print("interrupted; run the same command again to resume")
