@@ -464,7 +464,8 @@ def prelim_spectral(out: Path = typer.Option(PRELIM_OUT, help="Folder for the ta
 
 
 @app.command("run")
-def run_sweep(suite: Optional[str] = typer.Option(None, help="Task suite (omp-bench list suites), e.g. metaworld-hard."),
+def run_sweep(suite: Optional[str] = typer.Option(None, help="Task suite (omp-bench list suites), e.g. "
+                                                   "metaworld-hard."),
               tasks_: Optional[str] = typer.Option(None, "--tasks", help="Comma-separated tasks (instead of, or "
                                                    "within, --suite)."),
               methods_: str = typer.Option(..., "--methods", help="Comma-separated methods, or 'all'."),

@@ -101,6 +101,9 @@ def run(cfg: RunConfig, run_dir: Path, show_progress: bool = True, on_event=None
         kept = [r for r in store.read_jsonl(run_dir / "eval.jsonl") if r["epoch"] <= last_eval]
         store.rewrite_jsonl(run_dir / "eval.jsonl", kept)
         say(kind="resume", epoch=epoch)
+    else:  # an attempt killed before its first checkpoint may have logged: start its logs afresh too
+        for log in ("eval.jsonl", "train.jsonl"):
+            (run_dir / log).unlink(missing_ok=True)
 
     evaluator = Evaluator(cfg, device)
     ckpt_every = cfg.train.checkpoint_every or cfg.train.eval_every

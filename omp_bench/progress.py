@@ -1,0 +1,221 @@
+"""Where a sweep stands, read from its run folders' status.json files: the live view of `omp-bench run` and the
+table of `omp-bench status` are the same function of the same files.
+
+A run is queued (no status yet), running, done, failed (with its error), stopped (interrupted; a rerun resumes it)
+or conflict (its folder holds another config; the sweep refused it). A `running` status left by a worker that no
+longer exists (killed, or its machine rebooted) reads as stopped when the worker ran on this host; on another host
+the age of its last update tells. The ETA divides the epochs left by the current throughput (the epochs per second
+of the running runs since their workers started).
+"""
+from __future__ import annotations
+
+import os
+import socket
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+from rich.console import Console, Group
+from rich.live import Live
+from rich.table import Table
+
+from . import store
+
+STATES = ("queued", "running", "done", "failed", "stopped", "conflict")
+STYLE = {"queued": "dim", "running": "cyan", "done": "green", "failed": "red", "stopped": "yellow",
+         "conflict": "magenta"}
+MAX_ROWS = 20  # rows of running / failed runs shown; the counts cover the rest
+
+
+@dataclass
+class RunState:
+    rel: str  # <method>[/<variant>]/<task>/seed<k>, relative to the experiment folder
+    state: str
+    epoch: int | None = None
+    epochs: int | None = None
+    last_success: float | None = None
+    best_success: float | None = None
+    error: str | None = None
+    updated: float | None = None  # when status.json last changed
+    rate: float | None = None  # epochs per second since the worker started (running runs)
+
+
+def _pid_alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:
+        return True
+    return True
+
+
+def read_state(run_dir: Path, rel: str, epochs: int | None = None, conflict: str | None = None,
+               now: float | None = None) -> RunState:
+    """One run's state from its folder (`epochs` from the plan fills in a run that has not started)."""
+    if conflict:
+        return RunState(rel, "conflict", epochs=epochs, error=conflict)
+    path = Path(run_dir) / "status.json"
+    status = store.read_status(run_dir)
+    if not status:
+        return RunState(rel, "queued", epoch=0, epochs=epochs)
+    now = time.time() if now is None else now
+    state = status.get("state", "queued")
+    pid, host = status.get("pid"), status.get("host")
+    if state == "running" and pid and host == socket.gethostname() and not _pid_alive(int(pid)):
+        state = "stopped"
+    best = status.get("best_success")
+    rs = RunState(rel, state if state in STATES else "failed", status.get("epoch"), status.get("epochs", epochs),
+                  status.get("last_success"), None if best is None or best < 0 else best, status.get("error"),
+                  path.stat().st_mtime if path.exists() else None)
+    started, start_epoch = status.get("started"), status.get("start_epoch", 0)
+    if rs.state == "running" and started and rs.epoch is not None and rs.epoch > (start_epoch or 0):
+        rs.rate = (rs.epoch - (start_epoch or 0)) / max(1e-6, now - started)
+    return rs
+
+
+def eta_seconds(states: list[RunState]) -> float | None:
+    """Epochs left over the running runs' throughput; None while no running run has finished an epoch."""
+    rate = sum(s.rate for s in states if s.rate)
+    if not rate:
+        return None
+    left = sum(max(0, (s.epochs or 0) - (s.epoch or 0)) for s in states if s.state in ("queued", "running",
+                                                                                       "stopped"))
+    return left / rate
+
+
+def counts(states: list[RunState]) -> dict[str, int]:
+    out = dict.fromkeys(STATES, 0)
+    for s in states:
+        out[s.state] += 1
+    return out
+
+
+def _pct(x: float | None) -> str:
+    return "-" if x is None else f"{x:.0%}"
+
+
+def _duration(seconds: float | None) -> str:
+    if seconds is None:
+        return "-"
+    seconds = int(seconds)
+    if seconds >= 86400:
+        return f"{seconds // 86400}d{seconds % 86400 // 3600:02d}h"
+    if seconds >= 3600:
+        return f"{seconds // 3600}h{seconds % 3600 // 60:02d}m"
+    return f"{seconds // 60}m{seconds % 60:02d}s"
+
+
+def render(by_experiment: dict[str, list[RunState]], show_all: bool = False, now: float | None = None) -> Group:
+    """The summary (runs per state and the ETA, per experiment) and the running / failed runs in detail."""
+    now = time.time() if now is None else now
+    summary = Table(title="runs")
+    summary.add_column("experiment", no_wrap=True)
+    for st in STATES:
+        summary.add_column(st, justify="right", style=STYLE[st])
+    summary.add_column("total", justify="right")
+    summary.add_column("ETA", justify="right", no_wrap=True)
+    several = len(by_experiment) > 1
+    detail = Table(title="all runs" if show_all else "running, failed and stopped runs")
+    for col in (["experiment"] if several else []) + ["run", "state", "epoch", "last", "best", "updated", "error"]:
+        detail.add_column(col, no_wrap=col != "error", overflow="fold")
+    shown = hidden = 0
+    for exp, states in by_experiment.items():
+        c = counts(states)
+        unfinished = c["queued"] + c["running"] + c["stopped"]
+        eta = _duration(eta_seconds(states)) if unfinished else "0m00s"
+        summary.add_row(exp, *(str(c[st]) for st in STATES), str(len(states)), eta)
+        for s in states:
+            if not show_all and s.state not in ("running", "failed", "stopped", "conflict"):
+                continue
+            if shown >= MAX_ROWS and not show_all:
+                hidden += 1
+                continue
+            shown += 1
+            epoch = "-" if s.epoch is None else f"{s.epoch}/{s.epochs if s.epochs is not None else '?'}"
+            age = _duration(now - s.updated) + " ago" if s.updated else "-"
+            detail.add_row(*([exp] if several else []), s.rel, f"[{STYLE[s.state]}]{s.state}[/]", epoch,
+                           _pct(s.last_success), _pct(s.best_success), age, s.error or "")
+    if hidden:
+        detail.caption = f"{hidden} more not shown (omp-bench status --all lists every run)"
+    return Group(summary, detail) if shown else Group(summary)
+
+
+def collect(results: Path, experiment: str | None = None) -> dict[str, list[RunState]]:
+    """experiment -> its runs' states: the runs its sweep.json planned (so queued ones count) and any other run
+    folder in it (e.g. runs made by `omp-bench train --out`)."""
+    from .errors import UserError
+    from .sweep import read_ledger
+
+    results = Path(results)
+    if not results.is_dir():
+        raise UserError(f"missing results folder: {results}")
+    found = sorted(p.name for p in results.iterdir() if p.is_dir())
+    if experiment and experiment not in found:
+        raise UserError(f"unknown experiment {experiment!r} in {results}; found: {', '.join(found) or 'none'}")
+    now = time.time()
+    out: dict[str, list[RunState]] = {}
+    for exp in [experiment] if experiment else found:
+        exp_dir = results / exp
+        planned = read_ledger(exp_dir).get("runs", {})
+        states = {rel: read_state(exp_dir / rel, rel, e.get("epochs"), e.get("conflict"), now)
+                  for rel, e in planned.items()}
+        for cfg_path in exp_dir.rglob("config.yaml"):
+            rel = cfg_path.parent.relative_to(exp_dir).as_posix()
+            if rel not in states and cfg_path.parent.name.startswith("seed"):
+                states[rel] = read_state(cfg_path.parent, rel, now=now)
+        if states:
+            out[exp] = [states[k] for k in sorted(states)]
+    return out
+
+
+class LiveProgress:
+    """The live table while a sweep executes: re-reads the status of the runs that are running or just ended
+    (the others cannot change), a few times a second at most. Without a terminal (a log file, CI) it prints one
+    line per ended run instead of redrawing."""
+
+    def __init__(self, experiment: str, runs: dict[Path, tuple[str, int | None]], todo: set[Path],
+                 console: Console | None = None, conflicts: dict[Path, str] | None = None):
+        self.experiment = experiment
+        self.console = console or Console()
+        self.runs = runs  # run_dir -> (rel, planned epochs) of every run of the sweep
+        self.todo = len(todo)  # the runs this sweep executes
+        conflicts = conflicts or {}
+        self.states = {d: read_state(d, rel, epochs, conflicts.get(d)) for d, (rel, epochs) in runs.items()}
+        for d in todo:  # a failed or stopped run about to be retried waits in the queue
+            self.states[d].state, self.states[d].error = "queued", None
+        self.live = None
+        self.ended = 0
+
+    def __enter__(self) -> "LiveProgress":
+        if self.console.is_terminal:
+            self.live = Live(self._renderable(), console=self.console, refresh_per_second=2, transient=False)
+            self.live.__enter__()
+        return self
+
+    def __exit__(self, *exc) -> None:
+        if self.live is not None:
+            self.live.update(self._renderable())
+            self.live.__exit__(*exc)
+
+    def _renderable(self) -> Group:
+        return render({self.experiment: list(self.states.values())})
+
+    def update(self, active: set[Path], ended: list[Path] = ()) -> None:
+        for d in set(active) | set(ended):
+            if d in self.runs:
+                rel, epochs = self.runs[d]
+                self.states[d] = read_state(d, rel, epochs)
+                if d in active and self.states[d].state == "queued":
+                    self.states[d].state = "running"  # started, still importing
+        for d in ended:
+            self.ended += 1
+            if self.live is None and d in self.states:
+                s = self.states[d]
+                extra = f" ({s.error})" if s.error else f" (best {_pct(s.best_success)})"
+                self.console.print(f"[{self.ended}/{self.todo}] {s.state} {s.rel}{extra}", highlight=False)
+        if self.live is not None:
+            self.live.update(self._renderable())
+
+    def snapshot(self) -> list[RunState]:
+        return list(self.states.values())

@@ -1,0 +1,101 @@
+"""Re-evaluation of one fixed checkpoint on fresh seeds: `omp-bench eval --run DIR --episodes 100`.
+
+The paper's top-5 score picks the best of many 20-episode evaluations on the same seeds, which is optimistic. This
+evaluates one checkpoint chosen in advance (`best`: the EMA model of the best training evaluation; `last`: the
+EMA model at the latest checkpoint) on episode seeds that no training evaluation of the run used, and writes
+reeval-<checkpoint>.json into the run folder: the seeds, every episode's success, the device and the versions.
+"""
+from __future__ import annotations
+
+import time
+from pathlib import Path
+
+from . import envinfo, store
+from .errors import UserError, unknown
+
+CHECKPOINTS = ("best", "last")
+# Training evaluations use seeds seed_base + 1000 * seed + i for i < eval.episodes; re-evaluation starts this far
+# above, so the two never meet (checked against the run's eval.jsonl all the same).
+SEED_OFFSET = 100_000_000
+
+
+def load_checkpoint_policy(run_dir: Path, checkpoint: str, device: str):
+    """The EMA policy of a run's checkpoint, rebuilt from the run's config; returns (policy, info)."""
+    import torch
+
+    from .nn.ema import EMA
+    from .policy import build_policy
+    from .train import config_of, load_checkpoint
+
+    if checkpoint not in CHECKPOINTS:
+        raise unknown("checkpoint", checkpoint, CHECKPOINTS)
+    run_dir = Path(run_dir)
+    cfg = config_of(run_dir)
+    path = run_dir / "checkpoints" / ("best.pt" if checkpoint == "best" else "latest.pt")
+    if not path.exists():
+        raise UserError(f"run folder {run_dir} has no {path.relative_to(run_dir)} (has the run evaluated yet?)")
+    ck = load_checkpoint(path)
+    state = ck["policy"]
+    # the normalisers' statistics (buffers of the state dict) carry the dataset's dimensions: no dataset needed
+    action_dim, state_dim = state["norm.action.scale"].shape[0], state["norm.agent_pos.scale"].shape[0]
+    policy = build_policy(cfg, action_dim, state_dim, device)
+    policy.load_state_dict(state)
+    if checkpoint == "last":  # latest.pt holds the training weights and the EMA shadow: evaluate the EMA model
+        ema = EMA(policy, cfg.train.ema_power, cfg.train.ema_max)
+        ema.load_state_dict(ck["ema"])
+        policy = ema.sync(policy)
+    policy.to(torch.device(device)).eval()
+    info = {"checkpoint": checkpoint, "checkpoint_file": str(path.relative_to(run_dir)),
+            "checkpoint_epoch": ck.get("epoch"), "checkpoint_success_rate": ck.get("success_rate")}
+    return cfg, policy, info
+
+
+def fresh_seeds(cfg, run_dir: Path, episodes: int) -> list[int]:
+    from .evaluate import episode_seeds
+
+    seeds = episode_seeds(cfg, episodes, offset=SEED_OFFSET)
+    used = {s for r in store.read_jsonl(Path(run_dir) / "eval.jsonl") for s in r.get("seeds", [])}
+    if used & set(seeds):
+        raise UserError(f"re-evaluation seeds overlap the run's training evaluation seeds "
+                        f"(e.g. {min(used & set(seeds))}); lower --episodes")
+    return seeds
+
+
+def reevaluate(run_dir: Path, episodes: int = 100, checkpoint: str = "best", device: str | None = None,
+               progress=None) -> dict:
+    """Evaluate a run's fixed checkpoint on `episodes` fresh seeded episodes; writes reeval-<checkpoint>.json."""
+    import torch
+
+    from .evaluate import Evaluator
+
+    if checkpoint not in CHECKPOINTS:
+        raise unknown("checkpoint", checkpoint, CHECKPOINTS)
+    if episodes < 1:
+        raise UserError(f"--episodes must be at least 1, not {episodes}")
+    run_dir = Path(run_dir)
+    if not (run_dir / "config.yaml").exists():
+        raise UserError(f"not a run folder (no config.yaml): {run_dir}")
+    from .train import config_of
+
+    cfg = config_of(run_dir)
+    torch.set_num_threads(cfg.train.threads)
+    device = envinfo.resolve_device(device or cfg.train.device)
+    cfg, policy, info = load_checkpoint_policy(run_dir, checkpoint, device)
+    seeds = fresh_seeds(cfg, run_dir, episodes)
+    evaluator = Evaluator(cfg, device)
+    t0 = time.time()
+    try:
+        per_episode = []
+        for i in range(0, len(seeds), 10):  # in blocks, so a long re-evaluation can show its progress
+            per_episode += evaluator.evaluate(policy, seeds[i:i + 10])["per_episode"]
+            if progress:
+                progress(len(per_episode), len(seeds))
+    finally:
+        evaluator.close()
+    result = {**info, "config_hash": cfg.config_hash(), "task": cfg.task, "method": cfg.method, "seed": cfg.seed,
+              "episodes": len(seeds), "seeds": seeds, "per_episode": per_episode,
+              "successes": float(sum(per_episode)), "success_rate": float(sum(per_episode) / len(per_episode)),
+              "seconds": round(time.time() - t0, 2), "seed_offset": SEED_OFFSET,
+              "environment": envinfo.stack(device)}
+    store.atomic_write_json(run_dir / f"reeval-{checkpoint}.json", result)
+    return result

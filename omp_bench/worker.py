@@ -1,0 +1,146 @@
+"""One sweep run in its own process: `python -m omp_bench.worker RUN_DIR [--tensorboard]`.
+
+The resolved config is read from RUN_DIR/config.yaml (written by the sweep), so a worker needs nothing but the
+folder: the same entry point serves the local pool, a Slurm job and a Ray task. The run resumes from its latest
+checkpoint (train.run does that). Its outcome lands in status.json: `done`; `failed` with the error (and the
+traceback in error.log); `stopped` after SIGINT/SIGTERM. A lock on the folder keeps two workers (say, a requeued
+Slurm job and a rerun sweep) from writing the same run.
+
+Exit codes: 0 done, 1 failed, 75 busy (another worker holds the folder), 130 stopped.
+"""
+from __future__ import annotations
+
+import fcntl
+import os
+import signal
+import socket
+import sys
+import time
+import traceback
+from pathlib import Path
+
+EXIT_DONE, EXIT_FAILED, EXIT_BUSY, EXIT_STOPPED = 0, 1, 75, 130
+LOCK_NAME = ".worker.lock"
+
+
+class Stopped(BaseException):
+    """SIGINT/SIGTERM (the sweep's stop) as an exception, so the run's `finally` blocks run. A BaseException, like
+    KeyboardInterrupt, so that no `except Exception` on the way (a checkpoint loader, say) mistakes it for a bug."""
+
+
+_stop_signal: list[str] = []  # set once a stop signal came: code that wraps the exception cannot hide it
+
+
+def _stop_on_signals() -> None:
+    def handler(signum, frame):
+        # later signals are ignored so that the cleanup (closing the renderer, writing status.json) completes
+        signal.signal(signal.SIGINT, signal.SIG_IGN)
+        signal.signal(signal.SIGTERM, signal.SIG_IGN)
+        _stop_signal.append(signal.Signals(signum).name)
+        raise Stopped(_stop_signal[0])
+
+    signal.signal(signal.SIGINT, handler)
+    signal.signal(signal.SIGTERM, handler)
+
+
+def _try_lock(run_dir: Path):
+    """An exclusive, non-blocking lock on the run folder; None when another worker holds it."""
+    f = open(run_dir / LOCK_NAME, "a+")
+    try:
+        fcntl.flock(f.fileno(), fcntl.LOCK_EX | fcntl.LOCK_NB)
+    except BlockingIOError:
+        f.close()
+        return None
+    return f
+
+
+def egl_device_from_cuda() -> None:
+    """MuJoCo's EGL renderer picks its GPU by MUJOCO_EGL_DEVICE_ID; follow the CUDA device a scheduler gave us."""
+    visible = os.environ.get("CUDA_VISIBLE_DEVICES", "").split(",")[0].strip()
+    if visible.isdigit():
+        os.environ.setdefault("MUJOCO_EGL_DEVICE_ID", visible)
+
+
+class TensorBoardEvents:
+    """train.run's events -> TensorBoard scalars (loss per epoch, success per evaluation) in RUN_DIR/tensorboard."""
+
+    def __init__(self, run_dir: Path):
+        require_tensorboard()
+        from torch.utils.tensorboard import SummaryWriter
+
+        self.writer = SummaryWriter(log_dir=str(Path(run_dir) / "tensorboard"))
+
+    def __call__(self, kind: str, **kw) -> None:
+        if kind == "epoch" and kw.get("loss") is not None:
+            self.writer.add_scalar("train/loss", kw["loss"], kw["epoch"])
+        elif kind == "eval":
+            self.writer.add_scalar("eval/success_rate", kw["success"], kw["epoch"])
+            self.writer.flush()
+
+    def close(self) -> None:
+        self.writer.close()
+
+
+def require_tensorboard() -> None:
+    import importlib.util
+
+    from .errors import UserError
+
+    if importlib.util.find_spec("tensorboard") is None:
+        raise UserError("--tensorboard needs the tensorboard package: pip install 'omp-bench[tensorboard]'")
+
+
+def run_job(run_dir: str | Path, tensorboard: bool = False) -> int:
+    """Train the run in RUN_DIR in this process and record its outcome; returns the exit code."""
+    os.environ.setdefault("MUJOCO_GL", "egl")
+    egl_device_from_cuda()
+    from . import store
+
+    run_dir = Path(run_dir)
+    lock = _try_lock(run_dir)
+    if lock is None:
+        return EXIT_BUSY
+    events = None
+    try:
+        start_epoch = store.read_status(run_dir).get("epoch") or 0  # for the ETA: epochs done before this worker
+        store.write_status(run_dir, state="running", pid=os.getpid(), host=socket.gethostname(),
+                           started=time.time(), start_epoch=start_epoch, error=None, finished=None)
+        import torch
+
+        torch.set_num_threads(1)  # train.run then applies train.threads (1 unless a config asks for more)
+        from . import train
+
+        cfg = train.config_of(run_dir)
+        events = TensorBoardEvents(run_dir) if tensorboard else None
+        train.run(cfg, run_dir, show_progress=False, on_event=events)
+        return EXIT_DONE
+    except (Stopped, KeyboardInterrupt) as exc:
+        store.write_status(run_dir, state="stopped", error=f"stopped by {exc or 'SIGINT'}", finished=time.time())
+        return EXIT_STOPPED
+    except Exception as exc:  # a failed run is recorded, never fatal to the sweep
+        if _stop_signal:  # the stop arrived inside code that re-raised it as another error (an import, say)
+            store.write_status(run_dir, state="stopped", error=f"stopped by {_stop_signal[0]}", finished=time.time())
+            return EXIT_STOPPED
+        (run_dir / "error.log").write_text(traceback.format_exc())
+        message = str(exc).splitlines()[0][:300] if str(exc) else ""
+        store.write_status(run_dir, state="failed", error=f"{type(exc).__name__}: {message}", finished=time.time())
+        return EXIT_FAILED
+    finally:
+        if events is not None:
+            events.close()
+        lock.close()
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = list(sys.argv[1:] if argv is None else argv)
+    tensorboard = "--tensorboard" in args
+    args = [a for a in args if a != "--tensorboard"]
+    if len(args) != 1:
+        print("usage: python -m omp_bench.worker RUN_DIR [--tensorboard]", file=sys.stderr)
+        return 2
+    _stop_on_signals()
+    return run_job(args[0], tensorboard)
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,71 @@
+import json
+
+import pytest
+
+from omp_bench import scoring, store
+from omp_bench.errors import UserError
+
+
+def log(*rates, start=0, every=200):
+    return [{"epoch": start + i * every, "step": i * 10, "success_rate": r, "episodes": 20}
+            for i, r in enumerate(rates)]
+
+
+RATES = [0.1, 0.5, 0.3, 0.9, 0.7, 0.2, 0.6, 0.4]  # epochs 0, 200, ..., 1400
+
+
+@pytest.mark.parametrize("name, expected", [
+    ("top5", (0.9 + 0.7 + 0.6 + 0.5 + 0.4) / 5),
+    ("top1", 0.9),
+    ("top-3", (0.9 + 0.7 + 0.6) / 3),
+    ("max", 0.9),
+    ("last", 0.4),
+    ("last-3", (0.2 + 0.6 + 0.4) / 3),
+    ("last-1", 0.4),
+    ("LAST-2", 0.5),
+])
+def test_each_score_on_a_hand_made_log(name, expected):
+    assert scoring.score(log(*RATES), name) == pytest.approx(expected)
+
+
+def test_fewer_evaluations_than_k_average_all_of_them():
+    evals = log(0.2, 0.8, 0.5)
+    assert scoring.score(evals, "top5") == pytest.approx(0.5)
+    assert scoring.score(evals, "last-10") == pytest.approx(0.5)
+    assert scoring.score(log(0.3), "top5") == pytest.approx(0.3)
+
+
+def test_scores_follow_epoch_order_not_line_order_and_count_an_epoch_once():
+    evals = log(*RATES)
+    shuffled = [evals[i] for i in (3, 0, 7, 1, 5, 2, 6, 4)]
+    assert scoring.score(shuffled, "last") == pytest.approx(0.4)  # epoch 1400
+    assert scoring.score(shuffled, "last-3") == pytest.approx((0.2 + 0.6 + 0.4) / 3)
+    repeated = evals + [dict(evals[3], success_rate=0.0)]  # epoch 600 written twice: the later line counts
+    assert scoring.score(repeated, "max") == pytest.approx(0.7)
+    assert scoring.score(repeated, "top5") == pytest.approx((0.7 + 0.6 + 0.5 + 0.4 + 0.3) / 5)
+
+
+def test_empty_log_has_no_score():
+    assert scoring.score([], "top5") is None
+
+
+@pytest.mark.parametrize("bad", ["top", "best", "last-0", "top0", "last3", "mean", ""])
+def test_unknown_score_names_are_user_errors_that_list_the_allowed(bad):
+    with pytest.raises(UserError, match="allowed: top5"):
+        scoring.score(log(0.5), bad)
+    with pytest.raises(UserError):
+        scoring.score([], bad)  # refused even before there is anything to score
+
+
+def test_truncated_last_line_of_a_killed_writer_is_skipped(tmp_path):
+    run = tmp_path / "run"
+    run.mkdir()
+    for rec in log(0.1, 0.5, 0.3):
+        store.append_jsonl(run / "eval.jsonl", rec)
+    partial = json.dumps(log(0.9, start=600)[0])[:25]  # a kill -9 mid-write
+    with open(run / "eval.jsonl", "a") as f:
+        f.write(partial)
+    assert scoring.score_run(run, "top5") == pytest.approx(0.3)
+    assert scoring.score_run(run, "last") == pytest.approx(0.3)
+    assert scoring.score_run(run, "max") == pytest.approx(0.5)
+    assert scoring.score_run(tmp_path / "no-such-run", "top5") is None

@@ -1,0 +1,383 @@
+import json
+import os
+import resource
+import signal
+import socket
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+
+from omp_bench import config, progress, store, sweep
+from omp_bench.errors import UserError
+
+
+def cli(*args, timeout=120):
+    return subprocess.run([sys.executable, "-m", "omp_bench.cli", *args], capture_output=True, text=True,
+                          timeout=timeout)
+
+
+def spec(tmp_path, **kw):
+    base = dict(methods=["omp-dde", "mp1"], seeds=[0, 10], tasks=["metaworld-drawer-close"], profile="smoke",
+                results=tmp_path / "runs", experiment="exp")
+    base.update(kw)
+    return sweep.SweepSpec(**base)
+
+
+# -- planning -------------------------------------------------------------------------------------------------
+def test_plan_crosses_methods_tasks_seeds_and_grid_variants_into_run_folders(tmp_path):
+    s = spec(tmp_path, methods=["omp-jvp", "omp-dde"], seeds=[0, 10, 20], tasks=None, suite="metaworld-hard",
+             grid="loss", experiment=None)
+    runs = sweep.plan(s)
+    tasks = ["metaworld-assembly", "metaworld-hand-insert", "metaworld-pick-place", "metaworld-push"]
+    assert len(runs) == 2 * 4 * 4 * 3
+    assert s.experiment_name() == "metaworld-hard-loss-smoke"
+    assert {r.task for r in runs} == set(tasks) and {r.seed for r in runs} == {0, 10, 20}
+    assert {r.variant for r in runs} == {"full", "no-da", "no-disp", "no-da-no-disp"}
+    r = next(r for r in runs if (r.method, r.variant, r.task, r.seed) == ("omp-dde", "no-da", "metaworld-push", 10))
+    assert r.dir == tmp_path / "runs" / "metaworld-hard-loss-smoke" / "omp-dde" / "no-da" / "metaworld-push" / "seed10"
+    assert r.cfg.objective["lambda_da"] == 0 and r.cfg.objective["lambda_disp"] == 0.5
+    assert r.cfg.objective["derivative"] == "dde" and r.cfg.profile == "smoke"
+    full = next(x for x in runs if (x.method, x.variant, x.task, x.seed) == ("omp-dde", "full", "metaworld-push", 10))
+    assert full.cfg.objective["lambda_da"] == 1.0
+    assert len({x.hash for x in runs}) == len(runs)  # every run is a distinct config
+    assert len({x.dir for x in runs}) == len(runs)
+
+
+def test_planned_configs_are_exactly_what_config_resolve_gives(tmp_path):
+    """The plan resolves once per method / variant / family and copies task and seed in: check it against a
+    direct config.resolve for runs of both families, with --set and a grid."""
+    s = spec(tmp_path, methods=["mp1", "omp-jvp"], seeds=[0, 20], tasks=None, suite="paper", grid="horizon",
+             overrides={"train": {"epochs": 7}, "objective": {"lambda_disp": 0.25}})
+    runs = sweep.plan(s)
+    grid = sweep.load_grid("horizon")
+    picked = [r for r in runs if r.task in ("adroit-pen", "metaworld-reach", "metaworld-stick-pull")][::5]
+    assert {r.task.split("-")[0] for r in picked} == {"adroit", "metaworld"} and len(picked) >= 4
+    for r in picked:
+        expected = config.resolve(r.method, r.task, r.seed, "smoke",
+                                  config.deep_update(s.overrides, grid.variants[r.variant]))
+        assert r.cfg.to_dict() == expected.to_dict()
+        assert r.hash == expected.config_hash() == r.cfg.config_hash()
+        assert r.epochs == expected.epochs
+    long = next(r for r in runs if r.variant == "long")
+    assert (long.cfg.horizon.horizon, long.cfg.horizon.n_action_steps, long.cfg.horizon.n_obs_steps) == (16, 8, 2)
+
+
+def test_grids_shipped_with_the_project():
+    assert sweep.available_grids() == ["epsilon", "horizon", "loss"]
+    eps = sweep.load_grid("epsilon")
+    assert [v["objective"]["epsilon"] for v in eps.variants.values()] == [0.005, 0.01, 0.001, 0.0005, 0.0001]
+    assert eps.methods == ["omp-dde"]
+    horizon = sweep.load_grid("horizon")
+    assert {k: (v["horizon"]["horizon"], v["horizon"]["n_action_steps"]) for k, v in horizon.variants.items()} == \
+        {"short": (4, 3), "medium": (8, 4), "long": (16, 8)}
+
+
+@pytest.mark.parametrize("kw, needle", [
+    ({"grid": "losses"}, "unknown grid 'losses'; allowed: epsilon, horizon, loss"),
+    ({"grid": "epsilon"}, "grid 'epsilon' does not apply to method 'mp1'"),
+    ({"grid": "loss", "methods": ["omp-dde"], "overrides": {"objective": {"lambda_da": 0.5}}},
+     "--set objective.lambda_da clashes with grid 'loss'"),
+    ({"methods": ["omp-xyz"]}, "unknown method 'omp-xyz'"),
+    ({"tasks": ["metaworld-nope"]}, "unknown task 'metaworld-nope'"),
+    ({"tasks": None, "suite": "metaworld-hardest"}, "unknown suite 'metaworld-hardest'"),
+    ({"tasks": ["metaworld-reach"], "suite": "metaworld-hard"}, "'metaworld-reach' is not in suite 'metaworld-hard'"),
+    ({"seeds": []}, "at least one seed"),
+    ({"experiment": "../elsewhere"}, "not a plain folder name"),
+    ({"overrides": {"train": {"epochz": 1}}}, "epochz"),
+])
+def test_bad_sweeps_are_user_errors(tmp_path, kw, needle):
+    with pytest.raises(UserError) as err:
+        sweep.plan(spec(tmp_path, **kw))
+    assert needle in str(err.value)
+
+
+def test_bad_grid_files_are_user_errors(tmp_path, monkeypatch):
+    monkeypatch.setattr(sweep, "GRIDS_DIR", tmp_path)
+    (tmp_path / "g1.yaml").write_text("variants: {-L_DA: {objective: {lambda_da: 0}}}\n")
+    (tmp_path / "g2.yaml").write_text("variant: {a: {}}\n")
+    (tmp_path / "g3.yaml").write_text("variants: {a: 3}\n")
+    for name, needle in (("g1", "not a plain folder name"), ("g2", "unknown key"), ("g3", "must map to config")):
+        with pytest.raises(UserError, match=needle):
+            sweep.load_grid(name)
+
+
+def test_dry_run_of_the_full_paper_sweep_is_cheap(tmp_path):
+    """37 tasks x 6 methods x 3 seeds planned without torch or a simulator, in well under 2 s."""
+    args = ["run", "--suite", "paper", "--methods", "all", "--seeds", "0,10,20", "--dry-run", "--results",
+            str(tmp_path / "runs")]
+    first = cli(*args)  # the first plan after a code change resolves (imports torch) and memoises
+    assert first.returncode == 0, first.stderr
+    before = resource.getrusage(resource.RUSAGE_CHILDREN)
+    t0 = time.perf_counter()
+    res = cli(*args)
+    wall = time.perf_counter() - t0
+    after = resource.getrusage(resource.RUSAGE_CHILDREN)
+    cpu = (after.ru_utime - before.ru_utime) + (after.ru_stime - before.ru_stime)
+    assert res.returncode == 0, res.stderr
+    said = " ".join(res.stdout.split())
+    assert "666 runs" in said and "666 to run" in said, said[-500:]
+    assert "metaworld-plate-slide-back-side" in res.stdout and "adroit-hammer" in res.stdout
+    print(f"dry run of 666 runs: {wall:.2f} s wall, {cpu:.2f} s CPU")
+    assert cpu < 2.0, f"dry run took {cpu:.2f} s of CPU"
+    assert not (tmp_path / "runs").exists()  # a dry run writes nothing
+    probe = subprocess.run([sys.executable, "-c", (
+        "import sys; from omp_bench import sweep; "
+        "r = sweep.plan(sweep.SweepSpec(methods=['omp-jvp','omp-dde','mp1','flowpolicy','dp3','simple-dp3'], "
+        "seeds=[0, 10, 20], suite='paper')); "
+        "print(len(r), 'torch' in sys.modules, 'metaworld' in sys.modules, 'mujoco' in sys.modules)")],
+        capture_output=True, text=True, timeout=60)
+    assert probe.stdout.split() == ["666", "False", "False", "False"], probe.stderr
+
+
+# -- what a sweep does with existing folders ------------------------------------------------------------------
+def test_actions_skip_done_resume_unfinished_refuse_another_config(tmp_path):
+    runs = sweep.plan(spec(tmp_path))
+    assert [sweep.action_of(r)[0] for r in runs] == ["run"] * 4
+    for r in runs:
+        sweep.write_config(r)
+    store.write_status(runs[0].dir, state="done")
+    (runs[1].dir / "checkpoints").mkdir()
+    (runs[1].dir / "checkpoints" / "latest.pt").write_bytes(b"")
+    store.write_status(runs[1].dir, state="failed", error="boom")
+    assert [sweep.action_of(r)[0] for r in runs] == ["skip", "resume", "run", "run"]
+    other = sweep.plan(spec(tmp_path, overrides={"train": {"epochs": 3}}))
+    action, message = sweep.action_of(other[0])
+    assert action == "conflict"
+    assert str(other[0].dir) in message and runs[0].hash in message and other[0].hash in message
+
+
+def test_written_config_is_the_one_train_reads_and_accepts(tmp_path):
+    from omp_bench import train
+
+    run = sweep.plan(spec(tmp_path))[0]
+    sweep.write_config(run)
+    assert train.config_of(run.dir).config_hash() == run.hash
+    train.prepare_run_dir(run.cfg, run.dir)  # the worker's check: same config, no error
+
+
+def test_status_lists_planned_runs_and_refuses_unknown_experiments(tmp_path):
+    runs = sweep.plan(spec(tmp_path))
+    s = spec(tmp_path)
+    sweep.write_ledger(tmp_path / "runs" / "exp", runs, {runs[3].rel: "holds a different config"}, s)
+    for r in runs[:3]:
+        sweep.write_config(r)
+    store.write_status(runs[0].dir, state="done", epoch=2, epochs=2, best_success=0.5)
+    store.write_status(runs[1].dir, state="running", epoch=1, epochs=2, pid=os.getpid(), host=socket.gethostname(),
+                       started=time.time() - 10, start_epoch=0, last_success=0.25)
+    store.write_status(runs[2].dir, state="running", epoch=1, epochs=2, pid=2 ** 22 + 12345,  # no such process
+                       host=socket.gethostname())
+    states = {s.rel: s for s in progress.collect(tmp_path / "runs")["exp"]}
+    assert [states[r.rel].state for r in runs] == ["done", "running", "stopped", "conflict"]
+    assert states[runs[1].rel].rate == pytest.approx(0.1, rel=0.2)
+    # left: 1 epoch of the running run, 1 of the stopped one; the conflict is not waited for
+    assert progress.eta_seconds(list(states.values())) == pytest.approx(20, rel=0.2)
+    res = cli("status", "--results", str(tmp_path / "runs"), "--experiment", "exp")
+    assert res.returncode == 0, res.stderr
+    assert runs[1].rel in res.stdout and "25%" in res.stdout and "holds a different config" in res.stdout
+    bad = cli("status", "--results", str(tmp_path / "runs"), "--experiment", "nope")
+    assert bad.returncode == 2 and "unknown experiment 'nope'" in bad.stderr and "exp" in bad.stderr
+    assert len(bad.stderr.strip().splitlines()) == 1
+
+
+def test_live_view_redraws_in_a_terminal_and_prints_lines_in_a_log(tmp_path):
+    import io
+
+    from rich.console import Console
+
+    runs = sweep.plan(spec(tmp_path))
+    for r in runs:
+        sweep.write_config(r)
+    store.write_status(runs[0].dir, state="done", epoch=2, epochs=2, best_success=1.0)
+    store.write_status(runs[1].dir, state="failed", error="boom")  # retried by this sweep: shown as queued
+    by_dir = {r.dir: (r.rel, 2) for r in runs}
+    todo = {r.dir for r in runs[1:]}
+    out = io.StringIO()
+    with progress.LiveProgress("exp", by_dir, todo, Console(file=out, force_terminal=True, width=150)) as live:
+        assert [s.state for s in live.snapshot()] == ["done", "queued", "queued", "queued"]
+        store.write_status(runs[1].dir, state="running", epoch=1, epochs=2, last_success=0.5, error=None)
+        live.update({runs[1].dir})
+    text = out.getvalue()
+    assert runs[1].rel in text and "1/2" in text and "50%" in text and "running" in text
+    log = io.StringIO()
+    with progress.LiveProgress("exp", by_dir, todo, Console(file=log, force_terminal=False)) as live:
+        store.write_status(runs[1].dir, state="done", epoch=2, epochs=2, best_success=0.5)
+        live.update(set(), [runs[1].dir])
+    assert log.getvalue().strip() == f"[1/3] done {runs[1].rel} (best 50%)"
+
+
+def test_tensorboard_logging_writes_event_files(tmp_path):
+    pytest.importorskip("tensorboard")
+    from omp_bench.worker import TensorBoardEvents
+
+    events = TensorBoardEvents(tmp_path)
+    events("epoch", epoch=1, loss=0.5)
+    events("eval", epoch=1, success=0.25)
+    events.close()
+    assert list((tmp_path / "tensorboard").glob("events.out.tfevents.*"))
+
+
+def test_tensorboard_without_the_package_is_a_clear_error(tmp_path):
+    import importlib.util
+
+    if importlib.util.find_spec("tensorboard") is not None:
+        pytest.skip("tensorboard is installed here")
+    res = cli("run", "--tasks", "metaworld-reach", "--methods", "mp1", "--seeds", "0", "--profile", "smoke",
+              "--results", str(tmp_path), "--tensorboard")
+    assert res.returncode == 2 and "pip install 'omp-bench[tensorboard]'" in res.stderr, res.stderr
+    assert not list(tmp_path.rglob("status.json"))
+
+
+# -- real sweeps ----------------------------------------------------------------------------------------------
+SMOKE = ["--tasks", "metaworld-drawer-close,metaworld-door-close", "--methods", "omp-dde,mp1", "--seeds", "0,1",
+         "--profile", "smoke", "--set", "train.epochs=1", "--set", "eval.episodes=1", "--workers", "2",
+         "--experiment", "smoke"]
+
+
+def start(*args):
+    return subprocess.Popen([sys.executable, "-m", "omp_bench.cli", *args], stdout=subprocess.PIPE,
+                            stderr=subprocess.STDOUT, text=True)
+
+
+def statuses(exp: Path) -> dict[str, dict]:
+    return {p.parent.relative_to(exp).as_posix(): json.loads(p.read_text()) for p in exp.rglob("status.json")}
+
+
+def wait_for(pred, proc, timeout):
+    deadline = time.time() + timeout
+    while time.time() < deadline:
+        value = pred()
+        if value:
+            return value
+        if proc.poll() is not None:
+            pytest.fail(f"the sweep ended early (rc {proc.returncode}):\n{proc.stdout.read()}")
+        time.sleep(0.3)
+    proc.kill()
+    pytest.fail("timed out waiting")
+
+
+def epochs_of(run_dir: Path) -> list[int]:
+    return [r["epoch"] for r in store.read_jsonl(run_dir / "eval.jsonl")]
+
+
+@pytest.mark.slow
+def test_smoke_sweep_stopped_and_killed_then_rerun_does_only_the_missing_work(tmp_path, smoke_dataset):
+    results = tmp_path / "runs"
+    exp = results / "smoke"
+    args = ["run", *SMOKE, "--results", str(results)]
+
+    # 1. Ctrl-C of the sweep (SIGINT to the parent only) while runs are in flight
+    proc = start(*args)
+    wait_for(lambda: sum(s.get("state") == "done" for s in statuses(exp).values()) >= 2 and
+             any(s.get("state") == "running" for s in statuses(exp).values()), proc, 150)
+    proc.send_signal(signal.SIGINT)
+    out, _ = proc.communicate(timeout=90)
+    assert proc.returncode == 130, out
+    after_stop = statuses(exp)
+    assert "running" not in {s["state"] for s in after_stop.values()}, after_stop
+    assert "stopped" in {s["state"] for s in after_stop.values()}, after_stop
+    done_first = {rel for rel, s in after_stop.items() if s["state"] == "done"}
+    logs_first = {rel: (exp / rel / "eval.jsonl").read_bytes() for rel in done_first}
+
+    # 2. rerun, and kill -9 one worker after its first checkpoint: the sweep records it and carries on
+    proc = start(*args)
+
+    def a_checkpointed_running_run():
+        for rel, s in statuses(exp).items():
+            if rel not in done_first and s.get("state") == "running" and s.get("pid") and \
+                    (exp / rel / "checkpoints" / "latest.pt").exists():
+                return rel, s["pid"]
+
+    killed, pid = wait_for(a_checkpointed_running_run, proc, 150)
+    os.kill(pid, signal.SIGKILL)
+    out, _ = proc.communicate(timeout=240)
+    assert proc.returncode == 1, out
+    final = statuses(exp)
+    assert final[killed]["state"] == "failed" and "SIGKILL" in final[killed]["error"], final[killed]
+    assert all(s["state"] == "done" for rel, s in final.items() if rel != killed), final
+    assert f"{killed}: worker killed by SIGKILL" in " ".join(out.split()), out
+
+    # 3. rerun: only the killed run is left, and it resumes from its checkpoint
+    res = cli(*args, timeout=180)
+    assert res.returncode == 0, res.stdout + res.stderr
+    said = " ".join(res.stdout.split())
+    assert "8 runs" in said and "1 to resume" in said and "7 done (skipped)" in said, said
+    assert f"[1/1] done {killed}" in said
+    for rel, s in statuses(exp).items():
+        assert s["state"] == "done", (rel, s)
+        assert epochs_of(exp / rel) == [0, 1], rel  # no evaluation repeated or lost
+        assert json.loads((exp / rel / "environment.json").read_text())["torch_threads"] == 1
+    assert len(statuses(exp)) == 8
+    for rel, log in logs_first.items():  # finished runs were not touched again
+        assert (exp / rel / "eval.jsonl").read_bytes() == log
+
+    # 4. the same folders under another config are refused, with the reason, and left alone
+    before = (exp / "mp1/metaworld-door-close/seed0/config.yaml").read_text()
+    res = cli("run", "--tasks", "metaworld-door-close", "--methods", "mp1", "--seeds", "0", "--profile", "smoke",
+              "--set", "train.epochs=3", "--results", str(results), "--experiment", "smoke")
+    assert res.returncode == 1
+    assert "holds a different config" in " ".join(res.stdout.split())
+    assert (exp / "mp1/metaworld-door-close/seed0/config.yaml").read_text() == before
+    res = cli("status", "--results", str(results))
+    assert res.returncode == 0 and "conflict" in res.stdout
+
+
+@pytest.mark.slow
+def test_failed_runs_are_recorded_and_do_not_stop_the_sweep(tmp_path):
+    results = tmp_path / "runs"
+    res = cli("run", "--tasks", "metaworld-drawer-close,metaworld-reach", "--methods", "mp1", "--seeds", "0",
+              "--profile", "smoke", "--set", f"data.dataset={tmp_path}/missing.zarr", "--workers", "1",
+              "--results", str(results), "--experiment", "broken", timeout=150)
+    assert res.returncode == 1, res.stdout + res.stderr
+    st = statuses(results / "broken")
+    assert len(st) == 2 and all(s["state"] == "failed" and "missing dataset" in s["error"] for s in st.values())
+    assert "Traceback" in (results / "broken/mp1/metaworld-reach/seed0/error.log").read_text()
+    assert "0 done, 2 failed" in " ".join(res.stdout.split())
+
+
+@pytest.mark.slow
+def test_reevaluation_of_best_and_last_checkpoints_on_fresh_seeds(tmp_path, smoke_dataset):
+    from omp_bench import reeval, train
+
+    cfg = config.resolve("mp1", "metaworld-drawer-close", 3, "smoke",
+                         {"train": {"epochs": 2}, "eval": {"episodes": 1}})
+    run_dir = tmp_path / "run"
+    train.run(cfg, run_dir, show_progress=False)
+    trained_seeds = {s for r in store.read_jsonl(run_dir / "eval.jsonl") for s in r["seeds"]}
+    res = cli("eval", "--run", str(run_dir), "--episodes", "2", "--checkpoint", "last")
+    assert res.returncode == 0, res.stderr
+    last = json.loads((run_dir / "reeval-last.json").read_text())
+    assert last["episodes"] == len(last["seeds"]) == len(last["per_episode"]) == 2
+    assert not trained_seeds & set(last["seeds"])
+    assert last["checkpoint_epoch"] == 2 and last["config_hash"] == cfg.config_hash()
+    assert last["environment"]["device"] == "cpu" and last["environment"]["versions"]["torch"]
+    assert last["success_rate"] == sum(last["per_episode"]) / 2
+    # the rebuilt "last" policy is the EMA model the run exported at its end; "best" is best.pt's
+    from safetensors.torch import load_file
+
+    _, policy, _ = reeval.load_checkpoint_policy(run_dir, "last", "cpu")
+    exported = load_file(str(run_dir / "export" / "model.safetensors"))
+    assert set(policy.state_dict()) == set(exported)
+    assert all(torch_equal(policy.state_dict()[k], exported[k]) for k in exported)
+    best = reeval.reevaluate(run_dir, episodes=1, checkpoint="best")
+    assert best["seeds"] == last["seeds"][:1]  # fixed seeds: any two re-evaluations are comparable
+    assert best["checkpoint_epoch"] == torch_load_epoch(run_dir / "checkpoints" / "best.pt")
+    with pytest.raises(UserError, match="unknown checkpoint 'middle'"):
+        reeval.reevaluate(run_dir, checkpoint="middle")
+    with pytest.raises(UserError, match="no checkpoints/best.pt"):
+        (run_dir / "checkpoints" / "best.pt").unlink()
+        reeval.reevaluate(run_dir, checkpoint="best")
+
+
+def torch_equal(a, b):
+    import torch
+
+    return torch.equal(a, b)
+
+
+def torch_load_epoch(path):
+    import torch
+
+    return torch.load(path, map_location="cpu", weights_only=True)["epoch"]
