@@ -26,9 +26,19 @@ $(VENV)/.installed: pyproject.toml
 	$(BIN)/pip install -q -e ".[dev]"
 	touch $@
 
+# A real small benchmark job (about 6-8 minutes on a 2-core CPU after set-up): expert demos on Meta-World
+# drawer-close, OMP-DDE trained with the quick profile for 25 epochs, evaluated on 20 seeded episodes.
 demo: install
-	$(BIN)/omp-bench train --method omp-dde --task metaworld-drawer-close --profile smoke \
-	  --out results/runs/demo/omp-dde/metaworld-drawer-close/seed0
+	$(BIN)/omp-bench run --tasks metaworld-drawer-close --methods omp-dde --seeds 0 --profile quick \
+	  --set train.epochs=25 --experiment demo
+	$(BIN)/omp-bench table --experiment demo --per-task
+
+# Both profilers and the train-step comparison on small settings -> results/bench/*.md
+bench: install
+	$(BIN)/omp-bench profile-memory --methods omp-jvp,omp-dde,mp1 --task adroit-hammer --horizons 4,16 \
+	  --points 512,1024 --batch 16 --profile quick --out results/bench/memory.json
+	$(BIN)/omp-bench profile-latency --methods all --profile quick --calls 30 --out results/bench/latency.json
+	$(BIN)/omp-bench profile-train-step --profiles quick --batch 64 --points 256 --out results/bench/train_step.md
 
 test: install
 	$(BIN)/python -m pytest -q

@@ -42,18 +42,21 @@ class MeanFlowSettings:
     # inference
     sample_steps: int = 1
 
+    def __post_init__(self):  # at config resolution, so a bad value is a one-line error before anything runs
+        from .errors import UserError
+
+        for name, allowed in (("derivative", ("jvp", "dde")), ("jvp_mode", ("forward", "mp1")),
+                              ("dde_tangent", ("v_hat", "v")), ("adaptive_reduce", ("mean", "sum")),
+                              ("disp_norm", ("max", "dim")), ("da_reduce", ("chunk", "step"))):
+            if getattr(self, name) not in allowed:
+                raise UserError(f"unknown objective.{name} {getattr(self, name)!r}; allowed: {', '.join(allowed)}")
+        if self.sample_steps < 1:
+            raise UserError(f"objective.sample_steps must be >= 1, got {self.sample_steps}")
+
 
 class MeanFlow(Objective):
     Settings = MeanFlowSettings
     uses_r = True
-
-    def __init__(self, settings: MeanFlowSettings):
-        super().__init__(settings)
-        for name, value, allowed in (("derivative", settings.derivative, ("jvp", "dde")),
-                                     ("jvp_mode", settings.jvp_mode, ("forward", "mp1")),
-                                     ("dde_tangent", settings.dde_tangent, ("v_hat", "v"))):
-            if value not in allowed:
-                raise ValueError(f"unknown {name} {value!r}; allowed: {', '.join(allowed)}")
 
     @property
     def nfe(self) -> int:

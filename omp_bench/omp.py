@@ -13,7 +13,7 @@ from .meanflow import MeanFlow, MeanFlowSettings
 @dataclass
 class OMPSettings(MeanFlowSettings):
     # The paper gives no lambda_DA. 1.0 keeps DA's gradient (about tan(angle/2)/||u||) a modest fraction of the
-    # adaptive MSE's (about 2/sqrt(D)); docs/objectives.md gives the reasoning and the sweep {0.1, 0.5, 1, 2}.
+    # adaptive MSE's (about 2/sqrt(D)); docs/methods.md gives the reasoning and the sweep {0.1, 0.5, 1, 2}.
     lambda_da: float = 1.0
 
 

@@ -1,0 +1,89 @@
+"""DP3 (Ze et al. 2024): DDIM diffusion as DP3 codes it, with diffusers' DDIMScheduler. Simple DP3 is the same
+objective with the smaller UNet (the registry's network defaults).
+
+Training (dp3.py compute_loss): k ~ U{0..T-1}, x_k = sqrt(abar_k) x + sqrt(1 - abar_k) e (scheduler.add_noise),
+the UNet predicts the clean chunk x (prediction_type 'sample') from (x_k, k), MSE over every step.
+Inference: deterministic DDIM (eta 0) over `inference_steps` timesteps; NFE = inference_steps (reference 10).
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+import torch.nn.functional as F
+
+from omp_bench.errors import UserError
+from omp_bench.objective import Objective
+
+SPACINGS = ("leading", "trailing", "linspace")
+PREDICTIONS = ("sample", "epsilon")
+
+
+@dataclass
+class DP3Settings:
+    num_train_timesteps: int = 100
+    beta_start: float = 1e-4  # unused by squaredcos_cap_v2, kept as DP3's yaml gives it
+    beta_end: float = 0.02
+    beta_schedule: str = "squaredcos_cap_v2"
+    clip_sample: bool = True
+    set_alpha_to_one: bool = True
+    steps_offset: int = 0
+    prediction_type: str = "sample"  # sample (DP3: the net predicts x_0) | epsilon
+    inference_steps: int = 10
+    # diffusers' spacing of the inference timesteps. 'leading' (the reference) gives 90, 80, ..., 0 for 10 steps,
+    # but the single timestep 0 for 1 step (so does 'linspace'); a one-step DP3 needs 'trailing' (timestep 99).
+    timestep_spacing: str = "leading"
+
+    def __post_init__(self):
+        if self.timestep_spacing not in SPACINGS:
+            raise UserError(f"unknown dp3 timestep_spacing {self.timestep_spacing!r}; allowed: {', '.join(SPACINGS)}")
+        if self.prediction_type not in PREDICTIONS:
+            raise UserError(f"unknown dp3 prediction_type {self.prediction_type!r}; "
+                            f"allowed: {', '.join(PREDICTIONS)}")
+        if not 1 <= self.inference_steps <= self.num_train_timesteps:
+            raise UserError(f"dp3 inference_steps {self.inference_steps!r} must lie in 1..{self.num_train_timesteps}")
+        if self.timestep_spacing != "trailing" and self.inference_steps == 1:
+            raise UserError(f"dp3 inference_steps 1 with timestep_spacing {self.timestep_spacing!r} would denoise "
+                            f"only at timestep 0 (never from noise); set objective.timestep_spacing=trailing")
+
+
+class DP3(Objective):
+    Settings = DP3Settings
+    uses_r = False
+
+    def __init__(self, settings: DP3Settings):
+        super().__init__(settings)
+        from diffusers import DDIMScheduler
+
+        s = settings
+        # This objective's own scheduler: set_timesteps mutates it, so it is never shared between objectives.
+        self.scheduler = DDIMScheduler(num_train_timesteps=s.num_train_timesteps, beta_start=s.beta_start,
+                                       beta_end=s.beta_end, beta_schedule=s.beta_schedule, clip_sample=s.clip_sample,
+                                       set_alpha_to_one=s.set_alpha_to_one, steps_offset=s.steps_offset,
+                                       prediction_type=s.prediction_type, timestep_spacing=s.timestep_spacing)
+        self.scheduler.set_timesteps(s.inference_steps)
+
+    @property
+    def nfe(self) -> int:
+        return self.s.inference_steps
+
+    def loss(self, net, x, cond):
+        noise = torch.randn_like(x)
+        k = torch.randint(0, self.s.num_train_timesteps, (x.shape[0],), device=x.device)
+        x_k = self.scheduler.add_noise(x, noise, k)
+        pred = net(x_k, k, cond)
+        target = x if self.s.prediction_type == "sample" else noise
+        loss = F.mse_loss(pred, target)
+        return loss, {"loss": loss.item()}
+
+    @torch.no_grad()
+    def sample(self, net, noise, cond):
+        sched = self.scheduler
+        sched.set_timesteps(self.s.inference_steps)  # per call: step() reads the count set here
+        # add_noise moves alphas_cumprod to the training device; sampling may run elsewhere (CPU evaluation)
+        sched.alphas_cumprod = sched.alphas_cumprod.to(noise.device)
+        z = noise
+        for k in sched.timesteps:
+            pred = net(z, k.to(z.device).expand(z.shape[0]), cond)
+            z = sched.step(pred, k, z).prev_sample
+        return z
