@@ -74,27 +74,39 @@ def _print_curve(evals: list[dict]) -> None:
 
 @app.command()
 def demos(task: Optional[str] = typer.Option(None, help="One task, e.g. metaworld-reach."),
-          episodes: int = typer.Option(10, help="Accepted episodes to keep."),
-          points: int = typer.Option(1024, help="Points per stored cloud."),
-          seed: int = typer.Option(0, help="Seed of the first episode."),
-          out: Optional[Path] = typer.Option(None, help="Write here instead of the cache.")):
+          suite: Optional[str] = typer.Option(None, help="Every task of a suite, e.g. paper."),
+          profile: str = typer.Option("paper", help="Profile whose demo settings are used (as `train` would)."),
+          episodes: Optional[int] = typer.Option(None, help="Accepted episodes per task (default: the profile's)."),
+          workers: int = typer.Option(2, help="Tasks generated in parallel processes."),
+          set_: Optional[List[str]] = typer.Option(None, "--set", help="Override a setting: section.key=value."),
+          out: Optional[Path] = typer.Option(None, help="With --task: write here instead of the cache.")):
     """Generate (or find cached) expert demonstrations in the reference zarr layout."""
+    import time
+
+    from . import config, suites
     from .data import demos as demos_mod
 
-    if task is None:
-        raise UserError("give --task (e.g. metaworld-reach)")
-    settings = demos_mod.DemoSettings(task=task, episodes=episodes, points=points, seed=seed)
-    from . import tasks
-
-    tasks.get(task)
-    with console.status(f"rolling out the expert on {task} ..."):
-        if out is not None:
-            info = demos_mod.generate(settings, out)
-            path = out
-        else:
-            path = demos_mod.ensure(settings)
-            info = None
-    console.print(f"dataset: [bold]{path}[/]" + (f" (seeds {info['episode_seeds']})" if info else ""))
+    if (task is None) == (suite is None):
+        raise UserError("give exactly one of --task (e.g. metaworld-reach) or --suite (e.g. paper)")
+    names = [task] if task else suites.load_suite(suite).tasks
+    overrides = config.parse_set(set_)
+    if episodes is not None:
+        overrides = config.deep_update(overrides, {"data": {"demos": episodes}})
+    settings = [demos_mod.DemoSettings.from_run(config.resolve("omp-dde", t, 0, profile, overrides)) for t in names]
+    t0 = time.time()
+    if out is not None:
+        if suite:
+            raise UserError("--out goes with --task only")
+        info = demos_mod.generate(settings[0], out)
+        console.print(f"dataset: [bold]{out}[/] (seeds {info['episode_seeds']})")
+        return
+    paths = demos_mod.ensure_many(settings, workers=workers)
+    table = Table(title=f"expert demonstrations ({time.time() - t0:.0f} s, {workers} workers)")
+    table.add_column("task")
+    table.add_column("dataset")
+    for s_, p in zip(settings, paths):
+        table.add_row(s_.task, str(p))
+    console.print(table)
 
 
 @list_app.command("methods")

@@ -98,7 +98,8 @@ def generate(settings: DemoSettings, out: Path, progress=None) -> dict:
     arrays = {k: np.concatenate([e[k] for e in episodes]) for k in episodes[0]}
     ends = np.cumsum([len(e["action"]) for e in episodes]).astype(np.int64)
     write_dataset(out, arrays, ends)
-    info = {"settings": settings.__dict__, "episode_seeds": seeds, "rejected_seeds": rejected}
+    info = {"settings": settings.__dict__, "episode_seeds": seeds, "rejected_seeds": rejected,
+            "generated_by_pid": os.getpid()}
     import zarr
 
     root = zarr.open_group(str(out), mode="a", zarr_format=2)
@@ -132,3 +133,29 @@ def dataset_for_run(cfg, progress=None) -> Path:
         read_dataset(path)  # fails early with a one-line error if missing or corrupt
         return path
     return ensure(DemoSettings.from_run(cfg), progress)
+
+
+def _ensure_in_worker(settings: DemoSettings) -> str:
+    import torch
+
+    torch.set_num_threads(1)  # one core per worker: oversubscribed threads were measured 10x slower
+    return str(ensure(settings))
+
+
+def ensure_many(settings: list[DemoSettings], workers: int = 2, show_progress: bool = True) -> list[Path]:
+    """Datasets for several tasks, generated in parallel processes (cached ones are returned at once)."""
+    from concurrent.futures import ProcessPoolExecutor, as_completed
+
+    from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
+
+    todo = [s for s in settings if not s.path().exists()]
+    if todo:
+        with Progress(TextColumn("expert demos"), BarColumn(), MofNCompleteColumn(), TextColumn("{task.fields[last]}"),
+                      TimeElapsedColumn(), disable=not show_progress) as progress:
+            bar = progress.add_task("demos", total=len(todo), last="")
+            with ProcessPoolExecutor(max_workers=max(1, workers)) as pool:
+                futures = {pool.submit(_ensure_in_worker, s): s for s in todo}
+                for fut in as_completed(futures):
+                    fut.result()  # re-raises a worker's UserError in this process
+                    progress.update(bar, advance=1, last=futures[fut].task)
+    return [s.path() for s in settings]
