@@ -114,7 +114,8 @@ def run(cfg: RunConfig, run_dir: Path, show_progress: bool = True, on_event=None
             if (epoch % cfg.train.eval_every == 0 or epoch == epochs) and epoch > last_eval:
                 ema_policy = ema.sync(policy)
                 seeds = episode_seeds(cfg, cfg.eval.episodes, offset=0)  # the same seeds at every evaluation: comparable across epochs
-                rec = {"epoch": epoch, "step": step, **evaluator.evaluate(ema_policy, seeds)}
+                rec = {"epoch": epoch, "step": step, "time": round(time.time(), 1),
+                       **evaluator.evaluate(ema_policy, seeds)}
                 store.append_jsonl(run_dir / "eval.jsonl", rec)
                 last_eval, last_success = epoch, rec["success_rate"]
                 if rec["success_rate"] > best:
@@ -130,7 +131,8 @@ def run(cfg: RunConfig, run_dir: Path, show_progress: bool = True, on_event=None
             store.write_status(run_dir, epoch=epoch, epochs=epochs, last_success=last_success, best_success=best)
             if epoch >= epochs:
                 break
-            t0 = time.time()
+            t0 = t_log = time.time()  # evaluation time is not counted in a step
+            steps_since_log = 0
             for batch in ds.epoch(cfg.train.batch_size, gen, cfg.train.steps_per_epoch):
                 batch = _to(batch, device)
                 loss, metrics = policy.compute_loss(batch)
@@ -141,9 +143,13 @@ def run(cfg: RunConfig, run_dir: Path, show_progress: bool = True, on_event=None
                 scheduler.step()
                 ema.step(policy)
                 step += 1
+                steps_since_log += 1
                 if step % cfg.train.log_every == 0:
-                    store.append_jsonl(run_dir / "train.jsonl", {"step": step, "epoch": epoch,
-                                                                 "lr": scheduler.get_last_lr()[0], **metrics})
+                    now = time.time()
+                    store.append_jsonl(run_dir / "train.jsonl", {
+                        "step": step, "epoch": epoch, "lr": scheduler.get_last_lr()[0], **metrics,
+                        "seconds_per_step": round((now - t_log) / steps_since_log, 4)})  # wall time
+                    t_log, steps_since_log = now, 0
             epoch += 1
             progress.advance(metrics.get("loss"), last_success, (time.time() - t0) / steps_per_epoch)
             say(kind="epoch", epoch=epoch, loss=metrics.get("loss"))
