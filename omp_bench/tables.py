@@ -286,7 +286,9 @@ def _nfe_of_runs(runs: list[RunScore]) -> int:
     return methods.get(cfg.method).build(cfg.objective).nfe
 
 
-AVERAGE_FLAG_TOLERANCE = 0.1  # the paper prints one decimal; recomputing from rounded groups moves it < 0.1
+# Rounding alone moves the recomputed Average by at most ~0.14: groups printed to 0.1 (<= 0.05), the Average
+# printed to 0.1 (<= 0.05), Adroit printed as integers (3 x 0.5 / 37 = 0.04).
+AVERAGE_FLAG_TOLERANCE = 0.15
 
 
 def flagged_averages(rows: list[Row]) -> list[str]:
@@ -320,7 +322,9 @@ def cell_text(cell: Cell, with_paper: bool, fmt: str) -> str:
         if cell.missing_seeds:
             text += "†"
     if with_paper and cell.paper_mean is not None:
-        diff = "" if cell.mean is None else f", {cell.mean - cell.paper_mean:+.1f}"
+        # a difference only where the cell covers the same tasks as the paper's
+        diff = "" if cell.mean is None or cell.tasks_present < cell.tasks_expected \
+            else f", {cell.mean - cell.paper_mean:+.1f}"
         ps = f"{cell.paper_mean:g}{pm}{cell.paper_std:g}" if cell.paper_std is not None else f"{cell.paper_mean:g}"
         text += f" [paper {ps}{diff}]"
     return text
