@@ -31,7 +31,7 @@ $(VENV)/.installed: pyproject.toml
 demo: install
 	$(BIN)/omp-bench run --tasks metaworld-drawer-close --methods omp-dde --seeds 0 --profile quick \
 	  --set train.epochs=25 --experiment demo
-	$(BIN)/omp-bench table --experiment demo --per-task
+	$(BIN)/omp-bench table --experiment demo --per-task --score last
 
 # Both profilers and the train-step comparison on small settings -> results/bench/*.md
 bench: install

@@ -57,13 +57,13 @@ def speed_success(results: Path, latency_json: Path, out: Path, experiment: str 
     rows, _ = tables.build_rows("main", tables.collect(results, experiment, score), with_paper=False)
     plt = pyplot()
     fig, ax = plt.subplots(figsize=(5, 4))
-    for r in rows:
+    shown = [r for r in rows if r.cells["average"].mean is not None and r.method in hz]
+    for i, r in enumerate(shown):
         cell = r.cells["average"]
-        if cell.mean is None or r.method not in hz:
-            continue
         ax.scatter(hz[r.method], cell.mean, s=40 + 40 * (cell.std or 0), alpha=0.7)
-        ax.annotate(f"{r.label} (NFE {r.nfe})", (hz[r.method], cell.mean), fontsize=7, xytext=(4, 4),
-                    textcoords="offset points")
+        # staggered labels: methods with equal NFE sit on top of each other
+        ax.annotate(f"{r.label} (NFE {r.nfe})", (hz[r.method], cell.mean), fontsize=7,
+                    xytext=(6, -12 + 9 * (i % 4)), textcoords="offset points")
     ax.set_xscale("log")
     ax.set_xlabel(f"control frequency (action chunks / s), {lat['header'].get('device')}")
     ax.set_ylabel(f"average success (%), {score}")

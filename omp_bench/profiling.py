@@ -78,14 +78,36 @@ class SavedTensorCounter:
         return torch.autograd.graph.saved_tensors_hooks(self.pack, self.unpack)
 
 
+def _status_kib(field: str) -> int:
+    with open("/proc/self/status") as f:
+        for line in f:
+            if line.startswith(field + ":"):
+                return int(line.split()[1])
+    raise RuntimeError(f"/proc/self/status has no {field}")
+
+
 def rss_peak_bytes() -> int:
-    """The process's peak resident set size so far (Linux reports ru_maxrss in KiB)."""
-    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss * 1024
+    """The process's peak resident set size since the last reset_rss_peak (Linux VmHWM)."""
+    return _status_kib("VmHWM") * 1024
 
 
 def current_rss_bytes() -> int:
-    with open("/proc/self/statm") as f:
-        return int(f.read().split()[1]) * os.sysconf("SC_PAGE_SIZE")
+    return _status_kib("VmRSS") * 1024
+
+
+def reset_rss_peak() -> None:
+    """Return freed heap pages to the OS, then restart the peak (VmHWM) at the current RSS (Linux clear_refs 5),
+    so the next peak measures one window, not the process's history."""
+    import ctypes
+    import gc
+
+    gc.collect()
+    try:
+        ctypes.CDLL("libc.so.6").malloc_trim(0)
+    except (OSError, AttributeError):  # not glibc: the peak may include pooled memory
+        pass
+    with open("/proc/self/clear_refs", "w") as f:
+        f.write("5")
 
 
 @dataclass
@@ -116,13 +138,27 @@ def measure_step_memory(method: str, task: str, horizon: int, points: int, batch
     b = synthetic_batch(cfg, batch, points, device)
     is_cuda = torch.device(device).type == "cuda"
     counter = SavedTensorCounter()
+
+    def step():
+        loss, _ = policy.compute_loss(b)
+        opt.zero_grad(set_to_none=False)
+        loss.backward()
+        opt.step()
+
+    # A warm-up step first allocates the gradients and AdamW's state (3x the weights), which would otherwise be
+    # most of the CPU figure; the measured step then shows what the objective itself needs (activations, saved
+    # tensors, derivative temporaries). On CUDA the peak still includes weights, gradients and optimiser state,
+    # as the paper's table does.
+    step()
     if is_cuda:
         sync(device)
         torch.cuda.reset_peak_memory_stats(device)
+    reset_rss_peak()
     baseline_rss = current_rss_bytes()
     t0 = time.perf_counter()
     with counter.hooks():
         loss, _ = policy.compute_loss(b)
+    opt.zero_grad(set_to_none=False)
     loss.backward()
     opt.step()
     sync(device)

@@ -35,11 +35,14 @@ def test_saved_tensor_counter_sees_a_known_allocation():
     assert counter.bytes == 4_000_000
 
 
-def test_rss_probe_sees_a_known_allocation():
+def test_rss_probe_sees_a_known_allocation_within_its_window():
+    profiling.reset_rss_peak()
     before = profiling.current_rss_bytes()
     big = torch.ones(64 * 2**20 // 4)  # 64 MiB, touched
     assert profiling.rss_peak_bytes() - before >= 60 * 2**20
     del big
+    profiling.reset_rss_peak()  # a new window no longer sees the freed allocation
+    assert profiling.rss_peak_bytes() - profiling.current_rss_bytes() < 16 * 2**20
 
 
 def test_latency_timer_synchronises_around_every_call(monkeypatch):
