@@ -144,6 +144,7 @@ def _ensure_in_worker(settings: DemoSettings) -> str:
 
 def ensure_many(settings: list[DemoSettings], workers: int = 2, show_progress: bool = True) -> list[Path]:
     """Datasets for several tasks, generated in parallel processes (cached ones are returned at once)."""
+    import multiprocessing
     from concurrent.futures import ProcessPoolExecutor, as_completed
 
     from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
@@ -153,7 +154,10 @@ def ensure_many(settings: list[DemoSettings], workers: int = 2, show_progress: b
         with Progress(TextColumn("expert demos"), BarColumn(), MofNCompleteColumn(), TextColumn("{task.fields[last]}"),
                       TimeElapsedColumn(), disable=not show_progress) as progress:
             bar = progress.add_task("demos", total=len(todo), last="")
-            with ProcessPoolExecutor(max_workers=max(1, workers)) as pool:
+            # spawn, not fork: a forked child of a process that already holds torch/OpenMP threads or an EGL
+            # context can deadlock (seen with the test runner after rendering tests)
+            ctx = multiprocessing.get_context("spawn")
+            with ProcessPoolExecutor(max_workers=max(1, workers), mp_context=ctx) as pool:
                 futures = {pool.submit(_ensure_in_worker, s): s for s in todo}
                 for fut in as_completed(futures):
                     fut.result()  # re-raises a worker's UserError in this process
