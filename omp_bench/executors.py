@@ -50,6 +50,13 @@ def worker_command(run_dir: Path, tensorboard: bool) -> list[str]:
     return [sys.executable, "-m", "omp_bench.worker", str(run_dir)] + (["--tensorboard"] if tensorboard else [])
 
 
+def default_stop_signals() -> None:
+    """In a worker, before exec: the default SIGINT disposition. A sweep launched in the background (nohup, a
+    batch script, CI) inherits SIGINT ignored, and so would its workers: the sweep's own stop (SIGINT) would then
+    wait out the grace period and kill them instead of letting them checkpoint and record `stopped`."""
+    signal.signal(signal.SIGINT, signal.SIG_DFL)
+
+
 def worker_env(gpu: str | None) -> dict[str, str]:
     """A worker's environment: one CPU thread for torch/OpenMP, and (on a GPU machine) its own GPU for CUDA and
     for MuJoCo's EGL renderer."""
@@ -98,7 +105,8 @@ class LocalExecutor(Executor):
         with open(run_dir / "worker.log", "ab") as log:
             # a session of its own: a terminal's Ctrl-C reaches the sweep, which stops each worker exactly once
             proc = subprocess.Popen(self.command(run_dir), env=worker_env(gpu), stdout=log,
-                                    stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL, start_new_session=True)
+                                    stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL, start_new_session=True,
+                                    preexec_fn=default_stop_signals)
         self.slots[slot] = (run_dir, proc)
 
     def poll(self) -> list[tuple[Path, int | None]]:
@@ -205,7 +213,8 @@ def _ray_task(run_dir: str, tensorboard: bool) -> int:
     env = worker_env(",".join(gpu_ids) if gpu_ids else None)
     with open(Path(run_dir) / "worker.log", "ab") as log:
         proc = subprocess.Popen(worker_command(Path(run_dir), tensorboard), env=env, stdout=log,
-                                stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL, start_new_session=True)
+                                stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL, start_new_session=True,
+                                preexec_fn=default_stop_signals)
     try:
         return proc.wait()
     except BaseException:  # ray.cancel raises KeyboardInterrupt here

@@ -10,7 +10,7 @@ from pathlib import Path
 
 import pytest
 
-from omp_bench import config, progress, store, sweep
+from omp_bench import executors, config, progress, store, sweep
 from omp_bench.errors import UserError
 
 
@@ -237,8 +237,9 @@ SMOKE = ["--tasks", "metaworld-drawer-close,metaworld-door-close", "--methods", 
 
 
 def start(*args):
+    # default SIGINT in the sweep even when the test runner itself was started in the background (SIGINT ignored)
     return subprocess.Popen([sys.executable, "-m", "omp_bench.cli", *args], stdout=subprocess.PIPE,
-                            stderr=subprocess.STDOUT, text=True)
+                            stderr=subprocess.STDOUT, text=True, preexec_fn=executors.default_stop_signals)
 
 
 def statuses(exp: Path) -> dict[str, dict]:
