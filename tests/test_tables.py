@@ -77,3 +77,16 @@ def test_ablation_variants_map_to_paper_rows(tmp_path):
     rows, _ = tables.build_rows("ablation", tables.collect(tmp_path, "exp"), with_paper=True)
     row = next(r for r in rows if r.method == "omp-dde" and r.variant == "-L_DA")
     assert row.cells["mw_easy"].mean == 50.0 and row.cells["mw_easy"].paper_mean == 86.1
+
+
+def test_epsilon_and_horizon_variants_map_to_paper_rows(tmp_path):
+    make_run(tmp_path, "omp-dde", "metaworld-reach", 0, [0.25], variant="eps-0.001")
+    make_run(tmp_path, "omp-jvp", "metaworld-reach", 0, [0.75], variant="medium")
+    runs = tables.collect(tmp_path, "exp")
+    rows, _ = tables.build_rows("epsilon", [r for r in runs if r.method == "omp-dde"], with_paper=True)
+    row = next(r for r in rows if r.variant == "0.001")
+    assert row.cells["mw_easy"].mean == 25.0 and row.cells["mw_easy"].paper_mean == 87.2
+    assert [r.variant for r in rows][:2] == ["0.005", "0.01"]  # the paper's row order
+    rows, _ = tables.build_rows("horizon", [r for r in runs if r.method == "omp-jvp"], with_paper=True)
+    row = next(r for r in rows if r.method == "omp-jvp" and r.variant == "medium")
+    assert row.cells["mw_easy"].mean == 75.0 and row.cells["mw_easy"].paper_mean == 86.3
