@@ -137,7 +137,7 @@ class AdroitEnv:
         return self._env.data.qpos[HAND_QPOS[self.task]].astype(np.float32)
 
     def observe(self) -> dict[str, np.ndarray]:
-        depth, rgb, _ = self.camera.render(self._env.data, rgb=self.color)
+        depth, rgb = self.camera.render(self._env.data, rgb=self.color)
         obs = {"point_cloud": make_cloud(self.reference_points(depth), rgb, self.crop, self.n_points),
                "agent_pos": self._agent_pos()}
         if self.record:

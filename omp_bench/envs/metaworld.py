@@ -95,8 +95,9 @@ class MetaWorldEnv:
                                e._get_site_pos("leftEndEffector")]).astype(np.float32)
 
     def observe(self) -> dict[str, np.ndarray]:
-        depth, rgb, world = self.camera.render(self._env.data, rgb=self.color)
-        points = world if self.frame == "world" else self.reference_points(depth)
+        depth, rgb = self.camera.render(self._env.data, rgb=self.color)
+        points = (self.camera.world_points(depth, self._env.data) if self.frame == "world"
+                  else self.reference_points(depth))
         obs = {"point_cloud": make_cloud(points, rgb, self.crop, self.n_points),
                "agent_pos": self._agent_pos()}
         if self.record:

@@ -80,8 +80,9 @@ class DepthCamera:
         self.size = size
         self.renderer = mujoco.Renderer(model, size, size)
 
-    def render(self, data: mujoco.MjData, rgb: bool) -> tuple[np.ndarray, np.ndarray | None, np.ndarray]:
-        """-> (depth (H, W) float32 metres, rgb (H, W, 3) uint8 or None, world points (H*W, 3))."""
+    def render(self, data: mujoco.MjData, rgb: bool) -> tuple[np.ndarray, np.ndarray | None]:
+        """-> (depth (H, W) float32 metres, rgb (H, W, 3) uint8 or None). Points are the caller's: each frame
+        convention (world, the references') back-projects differently."""
         r = self.renderer
         r.enable_depth_rendering()
         r.update_scene(data, camera=self.cam_id)
@@ -96,7 +97,7 @@ class DepthCamera:
                          mujoco.mjtRndFlag.mjRND_SKYBOX):
                 r.scene.flags[flag] = False
             image = r.render().copy()
-        return depth, image, self.world_points(depth, data)
+        return depth, image
 
     @property
     def fovy(self) -> float:
