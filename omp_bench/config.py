@@ -165,15 +165,24 @@ def load_yaml(path: Path) -> dict:
     return data
 
 
+def yaml_names(folder: Path) -> list[str]:
+    return sorted(p.stem for p in Path(folder).glob("*.yaml"))
+
+
+def load_named_yaml(folder: Path, kind: str, name: str) -> dict:
+    """folder/<name>.yaml, or the one-line 'unknown <kind>' error listing the names that exist."""
+    path = Path(folder) / f"{name}.yaml"
+    if not path.exists():
+        raise unknown(kind, name, yaml_names(folder))
+    return load_yaml(path)
+
+
 def available_profiles() -> list[str]:
-    return sorted(p.stem for p in PROFILES_DIR.glob("*.yaml"))
+    return yaml_names(PROFILES_DIR)
 
 
 def load_profile(name: str) -> dict:
-    path = PROFILES_DIR / f"{name}.yaml"
-    if not path.exists():
-        raise unknown("profile", name, available_profiles())
-    data = load_yaml(path)
+    data = load_named_yaml(PROFILES_DIR, "profile", name)
     data.pop("description", None)
     return data
 

@@ -130,14 +130,19 @@ def replace_dir(tmp: Path, final: Path) -> None:
 
 
 # -- run folders ----------------------------------------------------------------------------------------------
-def read_status(run_dir: Path) -> dict:
-    p = Path(run_dir) / "status.json"
-    if not p.exists():
+def read_json_or_empty(path: Path) -> dict:
+    """A small state file (status.json, sweep.json): {} when absent or half-written by a killed process."""
+    path = Path(path)
+    if not path.exists():
         return {}
     try:
-        return json.loads(p.read_text())
+        return json.loads(path.read_text())
     except json.JSONDecodeError:
         return {}
+
+
+def read_status(run_dir: Path) -> dict:
+    return read_json_or_empty(Path(run_dir) / "status.json")
 
 
 def write_status(run_dir: Path, **fields: Any) -> None:

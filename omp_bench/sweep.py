@@ -45,14 +45,12 @@ class Grid:
 
 
 def available_grids() -> list[str]:
-    return sorted(p.stem for p in GRIDS_DIR.glob("*.yaml"))
+    return config.yaml_names(GRIDS_DIR)
 
 
 def load_grid(name: str) -> Grid:
-    path = GRIDS_DIR / f"{name}.yaml"
-    if not path.exists():
-        raise unknown("grid", name, available_grids())
-    data = config.load_yaml(path)
+    data = config.load_named_yaml(GRIDS_DIR, "grid", name)
+    path = GRIDS_DIR / f"{name}.yaml"  # for the messages below
     extra = set(data) - {"description", "methods", "variants"}
     if extra:
         raise unknown(f"key in grid {path}", sorted(extra)[0], ["description", "methods", "variants"])
@@ -266,13 +264,7 @@ def write_config(run: Run) -> None:
 
 # -- the ledger (sweep.json) ----------------------------------------------------------------------------------
 def read_ledger(exp_dir: Path) -> dict:
-    path = Path(exp_dir) / LEDGER
-    if not path.exists():
-        return {}
-    try:
-        return json.loads(path.read_text())
-    except json.JSONDecodeError:
-        return {}
+    return store.read_json_or_empty(Path(exp_dir) / LEDGER)
 
 
 def write_ledger(exp_dir: Path, runs: list[Run], conflicts: dict[str, str], spec: SweepSpec) -> None:
