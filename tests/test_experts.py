@@ -16,17 +16,17 @@ DIMS = {"hammer": (46, 26), "door": (39, 28), "pen": (45, 24)}
 
 @pytest.fixture
 def source(tmp_path):
-    """A writable copy of the expert folder (the shared one is read-only)."""
+    """A writable copy of the expert folder (the bundled one belongs to the package)."""
     src = tmp_path / "src"
     src.mkdir()
     for task in experts.TASKS:
-        shutil.copyfile(experts.SHARED_DIR / experts.file_name(task), src / experts.file_name(task))
+        shutil.copyfile(experts.BUNDLED_DIR / experts.file_name(task), src / experts.file_name(task))
     return src
 
 
 @pytest.mark.parametrize("task", experts.TASKS)
 def test_expert_loads_with_the_documented_shapes(task):
-    policy = experts.load_bytes(task, (experts.SHARED_DIR / experts.file_name(task)).read_bytes(), task)
+    policy = experts.load_bytes(task, (experts.BUNDLED_DIR / experts.file_name(task)).read_bytes(), task)
     assert (policy.obs_dim, policy.action_dim) == DIMS[task]
     action = policy(np.zeros(policy.obs_dim))
     assert action.shape == (DIMS[task][1],) and action.dtype == np.float32 and np.isfinite(action).all()
@@ -34,8 +34,8 @@ def test_expert_loads_with_the_documented_shapes(task):
     assert not np.allclose(policy(np.ones(policy.obs_dim)), action)
 
 
-def test_pinned_digests_match_the_shared_sha256sums():
-    listed = dict(reversed(line.split()) for line in (experts.SHARED_DIR / "SHA256SUMS").read_text().splitlines())
+def test_pinned_digests_match_the_bundled_sha256sums():
+    listed = dict(reversed(line.split()) for line in (experts.BUNDLED_DIR / "SHA256SUMS").read_text().splitlines())
     assert {f"{t}-v0.pickle": d for t, d in experts.SHA256.items()} == listed
 
 
@@ -110,11 +110,21 @@ def test_search_path_order_and_a_clear_error(source, tmp_path, monkeypatch):
     assert experts.find("pen") == source / "pen-v0.pickle"
     monkeypatch.delenv(experts.ENV_VAR)
     monkeypatch.setenv("OMP_BENCH_CACHE", str(tmp_path / "empty-cache"))
-    monkeypatch.setattr(experts, "SHARED_DIR", tmp_path / "nowhere")
+    monkeypatch.setattr(experts, "BUNDLED_DIR", tmp_path / "nowhere")
     with pytest.raises(UserError, match="experts install"):
         experts.find("door")
     experts.install(source, tasks=("door",))  # into the (empty) cache: found there next
     assert experts.find("door") == tmp_path / "empty-cache" / "experts" / "door-v0.pickle"
+
+
+def test_a_fresh_clone_finds_the_bundled_experts(tmp_path, monkeypatch):
+    """No environment variable, an empty cache: the copies inside the package are found, and they verify."""
+    monkeypatch.delenv(experts.ENV_VAR, raising=False)
+    monkeypatch.setenv("OMP_BENCH_CACHE", str(tmp_path / "empty-cache"))
+    for task in experts.TASKS:
+        path = experts.find(task)
+        assert path.parent == experts.BUNDLED_DIR and path.is_relative_to(experts.Path(experts.__file__).parent)
+        assert experts.load(task).obs_dim == DIMS[task][0]
 
 
 def test_unknown_expert_task():

@@ -8,12 +8,14 @@ classes on an explicit allow-list (mjrl and torch.nn classes become inert stubs 
 other class is refused with a UserError naming it. mjrl itself is not needed.
 
 Where the files are looked up (first hit wins): $OMP_BENCH_EXPERTS_DIR, the cache (`omp-bench experts install`),
-then `../shared/experts/adroit` beside the project root.
+then the copies that ship inside the package (`omp_bench/envs/dapg/`, Apache-2.0, with their provenance and
+SHA256SUMS), so a fresh clone or an installed wheel needs no network. Download stays a fallback.
 """
 from __future__ import annotations
 
 import collections
 import hashlib
+import importlib.resources
 import io
 import os
 import pickle
@@ -38,7 +40,8 @@ SHA256 = {
     "pen": "061dba4907a76b83139ae5a8d0809faa9774dd028d12ce869036b620bd728740",
 }
 ENV_VAR = "OMP_BENCH_EXPERTS_DIR"
-SHARED_DIR = Path(__file__).resolve().parents[2].parent / "shared" / "experts" / "adroit"
+# The three published files (160 kB) ship as package data beside this module.
+BUNDLED_DIR = Path(str(importlib.resources.files("omp_bench.envs") / "dapg"))
 DOWNLOAD_TIMEOUT_S = 60
 
 
@@ -214,7 +217,7 @@ def search_path() -> list[Path]:
     if os.environ.get(ENV_VAR):
         dirs.append(Path(os.environ[ENV_VAR]).expanduser())
     dirs.append(cache_dir("experts"))
-    dirs.append(SHARED_DIR)
+    dirs.append(BUNDLED_DIR)
     return dirs
 
 
