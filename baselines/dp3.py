@@ -12,8 +12,8 @@ from dataclasses import dataclass
 import torch
 import torch.nn.functional as F
 
-from omp_bench.errors import UserError
-from omp_bench.objective import Objective
+from omp_bench.core.errors import UserError
+from omp_bench.methods.objective import Objective
 
 SPACINGS = ("leading", "trailing", "linspace")
 PREDICTIONS = ("sample", "epsilon")

@@ -13,8 +13,8 @@ from dataclasses import dataclass
 
 import torch
 
-from omp_bench.errors import UserError
-from omp_bench.objective import Objective
+from omp_bench.core.errors import UserError
+from omp_bench.methods.objective import Objective
 
 
 @dataclass

@@ -10,7 +10,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
-from omp_bench.meanflow import MeanFlow, MeanFlowSettings
+from omp_bench.methods.meanflow import MeanFlow, MeanFlowSettings
 
 
 @dataclass

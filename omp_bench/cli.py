@@ -11,7 +11,7 @@ import typer
 from rich.console import Console
 from rich.table import Table
 
-from .errors import UserError
+from omp_bench.core.errors import UserError
 
 os.environ.setdefault("MUJOCO_GL", "egl")
 warnings.filterwarnings("ignore", message="Constant\\(s\\) may be too high")
@@ -43,7 +43,8 @@ def train(method: str = typer.Option(..., help="Method name (omp-bench list meth
           set_: Optional[List[str]] = typer.Option(None, "--set", help="Override a setting: section.key=value."),
           quiet: bool = typer.Option(False, help="No progress bar.")):
     """Train one run (resumes when its folder already has a checkpoint)."""
-    from . import config, train as train_mod
+    from omp_bench.core import config
+    from omp_bench.run import train as train_mod
 
     overrides = config.parse_set(set_)
     if dataset is not None:
@@ -54,7 +55,7 @@ def train(method: str = typer.Option(..., help="Method name (omp-bench list meth
     run_dir = out or default_run_dir(cfg)
     console.print(f"run folder [bold]{run_dir}[/]  config {cfg.config_hash()}  epochs {cfg.epochs}")
     status = train_mod.run(cfg, run_dir, show_progress=not quiet)
-    from .store import read_jsonl
+    from omp_bench.core.store import read_jsonl
 
     evals = read_jsonl(Path(run_dir) / "eval.jsonl")
     _print_curve(evals)
@@ -83,8 +84,9 @@ def demos(task: Optional[str] = typer.Option(None, help="One task, e.g. metaworl
     """Generate (or find cached) expert demonstrations in the reference zarr layout."""
     import time
 
-    from . import config, suites
-    from .data import demos as demos_mod
+    from omp_bench.core import config
+    from omp_bench.sweep import suites
+    from omp_bench.data import demos as demos_mod
 
     if (task is None) == (suite is None):
         raise UserError("give exactly one of --task (e.g. metaworld-reach) or --suite (e.g. paper)")
@@ -112,7 +114,7 @@ def demos(task: Optional[str] = typer.Option(None, help="One task, e.g. metaworl
 @list_app.command("methods")
 def list_methods():
     """The registered methods with their NFE."""
-    from . import methods
+    from omp_bench.methods import registry as methods
 
     table = Table(title="methods")
     for col in ("method", "NFE", "description"):
@@ -125,7 +127,7 @@ def list_methods():
 @list_app.command("tasks")
 def list_tasks():
     """Every task with its family and difficulty group."""
-    from . import tasks
+    from omp_bench.envs import tasks
 
     table = Table(title="tasks")
     for col in ("task", "family", "group", "in paper"):
@@ -136,7 +138,7 @@ def list_tasks():
 
 
 def _methods_arg(value: str) -> list[str]:
-    from . import methods
+    from omp_bench.methods import registry as methods
 
     names = methods.names() if value == "all" else [m.strip() for m in value.split(",") if m.strip()]
     for name in names:
@@ -162,7 +164,10 @@ def profile_memory(methods_: str = typer.Option("omp-jvp,omp-dde,mp1", "--method
                    device: str = typer.Option("auto", help="cuda, cpu, ..."),
                    out: Path = typer.Option(Path("results/bench/memory.json"), help="JSON for `table --memory`.")):
     """Training memory of one step per configuration, each in a fresh subprocess."""
-    from . import envinfo, methods, profiling, tasks
+    from omp_bench.core import stack as envinfo
+    from omp_bench.methods import registry as methods
+    from omp_bench.bench import profiling
+    from omp_bench.envs import tasks
 
     tasks.get(task)
     dev = envinfo.resolve_device(device)
@@ -193,7 +198,7 @@ def profile_memory(methods_: str = typer.Option("omp-jvp,omp-dde,mp1", "--method
     from dataclasses import asdict
 
     md = profiling.markdown(head, [asdict(r) for r in rows], cols)
-    from .store import atomic_write_text
+    from omp_bench.core.store import atomic_write_text
 
     atomic_write_text(out.with_suffix(".md"), md)
     print(md)
@@ -212,8 +217,10 @@ def profile_latency(methods_: str = typer.Option("all", "--methods", help="Metho
     """Time to produce one action chunk at batch 1: median and p90, encoder and sampler, control frequency."""
     from dataclasses import asdict
 
-    from . import envinfo, profiling, tasks
-    from .store import atomic_write_text
+    from omp_bench.core import stack as envinfo
+    from omp_bench.bench import profiling
+    from omp_bench.envs import tasks
+    from omp_bench.core.store import atomic_write_text
 
     tasks.get(task)
     dev = envinfo.resolve_device(device)
@@ -242,8 +249,8 @@ def profile_train_step(method: str = typer.Option("omp-dde", help="Method."),
     """Training-step time with nn.Conv1d against the unfold form, side by side in one process."""
     from dataclasses import asdict
 
-    from . import profiling
-    from .store import atomic_write_text
+    from omp_bench.bench import profiling
+    from omp_bench.core.store import atomic_write_text
 
     rows = []
     for prof in [p.strip() for p in profiles.split(",") if p.strip()]:
@@ -273,8 +280,8 @@ def table(results: Path = typer.Option(Path("results/runs"), help="Results folde
           memory_json: Path = typer.Option(Path("results/bench/memory.json"), help="For --memory."),
           out: Optional[Path] = typer.Option(None, help="Write the table here as well.")):
     """The paper's tables from the results folder's evaluation logs."""
-    from . import tables
-    from .store import atomic_write_text
+    from omp_bench.report import tables
+    from omp_bench.core.store import atomic_write_text
 
     chosen = [k for k, on in (("ablation", ablation), ("epsilon", epsilon), ("horizon", horizon)) if on]
     if len(chosen) + memory + per_task > 1:
@@ -301,15 +308,15 @@ def plot(kind: str = typer.Argument(..., help="curves, speed-success or velocity
                                     "--tasks", help="For velocity: tasks whose demos are plotted."),
          out: Path = typer.Option(Path("results/figures"), help="Output folder.")):
     """Figures: training curves, speed vs success, demonstration velocity magnitudes (PNG + PDF)."""
-    from . import figures
+    from omp_bench.report import figures
 
     if kind == "curves":
         paths = figures.training_curves(results, out, experiment)
     elif kind == "speed-success":
         paths = figures.speed_success(results, latency_json, out, experiment)
     elif kind == "velocity":
-        from . import config
-        from .data.demos import DemoSettings, ensure
+        from omp_bench.core import config
+        from omp_bench.data.demos import DemoSettings, ensure
 
         names = [t.strip() for t in tasks_.split(",") if t.strip()]
         datasets = {}
@@ -327,7 +334,7 @@ def plot(kind: str = typer.Argument(..., help="curves, speed-success or velocity
 @list_app.command("suites")
 def list_suites():
     """The task suites (suites/*.yaml) with their groups and task counts."""
-    from . import suites
+    from omp_bench.sweep import suites
 
     table = Table(title="suites")
     for col in ("suite", "tasks", "groups", "description"):
@@ -347,7 +354,7 @@ def show(task: str = typer.Option(..., help="Task name, e.g. adroit-door (omp-be
          steps: int = typer.Option(0, help="Expert steps taken before the picture."),
          image_size: Optional[int] = typer.Option(None, help="Camera resolution (default: the family's).")):
     """Draw one observation: the camera image beside three views of its point cloud."""
-    from .show import show as show_fn
+    from omp_bench.tools.show import show as show_fn
 
     with console.status(f"rendering {task} ..."):
         path = show_fn(task, out, seed=seed, points=points, steps=steps, image_size=image_size)
@@ -358,7 +365,7 @@ def show(task: str = typer.Option(..., help="Task name, e.g. adroit-door (omp-be
 def experts_install(from_: Optional[Path] = typer.Option(None, "--from", help="Copy from this folder instead of "
                                                          "downloading (it holds <task>-v0.pickle files).")):
     """Install the DAPG Adroit experts into the cache, checking their pinned SHA-256 before anything is written."""
-    from .envs import experts
+    from omp_bench.envs import experts
 
     where = str(from_) if from_ else f"{experts.REPOSITORY}@{experts.COMMIT[:7]}"
     with console.status(f"installing the DAPG experts from {where} ..."):
@@ -377,7 +384,8 @@ def experts_report(episodes: int = typer.Option(5, help="Seeded episodes per tas
     import platform
     import time
 
-    from . import expert_report, tasks
+    from omp_bench.tools import expert_report
+    from omp_bench.envs import tasks
 
     if episodes < 1:
         raise UserError(f"--episodes must be >= 1, got {episodes}")
@@ -426,7 +434,7 @@ def prelim_starvation(out: Path = typer.Option(PRELIM_OUT, help="Folder for star
     """Gradient starvation: a 2-D vector regressed to targets of magnitude 1.0 and 0.01, MSE vs MSE + DA."""
     import torch
 
-    from .prelim import starvation
+    from omp_bench.prelim import starvation
 
     torch.set_num_threads(1)
     s = starvation.StarvationSettings(magnitudes=tuple(_list_of(magnitudes, float, "--magnitudes")),
@@ -456,7 +464,7 @@ def prelim_spectral(out: Path = typer.Option(PRELIM_OUT, help="Folder for the ta
     """Magnitude response |H(f)| of vanilla flow matching, MeanFlow and OMP trained on a sum of sines."""
     import torch
 
-    from .prelim import spectral
+    from omp_bench.prelim import spectral
 
     torch.set_num_threads(1)
     s = spectral.SpectralSettings(budgets=tuple(_list_of(budgets, int, "--budgets")), time_embed=time_embed,
@@ -508,7 +516,9 @@ def run_sweep(suite: Optional[str] = typer.Option(None, help="Task suite (omp-be
     """Run a sweep: suite x methods x seeds (x grid). Finished runs are skipped, unfinished ones resume."""
     import time
 
-    from . import config, executors, sweep
+    from omp_bench.core import config
+    from omp_bench.sweep import executors
+    from omp_bench.sweep import sweeper as sweep
 
     t0 = time.perf_counter()
     spec = sweep.SweepSpec(methods=_methods_arg(methods_), seeds=_ints(seeds), suite=suite,
@@ -525,7 +535,7 @@ def run_sweep(suite: Optional[str] = typer.Option(None, help="Task suite (omp-be
         console.print(f"{line}  [dim](planned in {time.perf_counter() - t0:.2f} s)[/]", highlight=False)
         return
     if tensorboard:
-        from .worker import require_tensorboard
+        from omp_bench.run.worker import require_tensorboard
 
         require_tensorboard()
     if no_wait and executor != "slurm":
@@ -579,7 +589,7 @@ def status(results: Path = typer.Option(RESULTS, "--results", help="Results fold
            all_: bool = typer.Option(False, "--all", help="List every run, not only running / failed ones.")):
     """Where sweeps stand: runs queued / running / done / failed per experiment, the running runs' epoch and last
     success, an ETA."""
-    from . import progress
+    from omp_bench.sweep import progress
 
     _wide().print(progress.render(progress.collect(results, experiment), show_all=all_))
 
@@ -595,7 +605,7 @@ def eval_cmd(run: Path = typer.Option(..., "--run", help="Run folder."),
              checkpoint: str = typer.Option("best", help="best (the best training evaluation) or last."),
              device: Optional[str] = typer.Option(None, help="cuda, cpu ... (default: the run's device setting).")):
     """Re-evaluate a run's fixed checkpoint on fresh seeds; writes RUN/reeval-<checkpoint>.json."""
-    from . import reeval
+    from omp_bench.run import reeval
 
     with console.status(f"re-evaluating {run} ({checkpoint}) ...") as st:
         result = reeval.reevaluate(run, episodes, checkpoint, device,

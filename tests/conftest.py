@@ -20,7 +20,7 @@ def _cache(tmp_path_factory):
 @pytest.fixture(scope="session")
 def smoke_dataset():
     """Two real expert episodes of metaworld-drawer-close (the smoke profile's demo settings)."""
-    from omp_bench.config import resolve
+    from omp_bench.core.config import resolve
     from omp_bench.data.demos import DemoSettings, ensure
 
     cfg = resolve("omp-dde", "metaworld-drawer-close", 0, "smoke")

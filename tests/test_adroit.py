@@ -5,10 +5,10 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from omp_bench import tasks
-from omp_bench.config import EnvConfig
+from omp_bench.envs import tasks
+from omp_bench.core.config import EnvConfig
 from omp_bench.envs.adroit import AdroitEnv
-from omp_bench.errors import UserError
+from omp_bench.core.errors import UserError
 
 pytestmark = pytest.mark.slow
 
@@ -105,7 +105,7 @@ def test_demos_are_byte_identical_for_the_same_seed(task, length, tmp_path):
 
 
 def test_show_draws_one_observation(tmp_path):
-    from omp_bench.show import show
+    from omp_bench.tools.show import show
 
     out = show("adroit-pen", tmp_path / "pen.png", points=128, steps=2)
     assert out.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n" and out.stat().st_size > 10_000

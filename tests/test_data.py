@@ -5,8 +5,8 @@ import zarr
 
 from omp_bench.data.replay import SequenceDataset, window_index
 from omp_bench.data.zarr_io import read_dataset, write_dataset
-from omp_bench.errors import UserError
-from omp_bench.nn.normalizer import LimitsNormalizer
+from omp_bench.core.errors import UserError
+from omp_bench.model.normalizer import LimitsNormalizer
 
 
 def test_normalizer_round_trips_and_maps_to_unit_box():

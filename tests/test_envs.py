@@ -1,9 +1,9 @@
 import numpy as np
 import pytest
 
-from omp_bench.config import EnvConfig
+from omp_bench.core.config import EnvConfig
 from omp_bench.envs.metaworld import REFERENCE_CROP, WORLD_CROP
-from omp_bench import tasks
+from omp_bench.envs import tasks
 
 pytestmark = pytest.mark.slow
 

@@ -7,8 +7,10 @@ from pathlib import Path
 
 import pytest
 
-from omp_bench import executors, store, sweep
-from omp_bench.errors import UserError
+from omp_bench.sweep import executors
+from omp_bench.core import store
+from omp_bench.sweep import sweeper as sweep
+from omp_bench.core.errors import UserError
 
 
 def drain(exe, timeout=60):

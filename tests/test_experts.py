@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from omp_bench.envs import experts
-from omp_bench.errors import UserError
+from omp_bench.core.errors import UserError
 
 # Observation and action sizes of AdroitHand{Hammer,Door,Pen}-v1
 DIMS = {"hammer": (46, 26), "door": (39, 28), "pen": (45, 24)}
@@ -146,7 +146,7 @@ def test_cli_install_from_folder(source, tmp_path, monkeypatch):
 
 @pytest.mark.slow
 def test_report_measures_and_writes_between_markers(tmp_path):
-    from omp_bench import expert_report
+    from omp_bench.tools import expert_report
 
     row = expert_report.measure("adroit-door", episodes=1)
     assert row.success_rate == 1.0 and row.accepted == 1 and row.mean_success_steps >= 10

@@ -7,10 +7,10 @@ import functools
 import pytest
 import torch
 
-from omp_bench import methods
-from omp_bench.config import available_profiles, resolve
-from omp_bench.errors import UserError
-from omp_bench.nn.unet1d import ConditionalUnet1D
+from omp_bench.methods import registry as methods
+from omp_bench.core.config import available_profiles, resolve
+from omp_bench.core.errors import UserError
+from omp_bench.model.unet1d import ConditionalUnet1D
 
 # -- a synthetic conditional, two-mode action distribution ------------------------------------------------------
 # The condition c in {-1, +1} is given as (c, -c). For each c the action chunk (T = 4 steps, A = 4 dims, constant
@@ -143,7 +143,7 @@ def test_flowpolicy_segments_and_one_step_sampler_follow_the_reference():
 
 # -- NFE: UNet forward calls of one Policy.predict_action equal the declared NFE --------------------------------
 def smoke_policy(method: str, overrides: dict | None = None):
-    from omp_bench.policy import build_policy
+    from omp_bench.model.policy import build_policy
 
     cfg = resolve(method, "metaworld-reach", 0, "smoke", overrides)
     policy = build_policy(cfg, action_dim=4, state_dim=9, device="cpu")

@@ -1,9 +1,9 @@
 import torch
 
-from omp_bench import methods
-from omp_bench.losses import adaptive_l2, directional_alignment
-from omp_bench.meanflow import MeanFlow, MeanFlowSettings
-from omp_bench.nn.unet1d import ConditionalUnet1D
+from omp_bench.methods import registry as methods
+from omp_bench.methods.losses import adaptive_l2, directional_alignment
+from omp_bench.methods.meanflow import MeanFlow, MeanFlowSettings
+from omp_bench.model.unet1d import ConditionalUnet1D
 
 
 def small_unet(**kw):
@@ -75,7 +75,7 @@ def test_adaptive_weight_is_detached_and_bounded():
 def test_unknown_objective_setting_is_refused():
     import pytest
 
-    from omp_bench.errors import UserError
+    from omp_bench.core.errors import UserError
 
     with pytest.raises(UserError, match="lambda_daa"):
         methods.get("omp-dde").objective_settings({"lambda_daa": 1.0})

@@ -6,8 +6,9 @@ import sys
 import pytest
 import torch
 
-from omp_bench.errors import UserError
-from omp_bench.prelim import spectral, starvation
+from omp_bench.core.errors import UserError
+from omp_bench.prelim import spectral
+from omp_bench.prelim import starvation
 
 
 @pytest.fixture(scope="module")

@@ -1,7 +1,7 @@
 import torch
 
-from omp_bench import profiling
-from omp_bench.nn.conv import UnfoldConv1d
+from omp_bench.bench import profiling
+from omp_bench.model.conv import UnfoldConv1d
 
 
 def test_unfold_conv_equals_conv1d_in_values_and_gradients():

@@ -2,8 +2,9 @@ import json
 
 import pytest
 
-from omp_bench import scoring, store
-from omp_bench.errors import UserError
+from omp_bench.report import scoring
+from omp_bench.core import store
+from omp_bench.core.errors import UserError
 
 
 def log(*rates, start=0, every=200):

@@ -3,9 +3,10 @@ paper task builds and renders."""
 import numpy as np
 import pytest
 
-from omp_bench import suites, tasks
-from omp_bench.config import EnvConfig
-from omp_bench.errors import UserError
+from omp_bench.sweep import suites
+from omp_bench.envs import tasks
+from omp_bench.core.config import EnvConfig
+from omp_bench.core.errors import UserError
 
 SHIPPED = {"adroit": 3, "metaworld-easy": 21, "metaworld-medium": 4, "metaworld-hard": 4, "metaworld-very-hard": 5,
            "paper": 37, "metaworld-all": 50, "smoke": 2}

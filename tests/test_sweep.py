@@ -10,8 +10,12 @@ from pathlib import Path
 
 import pytest
 
-from omp_bench import executors, config, progress, store, sweep
-from omp_bench.errors import UserError
+from omp_bench.sweep import executors
+from omp_bench.core import config
+from omp_bench.sweep import progress
+from omp_bench.core import store
+from omp_bench.sweep import sweeper as sweep
+from omp_bench.core.errors import UserError
 
 
 def cli(*args, timeout=120):
@@ -124,7 +128,7 @@ def test_dry_run_of_the_full_paper_sweep_is_cheap(tmp_path):
     assert cpu < 2.0, f"dry run took {cpu:.2f} s of CPU"
     assert not (tmp_path / "runs").exists()  # a dry run writes nothing
     probe = subprocess.run([sys.executable, "-c", (
-        "import sys; from omp_bench import sweep; "
+        "import sys; from omp_bench.sweep import sweeper as sweep; "
         "r = sweep.plan(sweep.SweepSpec(methods=['omp-jvp','omp-dde','mp1','flowpolicy','dp3','simple-dp3'], "
         "seeds=[0, 10, 20], suite='paper')); "
         "print(len(r), 'torch' in sys.modules, 'metaworld' in sys.modules, 'mujoco' in sys.modules)")],
@@ -150,7 +154,7 @@ def test_actions_skip_done_resume_unfinished_refuse_another_config(tmp_path):
 
 
 def test_written_config_is_the_one_train_reads_and_accepts(tmp_path):
-    from omp_bench import train
+    from omp_bench.run import train
 
     run = sweep.plan(spec(tmp_path))[0]
     sweep.write_config(run)
@@ -210,7 +214,7 @@ def test_live_view_redraws_in_a_terminal_and_prints_lines_in_a_log(tmp_path):
 
 def test_tensorboard_logging_writes_event_files(tmp_path):
     pytest.importorskip("tensorboard")
-    from omp_bench.worker import TensorBoardEvents
+    from omp_bench.run.worker import TensorBoardEvents
 
     events = TensorBoardEvents(tmp_path)
     events("epoch", epoch=1, loss=0.5)
@@ -340,7 +344,8 @@ def test_failed_runs_are_recorded_and_do_not_stop_the_sweep(tmp_path):
 
 @pytest.mark.slow
 def test_reevaluation_of_best_and_last_checkpoints_on_fresh_seeds(tmp_path, smoke_dataset):
-    from omp_bench import reeval, train
+    from omp_bench.run import reeval
+    from omp_bench.run import train
 
     cfg = config.resolve("mp1", "metaworld-drawer-close", 3, "smoke",
                          {"train": {"epochs": 2}, "eval": {"episodes": 1}})

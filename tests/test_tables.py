@@ -3,14 +3,14 @@ import json
 
 import pytest
 
-from omp_bench import tables
-from omp_bench.store import atomic_write_yaml
+from omp_bench.report import tables
+from omp_bench.core.store import atomic_write_yaml
 
 
 def make_run(root, method, task, seed, rates, variant=""):
     d = root / "exp" / method / variant / task / f"seed{seed}" if variant else root / "exp" / method / task / f"seed{seed}"
     d.mkdir(parents=True)
-    from omp_bench.config import resolve
+    from omp_bench.core.config import resolve
 
     cfg = resolve(method, task, seed, "smoke")
     atomic_write_yaml(d / "config.yaml", {"config_hash": cfg.config_hash(), "config": cfg.to_dict()})

@@ -3,8 +3,9 @@ import sys
 
 import pytest
 
-from omp_bench import store, train
-from omp_bench.config import resolve
+from omp_bench.core import store
+from omp_bench.run import train
+from omp_bench.core.config import resolve
 
 pytestmark = pytest.mark.slow
 
@@ -55,7 +56,7 @@ def test_a_line_written_after_the_last_checkpoint_is_dropped_on_resume(tmp_path,
 
 
 def test_corrupt_checkpoint_is_a_clear_error(tmp_path):
-    from omp_bench.errors import UserError
+    from omp_bench.core.errors import UserError
 
     bad = tmp_path / "latest.pt"
     bad.write_bytes(b"not a checkpoint")

@@ -16,10 +16,10 @@ from pathlib import Path
 
 import numpy as np
 
-from .. import tasks
-from ..errors import UserError
-from ..store import cache_dir, file_lock, replace_dir
-from .zarr_io import read_dataset, write_dataset
+from omp_bench.envs import tasks
+from omp_bench.core.errors import UserError
+from omp_bench.core.store import cache_dir, file_lock, replace_dir
+from omp_bench.data.zarr_io import read_dataset, write_dataset
 
 FAMILY_MIN_SUCCESS = {"metaworld": 5, "adroit": 10}
 MAX_ATTEMPTS_FACTOR = 5  # give up after this many rejected episodes per wanted episode
@@ -74,7 +74,7 @@ def collect_episode(env, seed: int, min_success: int) -> dict[str, np.ndarray] |
 
 def generate(settings: DemoSettings, out: Path, progress=None) -> dict:
     """Roll out the expert until `settings.episodes` episodes pass the filter, then write the dataset at `out`."""
-    from ..config import EnvConfig
+    from omp_bench.core.config import EnvConfig
 
     spec = tasks.get(settings.task)
     min_success = settings.min_success_steps or FAMILY_MIN_SUCCESS[spec.family]

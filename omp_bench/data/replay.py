@@ -11,7 +11,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from .zarr_io import read_dataset
+from omp_bench.data.zarr_io import read_dataset
 
 
 def window_index(episode_ends: np.ndarray, horizon: int, pad_before: int, pad_after: int) -> np.ndarray:

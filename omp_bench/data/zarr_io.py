@@ -14,7 +14,7 @@ import numpy as np
 import zarr
 from numcodecs import Blosc
 
-from ..errors import UserError
+from omp_bench.core.errors import UserError
 
 CHUNK_ROWS = 100
 REQUIRED_KEYS = ("point_cloud", "state", "action")

@@ -32,9 +32,9 @@ os.environ.setdefault("MUJOCO_GL", "egl")  # before mujoco is first imported: he
 import mujoco
 import numpy as np
 
-from ..errors import UserError, unknown
-from .base import Step
-from .pointcloud import CropBox, DepthCamera, camera_points, make_cloud
+from omp_bench.core.errors import UserError, unknown
+from omp_bench.envs.base import Step
+from omp_bench.envs.pointcloud import CropBox, DepthCamera, camera_points, make_cloud
 
 ENV_IDS = {"hammer": "AdroitHandHammer-v1", "door": "AdroitHandDoor-v1", "pen": "AdroitHandPen-v1"}
 DEFAULT_IMAGE_SIZE = 84
@@ -176,7 +176,7 @@ class AdroitEnv:
     def expert_action(self) -> np.ndarray:
         """The DAPG policy's mean action on the gym observation, clipped to the action box like env.step does."""
         if self._expert is None:
-            from . import experts
+            from omp_bench.envs import experts
 
             self._expert = experts.load(self.task)
         return np.clip(self._expert(self._obs), -1.0, 1.0).astype(np.float32)

@@ -26,8 +26,8 @@ from pathlib import Path
 
 import numpy as np
 
-from ..errors import UserError, unknown
-from ..store import atomic_write_bytes, cache_dir
+from omp_bench.core.errors import UserError, unknown
+from omp_bench.core.store import atomic_write_bytes, cache_dir
 
 TASKS = ("hammer", "door", "pen")
 REPOSITORY = "aravindr93/hand_dapg"

@@ -8,8 +8,8 @@ from __future__ import annotations
 
 import numpy as np
 
-from .base import Step
-from .pointcloud import CropBox, DepthCamera, camera_points, make_cloud
+from omp_bench.envs.base import Step
+from omp_bench.envs.pointcloud import CropBox, DepthCamera, camera_points, make_cloud
 
 # DP3's camera: corner2 moved to this position (the references' `cam_pos[2] = [0.6, 0.295, 0.8]`), 128 px.
 CAMERA = "corner2"

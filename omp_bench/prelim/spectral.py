@@ -31,11 +31,11 @@ from pathlib import Path
 import torch
 from torch import nn
 
-from ..errors import UserError
-from ..meanflow import MeanFlow, MeanFlowSettings
-from ..nn.unet1d import time_mlp
-from ..omp import OMP, OMPSettings
-from .report import markdown_table
+from omp_bench.core.errors import UserError
+from omp_bench.methods.meanflow import MeanFlow, MeanFlowSettings
+from omp_bench.model.unet1d import time_mlp
+from omp_bench.methods.omp import OMP, OMPSettings
+from omp_bench.prelim.report import markdown_table
 
 METHODS = ("flow", "meanflow", "omp")
 LABELS = {"flow": "vanilla multi-step (flow matching)", "meanflow": "MeanFlow (1 step)", "omp": "OMP (1 step)"}
@@ -298,7 +298,7 @@ def verdict(result: dict) -> str:
 def figure(result: dict):
     """(a) target and generated trajectories at the largest budget, one held-out condition; then one panel per budget:
     |H(f)| per method (solid; stars: the paper's values, on the last panel) and the coherent response (dashed)."""
-    from ..plots import COLORS, pyplot
+    from omp_bench.report.plots import COLORS, pyplot
 
     plt = pyplot()
     s = result["settings"]
@@ -351,8 +351,8 @@ def load(path: Path) -> dict:
 
 def write(result: dict, out: Path, name: str = "spectral") -> list[Path]:
     """out/<name>.md, out/<name>.json (everything), out/prelim-<name>.png/.pdf."""
-    from ..plots import save_figure
-    from ..store import atomic_write_json, atomic_write_text
+    from omp_bench.report.plots import save_figure
+    from omp_bench.core.store import atomic_write_json, atomic_write_text
 
     out = Path(out)
     atomic_write_text(out / f"{name}.md", markdown(result))

@@ -21,9 +21,9 @@ from pathlib import Path
 
 import torch
 
-from ..errors import UserError
-from ..losses import directional_alignment
-from .report import fmt, markdown_table
+from omp_bench.core.errors import UserError
+from omp_bench.methods.losses import directional_alignment
+from omp_bench.prelim.report import fmt, markdown_table
 
 LOSSES = ("mse", "mse+da")
 
@@ -234,7 +234,7 @@ def _ratio(a, b) -> str:
 
 def figure(result: dict):
     """Row per loss: optimisation paths, the same near the origin, angular error against step."""
-    from ..plots import COLORS, pyplot
+    from omp_bench.report.plots import COLORS, pyplot
 
     plt = pyplot()
     s = result["settings"]
@@ -277,8 +277,8 @@ def figure(result: dict):
 
 def write(result: dict, out: Path) -> list[Path]:
     """results files: starvation.md, starvation.json (summaries, no paths), prelim-starvation.png/.pdf."""
-    from ..plots import save_figure
-    from ..store import atomic_write_json, atomic_write_text
+    from omp_bench.report.plots import save_figure
+    from omp_bench.core.store import atomic_write_json, atomic_write_text
 
     out = Path(out)
     md = markdown(result)

@@ -10,8 +10,9 @@ from __future__ import annotations
 import time
 from pathlib import Path
 
-from . import envinfo, store
-from .errors import UserError, unknown
+from omp_bench.core import stack as envinfo
+from omp_bench.core import store
+from omp_bench.core.errors import UserError, unknown
 
 CHECKPOINTS = ("best", "last")
 # Training evaluations use seeds seed_base + 1000 * seed + i for i < eval.episodes; re-evaluation starts this far
@@ -23,9 +24,9 @@ def load_checkpoint_policy(run_dir: Path, checkpoint: str, device: str):
     """The EMA policy of a run's checkpoint, rebuilt from the run's config; returns (policy, info)."""
     import torch
 
-    from .nn.ema import EMA
-    from .policy import build_policy
-    from .train import config_of, load_checkpoint
+    from omp_bench.model.ema import EMA
+    from omp_bench.model.policy import build_policy
+    from omp_bench.run.train import config_of, load_checkpoint
 
     if checkpoint not in CHECKPOINTS:
         raise unknown("checkpoint", checkpoint, CHECKPOINTS)
@@ -51,7 +52,7 @@ def load_checkpoint_policy(run_dir: Path, checkpoint: str, device: str):
 
 
 def fresh_seeds(cfg, run_dir: Path, episodes: int) -> list[int]:
-    from .evaluate import episode_seeds
+    from omp_bench.run.evaluate import episode_seeds
 
     seeds = episode_seeds(cfg, episodes, offset=SEED_OFFSET)
     used = {s for r in store.read_jsonl(Path(run_dir) / "eval.jsonl") for s in r.get("seeds", [])}
@@ -66,7 +67,7 @@ def reevaluate(run_dir: Path, episodes: int = 100, checkpoint: str = "best", dev
     """Evaluate a run's fixed checkpoint on `episodes` fresh seeded episodes; writes reeval-<checkpoint>.json."""
     import torch
 
-    from .evaluate import Evaluator
+    from omp_bench.run.evaluate import Evaluator
 
     if checkpoint not in CHECKPOINTS:
         raise unknown("checkpoint", checkpoint, CHECKPOINTS)
@@ -75,7 +76,7 @@ def reevaluate(run_dir: Path, episodes: int = 100, checkpoint: str = "best", dev
     run_dir = Path(run_dir)
     if not (run_dir / "config.yaml").exists():
         raise UserError(f"not a run folder (no config.yaml): {run_dir}")
-    from .train import config_of
+    from omp_bench.run.train import config_of
 
     cfg = config_of(run_dir)
     torch.set_num_threads(cfg.train.threads)

@@ -152,7 +152,7 @@ def write_status(run_dir: Path, **fields: Any) -> None:
 
 
 def load_yaml_safe(path: Path) -> dict:
-    from .errors import UserError
+    from omp_bench.core.errors import UserError
 
     try:
         data = yaml.safe_load(Path(path).read_text())

@@ -7,7 +7,7 @@ import math
 import torch
 from torch import nn
 
-from .conv import conv1d
+from omp_bench.model.conv import conv1d
 
 
 class SinusoidalPosEmb(nn.Module):

@@ -1,6 +1,6 @@
 """Where a sweep's runs execute, behind one small interface: a local process pool, Slurm (submitit), or Ray.
 
-Every backend runs the same thing, `omp_bench.worker` on one run folder in a fresh process, so a run behaves the
+Every backend runs the same thing, `omp_bench.run.worker` on one run folder in a fresh process, so a run behaves the
 same wherever it lands. The sweep drives an executor with
 
     submit(run_dirs)   queue the runs (an executor starts at most `workers` at once)
@@ -21,7 +21,7 @@ import time
 from collections import deque
 from pathlib import Path
 
-from .errors import UserError, unknown
+from omp_bench.core.errors import UserError, unknown
 
 NAMES = ("local", "slurm", "ray")
 STOP_GRACE_S = 30.0  # a stopped worker gets this long to write its status before it is killed
@@ -47,7 +47,7 @@ class Executor:
 
 
 def worker_command(run_dir: Path, tensorboard: bool) -> list[str]:
-    return [sys.executable, "-m", "omp_bench.worker", str(run_dir)] + (["--tensorboard"] if tensorboard else [])
+    return [sys.executable, "-m", "omp_bench.run.worker", str(run_dir)] + (["--tensorboard"] if tensorboard else [])
 
 
 def default_stop_signals() -> None:
@@ -170,7 +170,7 @@ class SubmititExecutor(Executor):
         self.jobs: dict[Path, object] = {}
 
     def submit(self, run_dirs: list[Path]) -> None:
-        from .slurm_job import RunJob
+        from omp_bench.sweep.slurm_job import RunJob
 
         run_dirs = [Path(d) for d in run_dirs]
         if not run_dirs:

@@ -22,8 +22,9 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from . import envinfo, tasks
-from .config import resolve
+from omp_bench.core import stack as envinfo
+from omp_bench.envs import tasks
+from omp_bench.core.config import resolve
 
 
 def synthetic_batch(cfg, batch: int, points: int, device) -> dict:
@@ -37,7 +38,7 @@ def synthetic_batch(cfg, batch: int, points: int, device) -> dict:
 
 
 def build(cfg, device):
-    from .policy import build_policy
+    from omp_bench.model.policy import build_policy
 
     action_dim, state_dim = tasks.dims(cfg.task)
     policy = build_policy(cfg, action_dim, state_dim, device)
@@ -251,7 +252,7 @@ def header(device: str, dtype: str = "float32", batch: int | None = None, compil
 
 
 def save_json(path: Path, header_: dict, rows: list) -> None:
-    from .store import atomic_write_json
+    from omp_bench.core.store import atomic_write_json
 
     atomic_write_json(path, {"header": header_, "rows": [asdict(r) for r in rows]})
 

@@ -7,7 +7,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
-from .meanflow import MeanFlow, MeanFlowSettings
+from omp_bench.methods.meanflow import MeanFlow, MeanFlowSettings
 
 
 @dataclass

@@ -25,9 +25,10 @@ from dataclasses import dataclass, field
 from functools import cached_property
 from pathlib import Path
 
-from . import config, store
-from .config import PROJECT_ROOT, SUITES_DIR, RunConfig
-from .errors import UserError, unknown
+from omp_bench.core import config
+from omp_bench.core import store
+from omp_bench.core.config import PROJECT_ROOT, SUITES_DIR, RunConfig
+from omp_bench.core.errors import UserError, unknown
 
 GRIDS_DIR = SUITES_DIR / "ablations"
 LEDGER = "sweep.json"
@@ -124,7 +125,8 @@ class Run:
 
 def plan(spec: SweepSpec) -> list[Run]:
     """Every run of the sweep, with its resolved config and folder (nothing is written)."""
-    from . import methods as methods_mod, tasks as tasks_mod
+    from omp_bench.methods import registry as methods_mod
+    from omp_bench.envs import tasks as tasks_mod
 
     if not spec.methods:
         raise UserError("give at least one method (--methods omp-dde,mp1; omp-bench list methods)")
@@ -168,7 +170,7 @@ def _tasks_of(spec: SweepSpec) -> list[str]:
         raise UserError("give --suite NAME or --tasks t1,t2 (omp-bench list tasks)")
     if spec.suite is None:
         return list(dict.fromkeys(spec.tasks))
-    from .suites import load_suite
+    from omp_bench.sweep.suites import load_suite
 
     suite_tasks = list(load_suite(spec.suite).tasks)
     if spec.tasks:
@@ -310,7 +312,7 @@ def describe_exit(code: int | None) -> str:
 def _finish(run: Run, code: int | None, stopping: bool = False) -> str:
     """A run's final state once its worker ended. A worker that died without saying (kill -9, out of memory) is
     recorded here: as failed, or as stopped when the sweep itself was stopping it."""
-    from .worker import EXIT_BUSY
+    from omp_bench.run.worker import EXIT_BUSY
 
     if code == EXIT_BUSY:
         return "busy"
@@ -325,7 +327,7 @@ def _finish(run: Run, code: int | None, stopping: bool = False) -> str:
 def execute(runs: list[Run], spec: SweepSpec, executor, console=None, wait: bool = True) -> Summary:
     """Run what is left of the plan on `executor`, showing live progress; returns what happened.
     On KeyboardInterrupt the started runs are stopped (they record `stopped` and resume on the next call)."""
-    from .progress import LiveProgress
+    from omp_bench.sweep.progress import LiveProgress
 
     t0 = time.time()
     experiment = spec.experiment_name()

@@ -14,14 +14,15 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from . import envinfo, store
-from .config import RunConfig, from_dict
-from .data.demos import dataset_for_run
-from .data.replay import SequenceDataset
-from .errors import UserError
-from .evaluate import Evaluator, episode_seeds
-from .nn.ema import EMA
-from .policy import build_policy
+from omp_bench.core import stack as envinfo
+from omp_bench.core import store
+from omp_bench.core.config import RunConfig, from_dict
+from omp_bench.data.demos import dataset_for_run
+from omp_bench.data.replay import SequenceDataset
+from omp_bench.core.errors import UserError
+from omp_bench.run.evaluate import Evaluator, episode_seeds
+from omp_bench.model.ema import EMA
+from omp_bench.model.policy import build_policy
 
 
 def prepare_run_dir(cfg: RunConfig, run_dir: Path) -> None:

@@ -10,7 +10,7 @@ import importlib
 from dataclasses import dataclass, field
 from typing import Any
 
-from .errors import unknown
+from omp_bench.core.errors import unknown
 
 
 @dataclass(frozen=True)
@@ -42,9 +42,9 @@ class MethodSpec:
 SIMPLE_DP3_NETWORK = {"down_dims": [128, 256, 384], "blocks_per_stage": 1, "mid_blocks": 1}
 
 REGISTRY: dict[str, MethodSpec] = {m.name: m for m in [
-    MethodSpec("omp-jvp", "omp_bench.omp:OMP", "OMP, du/dt by forward-mode JVP (MeanFlow + DA + dispersive)",
+    MethodSpec("omp-jvp", "omp_bench.methods.omp:OMP", "OMP, du/dt by forward-mode JVP (MeanFlow + DA + dispersive)",
                {"derivative": "jvp"}),
-    MethodSpec("omp-dde", "omp_bench.omp:OMP", "OMP, du/dt by central finite difference (eps 0.005)",
+    MethodSpec("omp-dde", "omp_bench.methods.omp:OMP", "OMP, du/dt by central finite difference (eps 0.005)",
                {"derivative": "dde"}),
     MethodSpec("mp1", "baselines.mp1:MP1", "MP1: MeanFlow + dispersive loss, one step"),
     MethodSpec("flowpolicy", "baselines.flowpolicy:FlowPolicy", "FlowPolicy: consistency flow matching, one step"),

@@ -11,8 +11,8 @@ from dataclasses import dataclass
 
 import torch
 
-from .losses import adaptive_l2, directional_alignment, dispersive
-from .objective import Objective
+from omp_bench.methods.losses import adaptive_l2, directional_alignment, dispersive
+from omp_bench.methods.objective import Objective
 
 
 @dataclass
@@ -43,7 +43,7 @@ class MeanFlowSettings:
     sample_steps: int = 1
 
     def __post_init__(self):  # at config resolution, so a bad value is a one-line error before anything runs
-        from .errors import UserError
+        from omp_bench.core.errors import UserError
 
         for name, allowed in (("derivative", ("jvp", "dde")), ("jvp_mode", ("forward", "mp1")),
                               ("dde_tangent", ("v_hat", "v")), ("adaptive_reduce", ("mean", "sum")),

@@ -14,9 +14,9 @@ from typing import Any
 
 import yaml
 
-from .errors import UserError, unknown
+from omp_bench.core.errors import UserError, unknown
 
-PROJECT_ROOT = Path(__file__).resolve().parent.parent
+PROJECT_ROOT = Path(__file__).resolve().parents[2]
 SUITES_DIR = PROJECT_ROOT / "suites"
 PROFILES_DIR = SUITES_DIR / "profiles"
 
@@ -219,7 +219,8 @@ def deep_update(base: dict, updates: dict) -> dict:
 
 def resolve(method: str, task: str, seed: int, profile: str = "paper", overrides: dict | None = None) -> RunConfig:
     """Build the full run config and validate every name in it (method, task, objective settings)."""
-    from . import methods, tasks  # late: keeps config importable without torch
+    from omp_bench.methods import registry as methods# late: keeps config importable without torch
+    from omp_bench.envs import tasks
 
     spec = methods.get(method)
     tasks.get(task)

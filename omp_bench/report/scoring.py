@@ -16,8 +16,8 @@ import re
 from pathlib import Path
 from typing import Callable
 
-from .errors import UserError
-from .store import read_jsonl
+from omp_bench.core.errors import UserError
+from omp_bench.core.store import read_jsonl
 
 _TOP = re.compile(r"top-?(\d+)$")
 _LAST_K = re.compile(r"last-(\d+)$")

@@ -7,7 +7,7 @@ from __future__ import annotations
 
 import submitit
 
-from . import worker
+from omp_bench.run import worker
 
 
 class RunJob(submitit.helpers.Checkpointable):

@@ -19,7 +19,7 @@ from rich.console import Console, Group
 from rich.live import Live
 from rich.table import Table
 
-from . import store
+from omp_bench.core import store
 
 STATES = ("queued", "running", "done", "failed", "stopped", "conflict")
 STYLE = {"queued": "dim", "running": "cyan", "done": "green", "failed": "red", "stopped": "yellow",
@@ -144,8 +144,8 @@ def render(by_experiment: dict[str, list[RunState]], show_all: bool = False, now
 def collect(results: Path, experiment: str | None = None) -> dict[str, list[RunState]]:
     """experiment -> its runs' states: the runs its sweep.json planned (so queued ones count) and any other run
     folder in it (e.g. runs made by `omp-bench train --out`)."""
-    from .errors import UserError
-    from .sweep import read_ledger
+    from omp_bench.core.errors import UserError
+    from omp_bench.sweep.sweeper import read_ledger
 
     results = Path(results)
     if not results.is_dir():

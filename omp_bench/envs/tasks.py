@@ -4,7 +4,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 from functools import lru_cache
 
-from .errors import unknown
+from omp_bench.core.errors import unknown
 
 # Seo et al. 2022 difficulty split of all 50 Meta-World tasks; the paper's 34 are marked in PAPER_METAWORLD.
 METAWORLD_GROUPS = {
@@ -65,12 +65,12 @@ def make_env(name: str, env_cfg, n_points: int, record: bool = False, color: boo
     """Build the task's environment with the point-cloud observation (`envs.base.PointCloudEnv`)."""
     spec = get(name)
     if spec.family == "metaworld":
-        from .envs.metaworld import MetaWorldEnv
+        from omp_bench.envs.metaworld import MetaWorldEnv
 
         return MetaWorldEnv(spec.env_task, n_points=n_points, image_size=env_cfg.image_size,
                             episode_length=env_cfg.episode_length, success_rule=env_cfg.success_rule,
                             record=record, color=color, frame=env_cfg.pc_frame)
-    from .envs.adroit import AdroitEnv
+    from omp_bench.envs.adroit import AdroitEnv
 
     return AdroitEnv(spec.env_task, n_points=n_points, image_size=env_cfg.image_size,
                      episode_length=env_cfg.episode_length, success_rule=env_cfg.success_rule,

@@ -10,7 +10,7 @@ from typing import Any, ClassVar
 
 import torch
 
-from .errors import unknown
+from omp_bench.core.errors import unknown
 
 
 class Objective:

@@ -84,7 +84,7 @@ class TensorBoardEvents:
 def require_tensorboard() -> None:
     import importlib.util
 
-    from .errors import UserError
+    from omp_bench.core.errors import UserError
 
     if importlib.util.find_spec("tensorboard") is None:
         raise UserError("--tensorboard needs the tensorboard package: pip install 'omp-bench[tensorboard]'")
@@ -94,7 +94,7 @@ def run_job(run_dir: str | Path, tensorboard: bool = False) -> int:
     """Train the run in RUN_DIR in this process and record its outcome; returns the exit code."""
     os.environ.setdefault("MUJOCO_GL", "egl")
     egl_device_from_cuda()
-    from . import store
+    from omp_bench.core import store
 
     run_dir = Path(run_dir)
     lock = _try_lock(run_dir)
@@ -108,7 +108,7 @@ def run_job(run_dir: str | Path, tensorboard: bool = False) -> int:
         import torch
 
         torch.set_num_threads(1)  # train.run then applies train.threads (1 unless a config asks for more)
-        from . import train
+        from omp_bench.run import train
 
         cfg = train.config_of(run_dir)
         events = TensorBoardEvents(run_dir) if tensorboard else None

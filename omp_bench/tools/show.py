@@ -10,9 +10,9 @@ from pathlib import Path
 
 import numpy as np
 
-from . import tasks
-from .errors import UserError
-from .store import atomic_write_bytes
+from omp_bench.envs import tasks
+from omp_bench.core.errors import UserError
+from omp_bench.core.store import atomic_write_bytes
 
 # (title, horizontal axis, vertical axis) of the three projections; axes index xyz of the cloud's frame
 VIEWS = (("top (x, y)", 0, 1), ("front (x, z)", 0, 2), ("side (y, z)", 1, 2))
@@ -22,7 +22,7 @@ FORMATS = ("png", "pdf", "svg", "jpg")
 
 def capture(task: str, seed: int = 0, points: int = 1024, steps: int = 0, image_size: int | None = None) -> dict:
     """Reset the task's env with `seed`, let the expert act `steps` times, return that observation (with img)."""
-    from .config import EnvConfig
+    from omp_bench.core.config import EnvConfig
 
     env = tasks.make_env(task, EnvConfig(image_size=image_size), n_points=points, record=True, color=True)
     try:

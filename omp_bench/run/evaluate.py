@@ -12,7 +12,7 @@ from collections import deque
 import numpy as np
 import torch
 
-from . import tasks
+from omp_bench.envs import tasks
 
 
 def episode_seeds(cfg, n: int, offset: int = 0) -> list[int]:

@@ -11,8 +11,8 @@ from pathlib import Path
 
 import numpy as np
 
-from . import tasks
-from .store import atomic_write_text
+from omp_bench.envs import tasks
+from omp_bench.core.store import atomic_write_text
 
 BEGIN, END = "<!-- expert-report:begin -->", "<!-- expert-report:end -->"
 REPORT_POINTS = 64  # the experts act on the full state; a small cloud keeps FPS cheap while still rendering
@@ -35,8 +35,8 @@ def all_task_names() -> list[str]:
 
 
 def measure(task: str, episodes: int, seed: int = 0, episode_length: int = 200) -> ExpertStats:
-    from .config import EnvConfig
-    from .data.demos import FAMILY_MIN_SUCCESS
+    from omp_bench.core.config import EnvConfig
+    from omp_bench.data.demos import FAMILY_MIN_SUCCESS
 
     spec = tasks.get(task)
     env = tasks.make_env(task, EnvConfig(episode_length=episode_length), n_points=REPORT_POINTS)

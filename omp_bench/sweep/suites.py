@@ -9,9 +9,9 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from . import tasks
-from .config import SUITES_DIR, load_yaml
-from .errors import UserError, unknown
+from omp_bench.envs import tasks
+from omp_bench.core.config import SUITES_DIR, load_yaml
+from omp_bench.core.errors import UserError, unknown
 
 KEYS = {"description", "tasks", "groups"}
 

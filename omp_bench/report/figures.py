@@ -7,9 +7,10 @@ from pathlib import Path
 
 import numpy as np
 
-from . import store, tables
-from .errors import UserError
-from .plots import pyplot, save_figure
+from omp_bench.core import store
+from omp_bench.report import tables
+from omp_bench.core.errors import UserError
+from omp_bench.report.plots import pyplot, save_figure
 
 
 def training_curves(results: Path, out: Path, experiment: str | None = None) -> list[Path]:
@@ -84,8 +85,8 @@ def velocity_magnitudes(action: np.ndarray, episode_ends: np.ndarray, family: st
 
 
 def velocity_distribution(datasets: dict[str, Path], out: Path) -> list[Path]:
-    from . import tasks
-    from .data.zarr_io import read_dataset
+    from omp_bench.envs import tasks
+    from omp_bench.data.zarr_io import read_dataset
 
     plt = pyplot()
     fig, axes = plt.subplots(1, len(datasets), figsize=(3.2 * len(datasets), 2.8), squeeze=False)

@@ -14,9 +14,11 @@ from pathlib import Path
 
 import numpy as np
 
-from . import scoring, store, tasks
-from .config import PROJECT_ROOT
-from .errors import UserError
+from omp_bench.report import scoring
+from omp_bench.core import store
+from omp_bench.envs import tasks
+from omp_bench.core.config import PROJECT_ROOT
+from omp_bench.core.errors import UserError
 
 PAPER_DIR = PROJECT_ROOT / "results" / "paper"
 METHOD_DISPLAY = {"dp3": "DP3", "simple-dp3": "Simple DP3", "flowpolicy": "FlowPolicy", "mp1": "MP1",
@@ -202,7 +204,7 @@ def normalise_variant(kind: str, variant: str) -> str:
 
 
 def build_rows(kind: str, runs: list[RunScore], with_paper: bool, seeds=None) -> tuple[list[Row], list[Column]]:
-    from . import methods
+    from omp_bench.methods import registry as methods
 
     if kind not in TABLES:
         raise UserError(f"unknown table {kind!r}; allowed: {', '.join(TABLES)}")
@@ -279,8 +281,8 @@ def build_rows(kind: str, runs: list[RunScore], with_paper: bool, seeds=None) ->
 
 
 def _nfe_of_runs(runs: list[RunScore]) -> int:
-    from .train import config_of
-    from . import methods
+    from omp_bench.run.train import config_of
+    from omp_bench.methods import registry as methods
 
     cfg = config_of(runs[0].path)
     return methods.get(cfg.method).build(cfg.objective).nfe

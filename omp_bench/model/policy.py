@@ -10,10 +10,10 @@ from pathlib import Path
 import torch
 from torch import nn
 
-from .nn.conv import resolve_conv_impl
-from .nn.normalizer import LimitsNormalizer
-from .nn.pointnet import DP3Encoder
-from .nn.unet1d import ConditionalUnet1D
+from omp_bench.model.conv import resolve_conv_impl
+from omp_bench.model.normalizer import LimitsNormalizer
+from omp_bench.model.pointnet import DP3Encoder
+from omp_bench.model.unet1d import ConditionalUnet1D
 
 
 class Policy(nn.Module):
@@ -83,7 +83,7 @@ class Policy(nn.Module):
         """Weights (safetensors, no pickle) + the resolved config, enough to rebuild with `load_policy`."""
         from safetensors.torch import save_file
 
-        from .store import atomic_write_yaml
+        from omp_bench.core.store import atomic_write_yaml
 
         path = Path(path)
         path.mkdir(parents=True, exist_ok=True)
@@ -92,7 +92,7 @@ class Policy(nn.Module):
 
 
 def build_policy(cfg, action_dim: int, state_dim: int, device) -> Policy:
-    from . import methods
+    from omp_bench.methods import registry as methods
 
     objective = methods.get(cfg.method).build(cfg.objective)
     return Policy(objective, action_dim, state_dim, cfg.horizon, cfg.network, device).to(device)

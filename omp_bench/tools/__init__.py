@@ -1,0 +1,1 @@
+"""Inspection tools: the expert success report and a point cloud shown beside its camera image."""
