@@ -21,6 +21,7 @@ from omp_bench.data.demos import dataset_for_run
 from omp_bench.data.replay import SequenceDataset
 from omp_bench.core.errors import UserError
 from omp_bench.run.evaluate import Evaluator, episode_seeds
+from omp_bench.run.step import train_step
 from omp_bench.model.ema import EMA
 from omp_bench.model.policy import build_policy
 
@@ -136,13 +137,7 @@ def run(cfg: RunConfig, run_dir: Path, show_progress: bool = True, on_event=None
             steps_since_log = 0
             for batch in ds.epoch(cfg.train.batch_size, gen, cfg.train.steps_per_epoch):
                 batch = _to(batch, device)
-                loss, metrics = policy.compute_loss(batch)
-                optimizer.zero_grad(set_to_none=True)
-                loss.backward()
-                torch.nn.utils.clip_grad_norm_(policy.parameters(), cfg.train.grad_clip)
-                optimizer.step()
-                scheduler.step()
-                ema.step(policy)
+                metrics = train_step(policy, batch, optimizer, scheduler, ema, cfg.train.grad_clip, step)
                 step += 1
                 steps_since_log += 1
                 if step % cfg.train.log_every == 0:

@@ -1,0 +1,44 @@
+"""The training step: forward, backward, gradient clip, optimiser, scheduler, EMA and the step's metrics.
+
+One function, used by the training loop, both profilers and the tests, so that what is timed and measured is what
+training runs. A non-finite loss or gradient raises `NonFiniteStep` before the optimiser touches the weights, so
+the last good state (and checkpoint) survives.
+"""
+from __future__ import annotations
+
+import math
+
+import torch
+
+from omp_bench.core.errors import UserError
+
+
+class NonFiniteStep(UserError):
+    """A loss or gradient that is NaN or infinite: the run stops with its step and loss terms in the error."""
+
+
+def train_step(policy, batch: dict, optimizer, scheduler=None, ema=None, grad_clip: float | None = None,
+               step: int | None = None) -> dict:
+    """One optimisation step on `batch`. Returns the objective's metrics plus `grad_norm` (before clipping).
+
+    grad_clip None: no clipping (the references never clip); the norm is still measured and logged."""
+    loss, metrics = policy.compute_loss(batch)
+    if not torch.isfinite(loss.detach()).all():
+        raise NonFiniteStep(f"non-finite loss at step {step}: {_terms(metrics)}")
+    optimizer.zero_grad(set_to_none=True)
+    loss.backward()
+    max_norm = math.inf if grad_clip is None else grad_clip
+    grad_norm = float(torch.nn.utils.clip_grad_norm_(policy.parameters(), max_norm))
+    if not math.isfinite(grad_norm):
+        optimizer.zero_grad(set_to_none=True)
+        raise NonFiniteStep(f"non-finite gradient (norm {grad_norm}) at step {step}: {_terms(metrics)}")
+    optimizer.step()
+    if scheduler is not None:
+        scheduler.step()
+    if ema is not None:
+        ema.step(policy)
+    return {**metrics, "grad_norm": round(grad_norm, 6)}
+
+
+def _terms(metrics: dict) -> str:
+    return ", ".join(f"{k}={v:.4g}" if isinstance(v, float) else f"{k}={v}" for k, v in metrics.items())
