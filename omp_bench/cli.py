@@ -266,6 +266,38 @@ def profile_train_step(method: str = typer.Option("omp-dde", help="Method."),
     print(md)
 
 
+@app.command("profile-derivatives")
+def profile_derivatives(task: str = typer.Option("adroit-hammer", help="Task whose action/state sizes are used."),
+                        profile: str = typer.Option("paper", help="Profile whose network is timed."),
+                        batch: int = typer.Option(16, help="Batch size."),
+                        points: int = typer.Option(512, help="Points per cloud."),
+                        rounds: int = typer.Option(4, help="Interleaved rounds (one step of each form per round)."),
+                        device: str = typer.Option("auto", help="cuda, cpu, ..."),
+                        out: Path = typer.Option(Path("results/bench/derivatives.md"), help="Markdown output.")):
+    """What du/dt costs: OMP-JVP (forward JVP), OMP-DDE and MP1 (double-backward JVP) training steps on one
+    network, interleaved, with medians, intervals and each one's paired ratio to OMP-DDE."""
+    from dataclasses import asdict
+
+    from omp_bench.bench import derivatives, interleaved, profiling
+    from omp_bench.core import stack as envinfo
+    from omp_bench.core.store import atomic_write_text
+    from omp_bench.envs import tasks
+
+    tasks.get(task)
+    if rounds < 1:
+        raise UserError(f"--rounds must be >= 1, got {rounds}")
+    dev = envinfo.resolve_device(device)
+    load_before = interleaved.load_average()
+    with console.status(f"{rounds} interleaved rounds of 3 training steps ({profile} network) ..."):
+        rows = derivatives.compare_derivative_steps(task, profile, batch, points, rounds, dev)
+    head = profiling.header(dev, batch=batch)
+    head.update(profile=profile, task=task, points=points, rounds=rounds,
+                load=f"{load_before} before, {interleaved.load_average()} after")
+    md = profiling.markdown(head, [asdict(r) for r in rows], interleaved.COLUMNS)
+    atomic_write_text(out, md)
+    print(md)
+
+
 @app.command()
 def table(results: Path = typer.Option(Path("results/runs"), help="Results folder."),
           experiment: Optional[str] = typer.Option(None, help="One experiment folder (default: all)."),

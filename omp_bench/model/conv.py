@@ -1,9 +1,14 @@
-"""Conv1d written as pad + unfold + matmul.
-
+"""Conv1d written as pad + unfold + matmul, with its own forward-mode (JVP) rule.
 
 At the UNet's sequence lengths (4 to 16) on CPU, `convolution_backward` dominates a training step; the same
 convolution as an unfold and one matmul was measured 3.5x faster on the DP3-sized network's step. The module keeps
 nn.Conv1d's parameters and state-dict keys, so checkpoints are interchangeable between the two forms.
+
+Forward mode: left to autograd's own rules, `torch.func.jvp` of the unfold form cost 38x a forward at the paper
+size (the profiler: under forward AD `matmul(weight_2d, cols_3d)` no longer folds into one matmul; it expands the
+weight over the batch, a copy of every weight per sample, then a bmm). A convolution is linear in its input, so
+`UnfoldConvFunction.jvp` states the tangent as the same convolution of the tangent (plus the weight's and bias's
+terms when they carry tangents), which costs one more forward.
 """
 from __future__ import annotations
 
@@ -12,28 +17,105 @@ import torch.nn.functional as F
 from torch import nn
 
 
+def _columns(x: torch.Tensor, k: int, pad: int) -> torch.Tensor:
+    """(B, C_in, L) -> (C_in * k, B * L_out), built from k shifted slices of the padded input: their backward is a
+    cheap sum of slices, where Tensor.unfold's strided-view backward was slower than the convolution itself. The
+    (C_in, k) order is the weight's own layout, so the weight enters the matmul as a free view (a permuted copy of
+    a 255 M-parameter net's weights per call cost more than the convolutions)."""
+    if k == 1:
+        return x.transpose(0, 1).flatten(1, 2)
+    xp = F.pad(x, (pad, pad)).transpose(0, 1)  # (C_in, B, L + 2 pad)
+    length = xp.shape[2] - k + 1
+    return torch.stack([xp[:, :, i:i + length] for i in range(k)], dim=1).flatten(0, 1).flatten(1, 2)
+
+
+def _conv(x: torch.Tensor, weight: torch.Tensor, pad: int) -> torch.Tensor:
+    """The convolution without bias, as one 2-D matmul over the batch and positions together. A 2-D mm, not a
+    broadcast matmul: under forward AD a (C_out, K) @ (B, K, L) matmul expands the weight over the batch."""
+    out_ch, _, k = weight.shape
+    b = x.shape[0]
+    y = torch.mm(weight.reshape(out_ch, -1), _columns(x, k, pad))  # (C_out, B * L_out)
+    return y.unflatten(1, (b, -1)).transpose(0, 1)
+
+
+def _channels_first(grad_y: torch.Tensor) -> torch.Tensor:
+    """(B, C_out, L_out) -> (C_out, B * L_out), the layout `_conv`'s matmul produced."""
+    return grad_y.transpose(0, 1).flatten(1, 2)
+
+
+def _conv_input_grad(grad_y: torch.Tensor, weight: torch.Tensor, pad: int, length: int) -> torch.Tensor:
+    """d loss / d x of `_conv`: the weight's transpose applied to grad_y, folded back over the k shifts."""
+    out_ch, in_ch, k = weight.shape
+    b = grad_y.shape[0]
+    grad_cols = torch.mm(weight.reshape(out_ch, -1).t(), _channels_first(grad_y))  # (C_in * k, B * L_out)
+    grad_cols = grad_cols.unflatten(1, (b, -1))  # (C_in * k, B, L_out)
+    if k > 1:
+        grad_cols = grad_cols.unflatten(0, (in_ch, k))
+        padded = length + 2 * pad
+        l_out = grad_y.shape[2]
+        # shift i of the columns read xp[:, :, i:i + L_out]: its gradient lands there
+        grad_xp = sum(F.pad(grad_cols[:, i], (i, padded - l_out - i)) for i in range(k))
+        grad_cols = grad_xp[:, :, pad:pad + length]
+    return grad_cols.transpose(0, 1)
+
+
+def _conv_weight_grad(grad_y: torch.Tensor, x: torch.Tensor, weight: torch.Tensor, pad: int) -> torch.Tensor:
+    k = weight.shape[2]
+    return torch.mm(_channels_first(grad_y), _columns(x, k, pad).t()).reshape(weight.shape)
+
+
+class UnfoldConvFunction(torch.autograd.Function):
+    """y = conv1d(x, weight, bias, padding) with explicit backward (written in differentiable ops, so double
+    backward, as MP1's create_graph JVP needs, works) and an explicit forward-mode rule."""
+
+    @staticmethod
+    def forward(x, weight, bias, pad):
+        y = _conv(x, weight, pad)
+        return y if bias is None else y + bias[None, :, None]
+
+    @staticmethod
+    def setup_context(ctx, inputs, output):
+        x, weight, bias, pad = inputs
+        ctx.pad = pad
+        ctx.has_bias = bias is not None
+        ctx.save_for_backward(x, weight)
+        ctx.save_for_forward(x, weight)
+        # tangents that were never defined (the weight's and bias's under torch.func.jvp over the input) arrive as
+        # None rather than as zero tensors of the weight's size, which cost two dead matmuls per layer
+        ctx.set_materialize_grads(False)
+
+    @staticmethod
+    def backward(ctx, grad_y):
+        x, weight = ctx.saved_tensors
+        if grad_y is None:
+            return None, None, None, None
+        grad_x = _conv_input_grad(grad_y, weight, ctx.pad, x.shape[2]) if ctx.needs_input_grad[0] else None
+        grad_w = _conv_weight_grad(grad_y, x, weight, ctx.pad) if ctx.needs_input_grad[1] else None
+        grad_b = grad_y.sum(dim=(0, 2)) if ctx.has_bias and ctx.needs_input_grad[2] else None
+        return grad_x, grad_w, grad_b, None
+
+    @staticmethod
+    def jvp(ctx, dx, dweight, dbias, _):
+        # linear in x, in the weight and in the bias: each tangent passes through the same convolution
+        x, weight = ctx.saved_tensors
+        terms = []
+        if dx is not None:
+            terms.append(_conv(dx, weight, ctx.pad))
+        if dweight is not None:
+            terms.append(_conv(x, dweight, ctx.pad))
+        length = x.shape[2] + 2 * ctx.pad - weight.shape[2] + 1
+        dy = sum(terms) if terms else x.new_zeros(x.shape[0], weight.shape[0], length)
+        if dbias is not None:
+            dy = dy + dbias[None, :, None]
+        return dy
+
+
 class UnfoldConv1d(nn.Conv1d):
     """Drop-in nn.Conv1d (stride 1, dilation 1, groups 1, zero padding) computed as one matmul over the unfolded
-    input. The unfold is built from k shifted slices of the padded input: their backward is a cheap sum of slices,
-    where Tensor.unfold's strided-view backward was slower than the convolution itself."""
+    input, by `UnfoldConvFunction`."""
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:  # x: (B, C_in, L)
-        k = self.kernel_size[0]
-        out_ch = self.weight.shape[0]
-        if k == 1:
-            y = torch.matmul(self.weight[:, :, 0], x)
-        else:
-            pad = self.padding[0]
-            xp = F.pad(x, (pad, pad))
-            length = xp.shape[2] - k + 1
-            # (B, C_in, k, L_out) -> (B, C_in * k, L_out): the order of the weight's own (C_in, k) layout, so the
-            # weight enters the matmul as a free view (a permuted copy of a 255 M-parameter net's weights per call
-            # cost more than the convolutions)
-            cols = torch.stack([xp[:, :, i:i + length] for i in range(k)], dim=2).flatten(1, 2)
-            y = torch.matmul(self.weight.reshape(out_ch, -1), cols)
-        if self.bias is not None:
-            y = y + self.bias[None, :, None]
-        return y
+        return UnfoldConvFunction.apply(x, self.weight, self.bias, self.padding[0])
 
 
 def conv1d(impl: str, in_ch: int, out_ch: int, kernel: int, padding: int = 0) -> nn.Conv1d:

@@ -1,0 +1,79 @@
+"""Side-by-side timing on a shared, noisy machine: configurations timed in interleaved rounds, each round one call
+of every configuration in a rotated order, so that a load spike from another process falls on all of them alike.
+Reported: the median over rounds with a bootstrap interval (scipy), and each configuration's median per-round
+ratio to a reference one (paired within a round, so the machine's drift cancels)."""
+from __future__ import annotations
+
+import os
+import time
+from dataclasses import dataclass
+from typing import Callable
+
+import numpy as np
+
+
+@dataclass
+class InterleavedTiming:
+    name: str
+    median_s: float
+    low_s: float  # 95% bootstrap interval of the median
+    high_s: float
+    rounds: int
+    ratio: float | None = None  # median over rounds of (this / reference), paired within a round
+    ratio_low: float | None = None
+    ratio_high: float | None = None
+
+
+# the Markdown columns of a summary (profiling.markdown)
+COLUMNS = [("name", "configuration"), ("median_s", "median (s)"), ("low_s", "95% low"), ("high_s", "95% high"),
+           ("ratio", "paired ratio"), ("ratio_low", "ratio low"), ("ratio_high", "ratio high"), ("rounds", "rounds")]
+
+
+def median_interval(values, confidence: float = 0.95) -> tuple[float, float, float]:
+    """The median and a percentile-bootstrap interval of it (scipy.stats.bootstrap; the range when n < 3)."""
+    v = np.asarray(values, dtype=float)
+    med = float(np.median(v))
+    if len(v) < 3 or np.ptp(v) == 0:
+        return med, float(v.min()), float(v.max())
+    from scipy.stats import bootstrap
+
+    res = bootstrap((v,), np.median, confidence_level=confidence, method="percentile", n_resamples=2000,
+                    random_state=0)
+    return med, float(res.confidence_interval.low), float(res.confidence_interval.high)
+
+
+def time_interleaved(calls: dict[str, Callable[[], None]], rounds: int, warmup: int = 1,
+                     before: Callable[[str, int], None] | None = None,
+                     sync: Callable[[], None] = lambda: None) -> dict[str, np.ndarray]:
+    """Seconds per call of every configuration, `rounds` interleaved rounds after `warmup` untimed ones.
+    `before(name, round)` runs untimed before each call (e.g. to seed the RNG so every configuration sees the
+    same draws in a round); `sync` brackets each timed call (CUDA synchronisation)."""
+    names = list(calls)
+    out = {n: np.empty(rounds) for n in names}
+    for r in range(-warmup, rounds):
+        shift = r % len(names)
+        for name in names[shift:] + names[:shift]:  # rotated: no configuration always runs first
+            if before is not None:
+                before(name, r)
+            sync()
+            t0 = time.perf_counter()
+            calls[name]()
+            sync()
+            if r >= 0:
+                out[name][r] = time.perf_counter() - t0
+    return out
+
+
+def summarise(times: dict[str, np.ndarray], reference: str | None = None) -> list[InterleavedTiming]:
+    rows = []
+    for name, t in times.items():
+        row = InterleavedTiming(name, *median_interval(t), rounds=len(t))
+        if reference is not None:
+            row.ratio, row.ratio_low, row.ratio_high = median_interval(t / times[reference])
+        rows.append(row)
+    return rows
+
+
+def load_average() -> str:
+    """The 1, 5 and 15 minute load averages, recorded with every timing (the machine may be shared)."""
+    return " / ".join(f"{v:.2f}" for v in os.getloadavg())

@@ -1,0 +1,62 @@
+"""The unfold convolution's own derivative rules against torch's conv1d: forward mode (torch.func.jvp), backward
+and double backward (MP1's create_graph JVP), in float64 so that a wrong rule cannot hide in rounding."""
+import pytest
+import torch
+import torch.nn.functional as F
+
+from omp_bench.model.conv import UnfoldConvFunction
+
+SHAPES = [(5, 2), (3, 1), (1, 0)]  # (kernel, padding) as the UNet uses them
+
+
+def _inputs(k, seed=0):
+    g = torch.Generator().manual_seed(seed)
+    x = torch.randn(3, 6, 7, generator=g, dtype=torch.float64)
+    w = torch.randn(4, 6, k, generator=g, dtype=torch.float64)
+    b = torch.randn(4, generator=g, dtype=torch.float64)
+    return x, w, b
+
+
+@pytest.mark.parametrize("k,pad", SHAPES)
+def test_unfold_conv_jvp_equals_torch_conv1d_jvp(k, pad):
+    x, w, b = _inputs(k)
+    dx, dw, db = _inputs(k, seed=1)
+
+    def ours(x_, w_, b_):
+        return UnfoldConvFunction.apply(x_, w_, b_, pad)
+
+    def torchs(x_, w_, b_):
+        return F.conv1d(x_, w_, b_, padding=pad)
+
+    # the tangent of the input alone (what MeanFlow's du/dt uses: the weights carry no tangent) ...
+    y1, t1 = torch.func.jvp(lambda x_: ours(x_, w, b), (x,), (dx,))
+    y2, t2 = torch.func.jvp(lambda x_: torchs(x_, w, b), (x,), (dx,))
+    torch.testing.assert_close(y1, y2)
+    torch.testing.assert_close(t1, t2)
+    # ... and of input, weight and bias together
+    _, t1 = torch.func.jvp(ours, (x, w, b), (dx, dw, db))
+    _, t2 = torch.func.jvp(torchs, (x, w, b), (dx, dw, db))
+    torch.testing.assert_close(t1, t2)
+
+
+@pytest.mark.parametrize("k,pad", SHAPES)
+def test_unfold_conv_backward_and_double_backward_are_exact(k, pad):
+    x, w, b = (t.requires_grad_() for t in _inputs(k))
+    fn = lambda x_, w_, b_: UnfoldConvFunction.apply(x_, w_, b_, pad)  # noqa: E731
+    assert torch.autograd.gradcheck(fn, (x, w, b))
+    assert torch.autograd.gradgradcheck(fn, (x, w, b))
+
+
+def test_unfold_conv_double_backward_jvp_equals_torch_conv1d():
+    """MP1's derivative: autograd.functional.jvp with create_graph (two backward passes), then a gradient of it."""
+    x, w, b = _inputs(5)
+    dx = _inputs(5, seed=1)[0]
+    grads = []
+    for conv in (lambda x_, w_: UnfoldConvFunction.apply(x_, w_, b, 2), lambda x_, w_: F.conv1d(x_, w_, b, padding=2)):
+        w_ = w.clone().requires_grad_()
+        _, tangent = torch.autograd.functional.jvp(lambda x_: torch.tanh(conv(x_, w_)), (x,), (dx,),
+                                                   create_graph=True)
+        (gw,) = torch.autograd.grad(tangent.square().sum(), w_)
+        grads.append((tangent.detach(), gw))
+    torch.testing.assert_close(grads[0][0], grads[1][0])
+    torch.testing.assert_close(grads[0][1], grads[1][1])
