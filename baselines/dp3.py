@@ -7,44 +7,41 @@ Inference: deterministic DDIM (eta 0) over `inference_steps` timesteps; NFE = in
 """
 from __future__ import annotations
 
-from dataclasses import dataclass
+from typing import Literal
 
 import torch
 import torch.nn.functional as F
+from pydantic import model_validator
+from pydantic.dataclasses import dataclass
 
-from omp_bench.core.errors import UserError
+from omp_bench.core.validation import Count, Flag, NonNegativeInt, Positive
 from omp_bench.methods.objective import Objective
-
-SPACINGS = ("leading", "trailing", "linspace")
-PREDICTIONS = ("sample", "epsilon")
 
 
 @dataclass
 class DP3Settings:
-    num_train_timesteps: int = 100
-    beta_start: float = 1e-4  # unused by squaredcos_cap_v2, kept as DP3's yaml gives it
-    beta_end: float = 0.02
-    beta_schedule: str = "squaredcos_cap_v2"
-    clip_sample: bool = True
-    set_alpha_to_one: bool = True
-    steps_offset: int = 0
-    prediction_type: str = "sample"  # sample (DP3: the net predicts x_0) | epsilon
-    inference_steps: int = 10
+    num_train_timesteps: Count = 100
+    beta_start: Positive = 1e-4  # unused by squaredcos_cap_v2, kept as DP3's yaml gives it
+    beta_end: Positive = 0.02
+    beta_schedule: Literal["linear", "scaled_linear", "squaredcos_cap_v2"] = "squaredcos_cap_v2"
+    clip_sample: Flag = True
+    set_alpha_to_one: Flag = True
+    steps_offset: NonNegativeInt = 0
+    prediction_type: Literal["sample", "epsilon"] = "sample"  # sample (DP3: the net predicts x_0) | epsilon
+    inference_steps: Count = 10
     # diffusers' spacing of the inference timesteps. 'leading' (the reference) gives 90, 80, ..., 0 for 10 steps,
     # but the single timestep 0 for 1 step (so does 'linspace'); a one-step DP3 needs 'trailing' (timestep 99).
-    timestep_spacing: str = "leading"
+    timestep_spacing: Literal["leading", "trailing", "linspace"] = "leading"
 
-    def __post_init__(self):
-        if self.timestep_spacing not in SPACINGS:
-            raise UserError(f"unknown dp3 timestep_spacing {self.timestep_spacing!r}; allowed: {', '.join(SPACINGS)}")
-        if self.prediction_type not in PREDICTIONS:
-            raise UserError(f"unknown dp3 prediction_type {self.prediction_type!r}; "
-                            f"allowed: {', '.join(PREDICTIONS)}")
-        if not 1 <= self.inference_steps <= self.num_train_timesteps:
-            raise UserError(f"dp3 inference_steps {self.inference_steps!r} must lie in 1..{self.num_train_timesteps}")
+    @model_validator(mode="after")
+    def _inference_steps_fit(self):
+        if self.inference_steps > self.num_train_timesteps:
+            raise ValueError(f"objective.inference_steps={self.inference_steps} must be <= "
+                             f"objective.num_train_timesteps={self.num_train_timesteps}")
         if self.timestep_spacing != "trailing" and self.inference_steps == 1:
-            raise UserError(f"dp3 inference_steps 1 with timestep_spacing {self.timestep_spacing!r} would denoise "
-                            f"only at timestep 0 (never from noise); set objective.timestep_spacing=trailing")
+            raise ValueError(f"dp3 inference_steps 1 with timestep_spacing {self.timestep_spacing!r} would denoise "
+                             f"only at timestep 0 (never from noise); set objective.timestep_spacing=trailing")
+        return self
 
 
 class DP3(Objective):

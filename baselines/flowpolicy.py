@@ -9,32 +9,27 @@ Inference: Euler steps from t = eps; one step is a = n + v(n, eps).
 """
 from __future__ import annotations
 
-from dataclasses import dataclass
+from typing import Annotated
 
 import torch
+from pydantic import Field
+from pydantic.dataclasses import dataclass
 
-from omp_bench.core.errors import UserError
+from omp_bench.core.validation import Count, Flag, NonNegative, Positive, Probability, Real
 from omp_bench.methods.objective import Objective
 
 
 @dataclass
 class FlowPolicySettings:
-    eps: float = 1e-2  # smallest training time; the (first) inference time
-    delta: float = 1e-2  # r = t + delta
-    num_segments: int = 2  # segments of [0, 1] whose ends both times are projected to
-    boundary: float = 1.0  # f_r is the exact path point x_s once r >= boundary (0: always)
-    alpha: float = 1e-5  # weight of the velocity-consistency term
+    eps: Annotated[Real, Field(gt=0, lt=1)] = 1e-2  # smallest training time; the (first) inference time
+    delta: Annotated[Real, Field(gt=0, lt=1)] = 1e-2  # r = t + delta
+    num_segments: Count = 2  # segments of [0, 1] whose ends both times are projected to
+    boundary: Probability = 1.0  # f_r is the exact path point x_s once r >= boundary (0: always)
+    alpha: NonNegative = 1e-5  # weight of the velocity-consistency term
     # FlowPolicy computes v_r with gradient; Consistency-FM's own losses.py under no_grad (set true for that)
-    stopgrad_vr: bool = False
-    time_scale: float = 99.0  # the UNet receives t * time_scale
-    inference_steps: int = 1
-
-    def __post_init__(self):
-        if not 0.0 < self.eps < 1.0:
-            raise UserError(f"flowpolicy eps {self.eps!r} must lie in (0, 1)")
-        if self.num_segments < 1 or self.inference_steps < 1:
-            raise UserError(f"flowpolicy num_segments {self.num_segments!r} and inference_steps "
-                            f"{self.inference_steps!r} must be positive integers")
+    stopgrad_vr: Flag = False
+    time_scale: Positive = 99.0  # the UNet receives t * time_scale
+    inference_steps: Count = 1
 
 
 class FlowPolicy(Objective):

@@ -8,14 +8,15 @@ this objective (the paper's "-L_DA" row equals MP1's), so both share omp_bench.m
 """
 from __future__ import annotations
 
-from dataclasses import dataclass
+from pydantic.dataclasses import dataclass
 
+from omp_bench.core.validation import NonNegative
 from omp_bench.methods.meanflow import MeanFlow, MeanFlowSettings
 
 
 @dataclass
 class MP1Settings(MeanFlowSettings):
-    lambda_da: float = 0.0  # MP1 has no directional alignment; pinned here, whatever MeanFlow's default becomes
+    lambda_da: NonNegative = 0.0  # MP1 has no directional alignment; pinned here, whatever MeanFlow's default becomes
 
 
 class MP1(MeanFlow):

@@ -8,102 +8,129 @@ from __future__ import annotations
 import dataclasses
 import hashlib
 import json
-from dataclasses import dataclass, field, fields, is_dataclass
+import re
+from dataclasses import field, fields, is_dataclass
 from pathlib import Path
-from typing import Any
+from typing import Annotated, Any, Literal
 
 import yaml
+from pydantic import Field, model_validator
+from pydantic.dataclasses import dataclass
 
 from omp_bench.core.errors import UserError, unknown
+from omp_bench.core.validation import (Count, Flag, NonNegative, NonNegativeInt, Positive, Probability, Real, Text,
+                                       build, choice)
 
 PROJECT_ROOT = Path(__file__).resolve().parents[2]
 SUITES_DIR = PROJECT_ROOT / "suites"
 PROFILES_DIR = SUITES_DIR / "profiles"
+Device = choice(r"auto|cpu|mps|cuda(:\d+)?", "auto, cpu, mps, cuda, cuda:N")
+SUCCESS_RULES = {"metaworld": ("any", "reference"), "adroit": ("end", "any")}
 
 
 @dataclass
 class HorizonConfig:
-    horizon: int = 4  # predicted action chunk length
-    n_obs_steps: int = 2  # observation window
-    n_action_steps: int = 3  # executed actions, taken from index n_obs_steps-1 of the chunk
+    horizon: Count = 4  # predicted action chunk length
+    n_obs_steps: Count = 2  # observation window
+    n_action_steps: Count = 3  # executed actions, taken from index n_obs_steps-1 of the chunk
+
+    @model_validator(mode="after")
+    def _chunk_holds_the_executed_actions(self):
+        need = self.n_obs_steps - 1 + self.n_action_steps
+        if self.horizon < need:
+            raise ValueError(f"horizon.horizon={self.horizon} must be >= n_obs_steps - 1 + n_action_steps = {need}")
+        return self
 
 
 @dataclass
 class NetworkConfig:
     # ConditionalUnet1D (DP3 sizes by default: about 255 M parameters)
-    down_dims: list[int] = field(default_factory=lambda: [512, 1024, 2048])
-    kernel_size: int = 5
-    n_groups: int = 8
-    step_embed_dim: int = 128
-    blocks_per_stage: int = 2
-    mid_blocks: int = 2
+    down_dims: Annotated[list[Count], Field(min_length=1)] = field(default_factory=lambda: [512, 1024, 2048])
+    kernel_size: Count = 5
+    n_groups: Count = 8
+    step_embed_dim: Annotated[int, Field(ge=4)] = 128
+    blocks_per_stage: Count = 2
+    mid_blocks: NonNegativeInt = 2
     # conv implementation: "torch" (nn.Conv1d), "unfold" (pad+unfold+matmul), "auto" (unfold on CPU, torch on CUDA)
-    conv_impl: str = "auto"
+    conv_impl: Literal["torch", "unfold", "auto"] = "auto"
     # DP3 encoder
-    pointnet_dims: list[int] = field(default_factory=lambda: [64, 128, 256])
-    pointcloud_feature_dim: int = 64
-    state_mlp_dims: list[int] = field(default_factory=lambda: [64, 64])
-    use_pc_color: bool = False
+    pointnet_dims: Annotated[list[Count], Field(min_length=1)] = field(default_factory=lambda: [64, 128, 256])
+    pointcloud_feature_dim: Count = 64
+    state_mlp_dims: Annotated[list[Count], Field(min_length=1)] = field(default_factory=lambda: [64, 64])
+    use_pc_color: Flag = False
+
+    @model_validator(mode="after")
+    def _unet_builds(self):
+        if self.kernel_size % 2 == 0:  # 'same' padding of k // 2 keeps the chunk length only for odd kernels
+            raise ValueError(f"network.kernel_size={self.kernel_size} must be odd")
+        if self.step_embed_dim % 2:
+            raise ValueError(f"network.step_embed_dim={self.step_embed_dim} must be even (sin and cos halves)")
+        uneven = [d for d in self.down_dims if d % self.n_groups]
+        if uneven:  # GroupNorm splits every stage's channels into n_groups
+            raise ValueError(f"network.down_dims={self.down_dims} must all be multiples of "
+                             f"network.n_groups={self.n_groups} (not {uneven[0]})")
+        return self
 
 
 @dataclass
 class EnvConfig:
-    episode_length: int = 200
-    points: int = 512  # points fed to the policy at evaluation (demos are stored with data.points_stored)
-    image_size: int | None = None  # None: the family's default (Meta-World 128, Adroit 84)
+    episode_length: Count = 200
+    points: Count = 512  # points fed to the policy at evaluation (demos are stored with data.points_stored)
+    image_size: Count | None = None  # None: the family's default (Meta-World 128, Adroit 84)
     # Meta-World: "any" = success at any step; "reference" = only the last 2 of every 3 executed steps are checked
     # Adroit: "end" = goal achieved at the end (mean of the last two flags, the references); "any" = any step
-    success_rule: str | None = None
-    action_repeat: int | None = None  # None: family default (Adroit references: 2; Meta-World 1)
+    success_rule: Literal["any", "reference", "end"] | None = None
+    action_repeat: Count | None = None  # None: family default (Adroit references: 2; Meta-World 1)
     # Meta-World point-cloud frame: "reference" (the references' camera-based frame and crop, so their datasets and
     # ours match) or "world" (table top at z = 0, a world-frame crop)
-    pc_frame: str = "reference"
+    pc_frame: Literal["reference", "world"] = "reference"
 
 
 @dataclass
 class DataConfig:
-    demos: int = 10
-    points_stored: int = 1024
-    min_success_steps: int | None = None  # None: family default (Meta-World 5, Adroit 10)
-    holdout_validation: bool = False  # references hold out 2% (>= 1 episode): "10 demos" trained on 9
-    dataset: str | None = None  # a dataset in the reference zarr layout instead of the cached demos
-    demo_seed: int = 0  # seed of the first demo episode (episodes use demo_seed, demo_seed+1, ...)
+    demos: Count = 10
+    points_stored: Count = 1024
+    min_success_steps: Count | None = None  # None: family default (Meta-World 5, Adroit 10)
+    holdout_validation: Flag = False  # references hold out 2% (>= 1 episode): "10 demos" trained on 9
+    dataset: Text | None = None  # a dataset in the reference zarr layout instead of the cached demos
+    demo_seed: NonNegativeInt = 0  # seed of the first demo episode (episodes use demo_seed, demo_seed+1, ...)
 
 
 @dataclass
 class TrainConfig:
-    epochs: int = 1000  # Meta-World
-    epochs_adroit: int = 3000
-    steps_per_epoch: int | None = None  # None: one pass over the dataset (the references' epoch)
-    batch_size: int = 128
-    lr: float = 1e-4
-    betas: list[float] = field(default_factory=lambda: [0.95, 0.999])
-    weight_decay: float = 1e-6
-    warmup_steps: int = 500
-    grad_clip: float = 1.0
-    ema_power: float = 0.75
-    ema_max: float = 0.9999
-    eval_every: int = 200  # epochs; also at epoch 0
-    checkpoint_every: int | None = None  # epochs; None: at every evaluation
-    train_points: int | None = None  # points per training cloud (a prefix of the stored FPS order); None: all
-    threads: int = 1  # torch threads in the training process
-    device: str = "auto"  # auto: cuda when available, else cpu
-    log_every: int = 50  # steps between train.jsonl lines
+    epochs: Count = 1000  # Meta-World
+    epochs_adroit: Count = 3000
+    steps_per_epoch: Count | None = None  # None: one pass over the dataset (the references' epoch)
+    batch_size: Count = 128
+    lr: Positive = 1e-4
+    betas: Annotated[list[Annotated[Real, Field(ge=0, lt=1)]], Field(min_length=2, max_length=2)] = \
+        field(default_factory=lambda: [0.95, 0.999])
+    weight_decay: NonNegative = 1e-6
+    warmup_steps: NonNegativeInt = 500
+    grad_clip: Positive | None = 1.0  # None: no clipping (the norm is still logged)
+    ema_power: Positive = 0.75
+    ema_max: Probability = 0.9999
+    eval_every: Count = 200  # epochs; also at epoch 0
+    checkpoint_every: Count | None = None  # epochs; None: at every evaluation
+    train_points: Count | None = None  # points per training cloud (a prefix of the stored FPS order); None: all
+    threads: Count = 1  # torch threads in the training process
+    device: Device = "auto"  # auto: cuda when available, else cpu
+    log_every: Count = 50  # steps between train.jsonl lines
 
 
 @dataclass
 class EvalConfig:
-    episodes: int = 20
+    episodes: Count = 20
     # episode i of an evaluation uses seed seed_base + 1000 * run_seed + i: disjoint from demo seeds
-    seed_base: int = 1_000_000
+    seed_base: NonNegativeInt = 1_000_000
 
 
 @dataclass
 class RunConfig:
-    method: str = "omp-dde"
-    task: str = "metaworld-reach"
-    seed: int = 0
-    profile: str = "paper"
+    method: Text = "omp-dde"
+    task: Text = "metaworld-reach"
+    seed: NonNegativeInt = 0
+    profile: Text = "paper"
     horizon: HorizonConfig = field(default_factory=HorizonConfig)
     network: NetworkConfig = field(default_factory=NetworkConfig)
     env: EnvConfig = field(default_factory=EnvConfig)
@@ -111,6 +138,21 @@ class RunConfig:
     train: TrainConfig = field(default_factory=TrainConfig)
     eval: EvalConfig = field(default_factory=EvalConfig)
     objective: dict[str, Any] = field(default_factory=dict)  # the method's settings, validated by its objective
+
+    @model_validator(mode="after")
+    def _sections_agree(self):
+        stages = 2 ** (len(self.network.down_dims) - 1)  # the UNet halves the chunk once per stage but the last
+        if self.horizon.horizon % stages:
+            raise ValueError(f"horizon.horizon={self.horizon.horizon} must be a multiple of {stages} for "
+                             f"{len(self.network.down_dims)} network.down_dims (the UNet halves it per stage)")
+        points = self.train.train_points
+        if points is not None and self.data.dataset is None and points > self.data.points_stored:
+            raise ValueError(f"train.train_points={points} must be <= data.points_stored={self.data.points_stored}")
+        rules = SUCCESS_RULES.get(self.family)
+        if self.env.success_rule is not None and rules and self.env.success_rule not in rules:
+            raise ValueError(f"env.success_rule={self.env.success_rule!r} is not a {self.family} rule; allowed: "
+                             f"{', '.join(rules)}")
+        return self
 
     def to_dict(self) -> dict:
         return dataclasses.asdict(self)
@@ -134,23 +176,20 @@ def hash_of(config_dict: dict) -> str:
     return hashlib.sha256(blob).hexdigest()[:16]
 
 
-def _merge_into(obj: Any, updates: dict, where: str) -> None:
-    """Set dataclass fields from a nested dict, refusing unknown keys (with the allowed ones named)."""
-    names = {f.name for f in fields(obj)}
+def check_keys(updates: dict, cls: type = None, where: str = "") -> None:
+    """Refuse unknown keys (naming the allowed ones) and a value where a section belongs; values are typed and
+    bounded by pydantic when the config is built."""
+    cls = cls or RunConfig
+    section = {f.name: f.type for f in fields(cls)}
+    sections = {f.name: f.default_factory for f in fields(cls) if is_dataclass(f.default_factory)}
     for key, value in updates.items():
-        if key not in names:
-            raise unknown(f"config key '{where}{key}'", key, names)
-        current = getattr(obj, key)
-        if is_dataclass(current):
+        if key not in section:
+            raise unknown(f"config key '{where}{key}'", key, section)
+        if key in sections or key == "objective":
             if not isinstance(value, dict):
                 raise UserError(f"config key '{where}{key}' is a section; give it a mapping, not {value!r}")
-            _merge_into(current, value, f"{where}{key}.")
-        elif key == "objective":
-            if not isinstance(value, dict):
-                raise UserError(f"config key 'objective' must be a mapping, not {value!r}")
-            current.update(value)
-        else:
-            setattr(obj, key, value)
+            if key in sections:
+                check_keys(value, sections[key], f"{where}{key}.")
 
 
 def load_yaml(path: Path) -> dict:
@@ -187,6 +226,9 @@ def load_profile(name: str) -> dict:
     return data
 
 
+_EXPONENT_FLOAT = re.compile(r"^[-+]?(\d+\.?\d*|\.\d+)[eE][-+]?\d+$")
+
+
 def parse_set(items: list[str] | None) -> dict:
     """`["train.epochs=5", "objective.lambda_da=0"]` -> nested dict; values parsed as YAML scalars/lists."""
     out: dict = {}
@@ -201,6 +243,8 @@ def parse_set(items: list[str] | None) -> dict:
             value = yaml.safe_load(raw) if raw != "" else None
         except yaml.YAMLError:
             raise UserError(f"malformed --set {item!r}: value {raw!r} is not valid YAML") from None
+        if isinstance(value, str) and _EXPONENT_FLOAT.match(value):  # YAML 1.1 reads 1e-4 as a string
+            value = float(value)
         node = out
         for p in parts[:-1]:
             node = node.setdefault(p, {})
@@ -218,22 +262,32 @@ def deep_update(base: dict, updates: dict) -> dict:
 
 
 def resolve(method: str, task: str, seed: int, profile: str = "paper", overrides: dict | None = None) -> RunConfig:
-    """Build the full run config and validate every name in it (method, task, objective settings)."""
-    from omp_bench.methods import registry as methods# late: keeps config importable without torch
+    """Build the full run config and validate all of it (names, types, bounds, cross-field rules, the objective's
+    settings) before anything is written: every bad value is one line of the UserError."""
+    from omp_bench.methods import registry as methods  # late: keeps config importable without torch
     from omp_bench.envs import tasks
 
     spec = methods.get(method)
     tasks.get(task)
-    cfg = RunConfig(method=method, task=task, seed=int(seed), profile=profile)
-    _merge_into(cfg, spec.defaults, "")
-    _merge_into(cfg, load_profile(profile), "")
-    if overrides:
-        _merge_into(cfg, overrides, "")
-    cfg.objective = spec.objective_settings(cfg.objective)  # fills defaults, refuses unknown keys
+    values: dict = {"method": method, "task": task, "seed": seed, "profile": profile}
+    for layer in (spec.defaults, load_profile(profile), overrides or {}):
+        check_keys(layer)
+        values = deep_update(values, layer)
+    errors = []
+    try:
+        values["objective"] = spec.objective_settings(values.get("objective", {}))  # fills defaults
+    except UserError as exc:
+        errors.append(str(exc))
+        values["objective"] = {}
+    try:
+        cfg = build(RunConfig, values)
+    except UserError as exc:
+        errors.insert(0, str(exc))
+    if errors:
+        raise UserError("\n".join(errors))
     return cfg
 
 
 def from_dict(data: dict) -> RunConfig:
-    cfg = RunConfig()
-    _merge_into(cfg, data, "")
-    return cfg
+    check_keys(data)
+    return build(RunConfig, data)

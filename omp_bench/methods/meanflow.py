@@ -7,51 +7,44 @@ jvp`) or by a central finite difference (`derivative: dde`, OMP-DDE). One-step s
 """
 from __future__ import annotations
 
-from dataclasses import dataclass
+from typing import Annotated, Literal
 
 import torch
+from pydantic import Field
+from pydantic.dataclasses import dataclass
 
 from omp_bench.methods.losses import adaptive_l2, directional_alignment, dispersive
+from omp_bench.core.validation import Count, NonNegative, Positive, Probability, Real
 from omp_bench.methods.objective import Objective
 
 
 @dataclass
 class MeanFlowSettings:
     # (t, r) sampling: two logit-normal draws, t the larger; flow_ratio of the batch gets r = t (MP1 0.5)
-    flow_ratio: float = 0.5
-    time_mu: float = -0.4
-    time_sigma: float = 1.0
-    time_scale: float = 1.0  # multiplier of t and r before the sinusoidal embedding
+    flow_ratio: Probability = 0.5
+    time_mu: Real = -0.4
+    time_sigma: Positive = 1.0
+    time_scale: Positive = 1.0  # multiplier of t and r before the sinusoidal embedding
     # MP1's guidance-like target: v_hat = w v + (1 - w) u(z, t, t); w = 1 is pure MeanFlow
-    guidance_w: float = 2.0
+    guidance_w: Real = 2.0
     # du/dt
-    derivative: str = "jvp"  # jvp | dde
-    jvp_mode: str = "forward"  # forward (torch.func.jvp, no graph) | mp1 (autograd.functional.jvp, create_graph)
-    epsilon: float = 0.005  # DDE step
-    dde_tangent: str = "v_hat"  # the direction DDE moves z along: v_hat (the JVP tangent) or v (the true path)
+    derivative: Literal["jvp", "dde"] = "jvp"
+    jvp_mode: Literal["forward", "mp1"] = "forward"  # forward (torch.func.jvp, no graph) | mp1 (autograd.functional
+    # .jvp, create_graph)
+    epsilon: Annotated[Real, Field(gt=0, le=0.5)] = 0.005  # DDE step
+    dde_tangent: Literal["v_hat", "v"] = "v_hat"  # the direction DDE moves z along: v_hat (the JVP tangent) or v
     # loss
-    adaptive_gamma: float = 0.5
-    adaptive_c: float = 1e-3
-    adaptive_reduce: str = "mean"  # mean (MP1) | sum (official MeanFlow)
-    lambda_disp: float = 0.5
-    disp_tau: float = 1.0
-    disp_norm: str = "max"  # max (MP1) | dim (original)
-    lambda_da: float = 0.0
-    da_reduce: str = "chunk"  # chunk | step
-    eps_dir: float = 1e-6
+    adaptive_gamma: NonNegative = 0.5
+    adaptive_c: Positive = 1e-3
+    adaptive_reduce: Literal["mean", "sum"] = "mean"  # mean (MP1) | sum (official MeanFlow)
+    lambda_disp: NonNegative = 0.5
+    disp_tau: Positive = 1.0
+    disp_norm: Literal["max", "dim"] = "max"  # max (MP1) | dim (original)
+    lambda_da: NonNegative = 0.0
+    da_reduce: Literal["chunk", "step"] = "chunk"
+    eps_dir: Positive = 1e-6
     # inference
-    sample_steps: int = 1
-
-    def __post_init__(self):  # at config resolution, so a bad value is a one-line error before anything runs
-        from omp_bench.core.errors import UserError
-
-        for name, allowed in (("derivative", ("jvp", "dde")), ("jvp_mode", ("forward", "mp1")),
-                              ("dde_tangent", ("v_hat", "v")), ("adaptive_reduce", ("mean", "sum")),
-                              ("disp_norm", ("max", "dim")), ("da_reduce", ("chunk", "step"))):
-            if getattr(self, name) not in allowed:
-                raise UserError(f"unknown objective.{name} {getattr(self, name)!r}; allowed: {', '.join(allowed)}")
-        if self.sample_steps < 1:
-            raise UserError(f"objective.sample_steps must be >= 1, got {self.sample_steps}")
+    sample_steps: Count = 1
 
 
 class MeanFlow(Objective):

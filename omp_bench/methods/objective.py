@@ -11,10 +11,12 @@ from typing import Any, ClassVar
 import torch
 
 from omp_bench.core.errors import unknown
+from omp_bench.core.validation import build
 
 
 class Objective:
-    Settings: ClassVar[type]  # a dataclass of the objective's settings (defaults = the reference code's)
+    Settings: ClassVar[type]  # a pydantic dataclass of the objective's typed, bounded settings (defaults = the
+    # reference code's)
     uses_r: ClassVar[bool] = False  # whether the UNet embeds a second time (MeanFlow's r)
 
     def __init__(self, settings):
@@ -26,7 +28,7 @@ class Objective:
         for key in overrides or {}:
             if key not in names:
                 raise unknown(f"objective setting 'objective.{key}' for {cls.__name__}", key, names)
-        return cls.Settings(**(overrides or {}))
+        return build(cls.Settings, overrides or {}, prefix="objective.")
 
     @property
     def nfe(self) -> int:

@@ -5,8 +5,9 @@ Ablation switches are settings: lambda_da: 0 (-L_DA), lambda_disp: 0 (-L_dis), e
 """
 from __future__ import annotations
 
-from dataclasses import dataclass
+from pydantic.dataclasses import dataclass
 
+from omp_bench.core.validation import NonNegative
 from omp_bench.methods.meanflow import MeanFlow, MeanFlowSettings
 
 
@@ -14,7 +15,7 @@ from omp_bench.methods.meanflow import MeanFlow, MeanFlowSettings
 class OMPSettings(MeanFlowSettings):
     # The paper gives no lambda_DA. 1.0 keeps DA's gradient (about tan(angle/2)/||u||) a modest fraction of the
     # adaptive MSE's (about 2/sqrt(D)); docs/methods.md gives the reasoning and the sweep {0.1, 0.5, 1, 2}.
-    lambda_da: float = 1.0
+    lambda_da: NonNegative = 1.0
 
 
 class OMP(MeanFlow):

@@ -1,0 +1,87 @@
+"""The typed, bounded run config (pydantic): bad values refused at resolution with one line each, strict types,
+cross-field rules, and the config hash of today's default configs unchanged by the typing."""
+import pytest
+
+from omp_bench.core.config import from_dict, parse_set, resolve
+from omp_bench.core.errors import UserError
+
+# Hashes computed before the settings were typed (stdlib dataclasses). A run folder is found by its hash, so
+# these change only when a setting's value (or the set of settings) changes: then update them deliberately.
+PINNED = [
+    ("omp-dde", "metaworld-reach", "paper", {}, "0dd7e09e884db674"),
+    ("mp1", "adroit-door", "smoke", {}, "8dc2733a3bc5e1d9"),
+    ("omp-jvp", "metaworld-reach", "paper", {"objective": {"lambda_da": 0}}, "2b73428a55a04a27"),  # an int 0
+    ("flowpolicy", "adroit-door", "paper", {"horizon": {"horizon": 16, "n_action_steps": 8, "n_obs_steps": 2}},
+     "2a05b76ed3ff0c52"),
+]
+
+
+@pytest.mark.parametrize("method, task, profile, overrides, expected", PINNED)
+def test_config_hash_of_default_configs_is_pinned(method, task, profile, overrides, expected):
+    cfg = resolve(method, task, 0, profile, overrides)
+    assert cfg.config_hash() == expected
+    assert from_dict(cfg.to_dict()).config_hash() == expected  # a run folder's config reads back the same
+
+
+@pytest.mark.parametrize("setting, message", [
+    ("train.batch_size=0", "train.batch_size=0: must be >= 1"),
+    ("train.epochs=-3", "train.epochs=-3: must be >= 1"),
+    ("train.lr=abc", "train.lr='abc': must be a number"),
+    ("train.lr=-1", "train.lr=-1: must be > 0"),
+    ("train.lr=.nan", "train.lr=nan: must be a finite number"),
+    ("train.batch_size='8'", "train.batch_size='8': must be an integer"),
+    ("train.batch_size=8.0", "train.batch_size=8.0: must be an integer"),
+    ("train.betas=[0.9]", "train.betas=[0.9]: must have at least 2 items"),
+    ("train.ema_max=1.5", "train.ema_max=1.5: must be <= 1"),
+    ("train.device=gpu", "train.device='gpu': allowed: auto, cpu, mps, cuda, cuda:N"),
+    ("network.use_pc_color=1", "network.use_pc_color=1: must be true or false"),
+    ("network.conv_impl=cudnn", "network.conv_impl='cudnn': allowed:"),
+    ("network.down_dims=[64,abc]", "network.down_dims.1='abc': must be an integer"),
+    ("network.kernel_size=4", "network.kernel_size=4 must be odd"),
+    ("network.down_dims=[60,128]", "must all be multiples of network.n_groups=8"),
+    ("horizon.horizon=2", "horizon.horizon=2 must be >= n_obs_steps - 1 + n_action_steps = 4"),
+    ("horizon.horizon=6", "horizon.horizon=6 must be a multiple of 4"),
+    ("data.points_stored=0", "data.points_stored=0: must be >= 1"),
+    ("train.train_points=2000", "train.train_points=2000 must be <= data.points_stored=256"),
+    ("env.success_rule=end", "env.success_rule='end' is not a metaworld rule; allowed: any, reference"),
+    ("objective.epsilon=-0.1", "objective.epsilon=-0.1: must be > 0"),
+    ("objective.flow_ratio=1.5", "objective.flow_ratio=1.5: must be <= 1"),
+    ("objective.derivative=xyz", "objective.derivative='xyz': allowed: 'jvp' or 'dde'"),
+])
+def test_a_bad_value_is_one_line_naming_key_value_and_what_is_allowed(setting, message):
+    with pytest.raises(UserError) as exc:
+        resolve("omp-dde", "metaworld-reach", 0, "smoke", parse_set([setting]))
+    assert message in str(exc.value) and len(str(exc.value).splitlines()) == 1
+
+
+def test_every_bad_value_is_reported_at_once():
+    with pytest.raises(UserError) as exc:
+        resolve("omp-dde", "metaworld-reach", 0, "smoke",
+                parse_set(["train.batch_size=0", "eval.episodes=0", "objective.epsilon=0"]))
+    assert str(exc.value).splitlines() == ["train.batch_size=0: must be >= 1", "eval.episodes=0: must be >= 1",
+                                           "objective.epsilon=0: must be > 0"]
+
+
+@pytest.mark.parametrize("method, setting, message", [
+    ("dp3", "objective.inference_steps=200", "objective.inference_steps=200 must be <= "
+                                             "objective.num_train_timesteps=100"),
+    ("dp3", "objective.timestep_spacing=middle", "objective.timestep_spacing='middle': allowed:"),
+    ("flowpolicy", "objective.eps=1", "objective.eps=1: must be < 1"),
+    ("flowpolicy", "objective.num_segments=0", "objective.num_segments=0: must be >= 1"),
+    ("mp1", "objective.sample_steps=0", "objective.sample_steps=0: must be >= 1"),
+])
+def test_the_baselines_settings_are_typed_and_bounded(method, setting, message):
+    with pytest.raises(UserError, match="^" + message.replace("(", r"\(").replace(")", r"\)")):
+        resolve(method, "metaworld-reach", 0, "smoke", parse_set([setting]))
+
+
+def test_an_exponent_without_a_dot_is_a_number_not_a_string():
+    """YAML 1.1 reads 1e-4 as a string; --set train.lr=1e-4 is what people type."""
+    assert parse_set(["train.lr=1e-4", "train.weight_decay=-2.5E+3"]) == {"train": {"lr": 1e-4,
+                                                                                    "weight_decay": -2500.0}}
+    assert parse_set(["data.dataset=1e4x"]) == {"data": {"dataset": "1e4x"}}
+
+
+def test_an_adroit_rule_is_fine_on_adroit_and_grad_clip_may_be_off():
+    cfg = resolve("omp-dde", "adroit-door", 0, "smoke", parse_set(["env.success_rule=end", "train.grad_clip=null"]))
+    assert cfg.env.success_rule == "end" and cfg.train.grad_clip is None
