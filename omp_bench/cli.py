@@ -307,7 +307,11 @@ def table(results: Path = typer.Option(Path("results/runs"), help="Results folde
           memory: bool = typer.Option(False, "--memory", help="The training-memory table (profiler output)."),
           per_task: bool = typer.Option(False, "--per-task", help="Every task's own row."),
           paper: bool = typer.Option(False, "--paper", help="The published numbers beside each cell."),
-          score: str = typer.Option("top5", help="Per-run score: top5, max, last, last-K."),
+          stats: bool = typer.Option(False, "--stats", help="Add IQM, mean, median, optimality gap with 95% "
+                                     "bootstrap intervals and P(X > Y) (rliable); CSV: the statistics only."),
+          reps: int = typer.Option(2000, help="With --stats: bootstrap resamples."),
+          stats_seed: int = typer.Option(0, "--stats-seed", help="With --stats: seed of the bootstrap."),
+          score: str = typer.Option("top5", help="Per-run score: top5, max, last, last-K, top5-reeval."),
           fmt: str = typer.Option("markdown", "--format", help="markdown, latex or csv."),
           memory_json: Path = typer.Option(Path("results/bench/memory.json"), help="For --memory."),
           out: Optional[Path] = typer.Option(None, help="Write the table here as well.")):
@@ -320,7 +324,20 @@ def table(results: Path = typer.Option(Path("results/runs"), help="Results folde
         raise UserError("choose at most one of --ablation, --epsilon, --horizon, --memory, --per-task")
     if fmt not in ("markdown", "latex", "csv"):
         raise UserError(f"unknown format {fmt!r}; allowed: markdown, latex, csv")
-    if memory:
+    if stats and (memory or per_task):
+        raise UserError("--stats goes with the method tables, not with --memory or --per-task")
+    if reps < 100:
+        raise UserError(f"--reps must be at least 100 for a 95% interval, got {reps}")
+    if stats:
+        from omp_bench.report import stats as stats_mod
+
+        runs = tables.collect(results, experiment, score)
+        with console.status(f"bootstrapping ({reps} resamples) ..."):
+            section = stats_mod.report(runs, fmt, score, reps, stats_seed)
+        text = section if fmt == "csv" else (
+            tables.make_table(results, chosen[0] if chosen else "main", fmt, paper, score, experiment)
+            + "\n" + section)
+    elif memory:
         text = tables.memory_table(memory_json, fmt)
     elif per_task:
         text = tables.per_task_table(results, score, experiment, fmt)

@@ -6,6 +6,9 @@ Scores (success rates in [0, 1]):
 - ``max``: the highest evaluation success rate.
 - ``last``: the final evaluation's success rate.
 - ``last-K``: the mean of the last K evaluations (all of them when fewer).
+- ``top5-reeval``: the mean success of the run's top-5 checkpoints, each re-evaluated on fresh seeds
+  (`omp-bench eval --checkpoint top5`, RUN/reeval-top5.json): the top-5 without selecting on the very sample
+  that is scored. A run not yet re-evaluated has no score.
 
 The log is ordered by epoch and, should an epoch appear twice (a log edited by hand, or copied together from two
 attempts), its last line counts once: a score is a function of the evaluations, not of how the file was written.
@@ -17,7 +20,7 @@ from pathlib import Path
 from typing import Callable
 
 from omp_bench.core.errors import UserError
-from omp_bench.core.store import read_jsonl
+from omp_bench.core.store import read_json_or_empty, read_jsonl
 
 _TOP = re.compile(r"top-?(\d+)$")
 _LAST_K = re.compile(r"last-(\d+)$")
@@ -31,9 +34,33 @@ def _last(k: int) -> Callable[[list[float]], float]:
     return lambda rates: sum(rates[-k:]) / min(k, len(rates))
 
 
+REEVAL_SCORES = {"top5-reeval": "reeval-top5.json"}  # score -> the re-evaluation file it reads
+
+
+def _selector(name: str) -> Callable[[list[dict]], list[dict]]:
+    """Which evaluations a score averages (records in epoch order -> the chosen records)."""
+    if name == "max":
+        return lambda recs: [max(recs, key=lambda r: r["success_rate"])]
+    if name == "last":
+        return lambda recs: recs[-1:]
+    for pattern, pick in ((_TOP, lambda k: lambda recs: sorted(recs, key=lambda r: -r["success_rate"])[:k]),
+                          (_LAST_K, lambda k: lambda recs: recs[-k:])):
+        m = pattern.match(name)
+        if m and int(m.group(1)) >= 1:
+            return pick(int(m.group(1)))
+    raise _unknown_score(name)
+
+
+def _unknown_score(name: str) -> UserError:
+    return UserError(f"unknown score {name!r}; allowed: top5 (or topK), max, last, last-K (e.g. last-3), "
+                     f"{', '.join(REEVAL_SCORES)}")
+
+
 def scorer(name: str) -> Callable[[list[float]], float]:
     """The score function for a name (rates in epoch order -> score); UserError for an unknown name."""
     name = name.strip().lower()
+    if name in REEVAL_SCORES:
+        return lambda rates: sum(rates) / len(rates)  # the mean of the re-evaluated checkpoints
     if name == "max":
         return max
     if name == "last":
@@ -42,7 +69,7 @@ def scorer(name: str) -> Callable[[list[float]], float]:
         m = pattern.match(name)
         if m and int(m.group(1)) >= 1:
             return make(int(m.group(1)))
-    raise UserError(f"unknown score {name!r}; allowed: top5 (or topK), max, last, last-K (e.g. last-3)")
+    raise _unknown_score(name)
 
 
 def success_rates(evals: list[dict]) -> list[float]:
@@ -58,6 +85,28 @@ def score(evals: list[dict], name: str = "top5") -> float | None:
     return fn(rates) if rates else None
 
 
+def score_with_episodes(run_dir: Path, evals: list[dict], name: str = "top5") -> tuple[float | None, float, int]:
+    """(score, successes, episodes): the score of a run folder and the episodes behind it, pooled over the
+    evaluations the score averages (for a Wilson interval of one run). A re-evaluation score reads its JSON."""
+    name = name.strip().lower()
+    scorer(name)
+    if name in REEVAL_SCORES:
+        path = Path(run_dir) / REEVAL_SCORES[name]
+        if not path.exists():
+            return None, 0.0, 0
+        data = read_json_or_empty(path)
+        rates = [c["success_rate"] for c in data.get("checkpoints", [])]
+        return (scorer(name)(rates) if rates else None), float(data.get("successes", 0)), int(
+            data.get("episodes_total", 0))
+    by_epoch = {int(r["epoch"]): r for r in evals}
+    records = [by_epoch[e] for e in sorted(by_epoch)]
+    if not records:
+        return None, 0.0, 0
+    chosen = _selector(name)(records)
+    successes = sum(float(r.get("successes", r["success_rate"] * r.get("episodes", 0))) for r in chosen)
+    return score(evals, name), successes, sum(int(r.get("episodes", 0)) for r in chosen)
+
+
 def score_run(run_dir: Path, name: str = "top5") -> float | None:
-    """The named score of a run folder's eval.jsonl (a truncated last line, from a killed writer, is skipped)."""
-    return score(read_jsonl(Path(run_dir) / "eval.jsonl"), name)
+    """The named score of a run folder (a truncated last line of eval.jsonl, from a killed writer, is skipped)."""
+    return score_with_episodes(run_dir, read_jsonl(Path(run_dir) / "eval.jsonl"), name)[0]

@@ -19,6 +19,7 @@ from omp_bench.core import store
 from omp_bench.envs import tasks
 from omp_bench.core.config import PROJECT_ROOT
 from omp_bench.core.errors import UserError
+from omp_bench.report.render import latex_escape, table_text
 
 PAPER_DIR = PROJECT_ROOT / "results" / "paper"
 METHOD_DISPLAY = {"dp3": "DP3", "simple-dp3": "Simple DP3", "flowpolicy": "FlowPolicy", "mp1": "MP1",
@@ -56,6 +57,8 @@ class RunScore:
     score: float | None  # None: no evaluation yet
     evaluations: int
     path: Path
+    successes: float = 0.0  # the episodes behind the score (pooled over the evaluations it averages)
+    episodes: int = 0
 
 
 def parse_run_path(rel: Path) -> tuple[str, str, str, int] | None:
@@ -87,8 +90,8 @@ def collect(results: Path, experiment: str | None = None, score: str = "top5") -
             if parsed is None:
                 continue
             evals = store.read_jsonl(cfg_path.parent / "eval.jsonl")
-            value = scoring.score(evals, score) if evals else None
-            runs.append(RunScore(*parsed, value, len(evals), cfg_path.parent))
+            value, successes, episodes = scoring.score_with_episodes(cfg_path.parent, evals, score)
+            runs.append(RunScore(*parsed, value, len(evals), cfg_path.parent, successes, episodes))
     return runs
 
 
@@ -101,6 +104,7 @@ class Cell:
     tasks_expected: int = 0
     seeds: tuple[int, ...] = ()
     missing_seeds: bool = False
+    max_seeds: int = 0  # the most seeds any of its tasks has: 1 means a std over seeds does not exist
     paper_mean: float | None = None
     paper_std: float | None = None
     bold: bool = False
@@ -143,6 +147,7 @@ def aggregate(runs: list[RunScore], columns: list[Column], seeds: tuple[int, ...
             cell.mean = float(np.mean([stats[t][0] for t in present]))
             cell.std = float(np.mean([stats[t][1] for t in present]))
             cell.missing_seeds = any(stats[t][2] != expected_seeds for t in present)
+            cell.max_seeds = max(len(stats[t][2]) for t in present)
         cells[col.key] = cell
         all_present += present
     avg = Cell(tasks_present=len(all_present), tasks_expected=sum(len(c.tasks) for c in columns),
@@ -151,6 +156,7 @@ def aggregate(runs: list[RunScore], columns: list[Column], seeds: tuple[int, ...
         avg.mean = float(np.mean([stats[t][0] for t in all_present]))  # task-weighted
         avg.std = float(np.mean([stats[t][1] for t in all_present]))
         avg.missing_seeds = any(cells[c.key].missing_seeds for c in columns)
+        avg.max_seeds = max(len(stats[t][2]) for t in all_present)
     cells["average"] = avg
     return cells
 
@@ -305,9 +311,12 @@ def flagged_averages(rows: list[Row]) -> list[str]:
 
 
 # -- rendering ------------------------------------------------------------------------------------------------
-def _fmt(value: float | None, std: float | None) -> str:
+def _fmt(value: float | None, std: float | None, seeds: int = 2) -> str:
+    """mean ± std over seeds; one seed has no spread to show, so it says n=1 instead of "± 0.0"."""
     if value is None:
         return "-"
+    if seeds == 1:
+        return f"{value:.1f} (n=1)"
     return f"{value:.1f} ± {std:.1f}" if std is not None else f"{value:.1f}"
 
 
@@ -315,6 +324,8 @@ def cell_text(cell: Cell, with_paper: bool, fmt: str) -> str:
     pm = "$\\pm$" if fmt == "latex" else "±"
     if cell.mean is None:
         text = "-"
+    elif cell.max_seeds == 1:
+        text = _fmt(cell.mean, None, 1)
     else:
         text = f"{cell.mean:.1f}{pm}{cell.std:.1f}" if fmt == "latex" else _fmt(cell.mean, cell.std)
         if cell.bold:
@@ -346,10 +357,10 @@ def render(rows: list[Row], columns: list[Column], fmt: str, with_paper: bool, c
         buf = io.StringIO()
         w = csv.writer(buf)
         w.writerow(["method", "variant", "nfe"] + [f"{k}_{s}" for k in keys for s in ("mean", "std", "tasks")])
-        for r in rows:
+        for r in rows:  # a one-seed cell has no std: left empty, not 0
             w.writerow([r.method, r.variant, r.nfe] + [x for k in keys for x in (
                 "" if r.cells[k].mean is None else f"{r.cells[k].mean:.2f}",
-                "" if r.cells[k].std is None else f"{r.cells[k].std:.2f}",
+                "" if r.cells[k].std is None or r.cells[k].max_seeds == 1 else f"{r.cells[k].std:.2f}",
                 f"{r.cells[k].tasks_present}/{r.cells[k].tasks_expected}")])
         return buf.getvalue()
     if fmt == "latex":
@@ -362,16 +373,10 @@ def render(rows: list[Row], columns: list[Column], fmt: str, with_paper: bool, c
                  "\\multirow{2}{*}{\\textbf{Average}} \\\\",
                  " & & " + " & ".join(c.title for c in columns) + " & \\\\ \\midrule"]
         for row in body:
-            lines.append(" & ".join(_latex_escape(x) for x in row) + " \\\\")
-        lines += ["\\bottomrule", "\\end{tabular}", f"\\caption{{{_latex_escape(caption)}}}", "\\end{table*}"]
+            lines.append(" & ".join(latex_escape(x) for x in row) + " \\\\")
+        lines += ["\\bottomrule", "\\end{tabular}", f"\\caption{{{latex_escape(caption)}}}", "\\end{table*}"]
         return "\n".join(lines) + "\n"
     raise UserError(f"unknown format {fmt!r}; allowed: markdown, latex, csv")
-
-
-def _latex_escape(s: str) -> str:
-    if "\\textbf" in s or "$" in s:
-        return s.replace("±", "$\\pm$").replace("†", "$^\\dagger$").replace("%", "\\%")
-    return s.replace("_", "\\_").replace("%", "\\%").replace("±", "$\\pm$").replace("†", "$^\\dagger$")
 
 
 def caption_for(kind: str, runs: list[RunScore], score: str, rows: list[Row], with_paper: bool) -> str:
@@ -418,24 +423,33 @@ def make_table(results: Path, kind: str = "main", fmt: str = "markdown", with_pa
 
 
 def per_task_table(results: Path, score: str = "top5", experiment: str | None = None, fmt: str = "markdown") -> str:
-    """Every task (rows) x method/variant (columns): mean ± std over seeds."""
+    """Every task (rows) x method/variant (columns): mean ± std over seeds (n seeds); a one-seed cell shows its
+    run's score with the Wilson 95% interval of the episodes behind it."""
+    from omp_bench.report.stats import wilson_interval
+
     runs = collect(results, experiment, score)
     keys = sorted({(r.method, r.variant) for r in runs})
     heads = [f"{METHOD_DISPLAY.get(m, m)}{' ' + v if v else ''}" for m, v in keys]
-    stats = {k: task_stats([r for r in runs if (r.method, r.variant) == k]) for k in keys}
-    task_names = sorted({r.task for r in runs})
-    rows = [[t] + [_fmt(*stats[k][t][:2]) if t in stats[k] else "-" for k in keys] for t in task_names]
-    if fmt == "csv":
-        import io
 
-        buf = io.StringIO()
-        w = csv.writer(buf)
-        w.writerow(["task"] + heads)
-        w.writerows(rows)
-        return buf.getvalue()
-    lines = ["| Task | " + " | ".join(heads) + " |", "|" + "---|" * (len(heads) + 1)]
-    lines += ["| " + " | ".join(r) + " |" for r in rows]
-    return "\n".join(lines) + f"\n\nPer-task success (%), `{score}` score, mean ± std over seeds.\n"
+    def cell(task: str, key) -> str:
+        scored = [r for r in runs if (r.method, r.variant) == key and r.task == task and r.score is not None]
+        if not scored:
+            return "-"
+        values = [100 * r.score for r in scored]
+        if len(scored) > 1:
+            return f"{np.mean(values):.1f} ± {np.std(values):.1f} (n={len(scored)})"
+        (r,) = scored
+        if not r.episodes:
+            return _fmt(values[0], None, 1)
+        low, high = wilson_interval(r.successes, r.episodes)
+        return f"{values[0]:.1f} [{100 * low:.0f}, {100 * high:.0f}] (n=1, {r.episodes} ep.)"
+
+    task_names = sorted({r.task for r in runs})
+    rows = [[t] + [cell(t, k) for k in keys] for t in task_names]
+    caption = (f"Per-task success (%), `{score}` score: mean ± std over n seeds; a one-seed cell: the score "
+               "[Wilson 95% interval] over the episodes behind it (pooled over the evaluations the score averages, "
+               "which reuse the same episode seeds, so for top-k and last-k the interval is indicative).")
+    return table_text(["Task"] + heads, rows, fmt, caption)
 
 
 def memory_table(path: Path, fmt: str = "markdown") -> str:
@@ -453,8 +467,9 @@ def memory_table(path: Path, fmt: str = "markdown") -> str:
         by.setdefault((r["task"], r["points"], r["horizon"]), {})[r["method"]] = r
     paper = {(r["task"], int(r["point_cloud_points"]), int(r["prediction_horizon"])): r
              for r in read_paper_csv("training_memory.csv")}
-    lines = ["| Task | Points | Horizon | method | peak (MB) | saved for backward (MB) | step (s) | paper (GB, RTX 4090) |",
-             "|---|---|---|---|---|---|---|---|"]
+    heads = ["Task", "Points", "Horizon", "method", "peak (MB)", "saved for backward (MB)", "step (s)",
+             "paper (GB, RTX 4090)"]
+    rows = []
     for (task, pts, hor), methods_ in sorted(by.items()):
         p = paper.get((task, pts, hor))
         for m, r in methods_.items():
@@ -463,7 +478,7 @@ def memory_table(path: Path, fmt: str = "markdown") -> str:
                 pv = p["omp_jvp_gb"]
             elif p is not None and m.startswith("omp-dde"):
                 pv = p["omp_dde_gb"]
-            lines.append(f"| {task} | {pts} | {hor} | {m} | {r[key]:.0f} | {r['saved_for_backward_mb']:.0f} | "
-                         f"{r['step_seconds']:.2f} | {pv} |")
+            rows.append([task, str(pts), str(hor), m, f"{r[key]:.0f}", f"{r['saved_for_backward_mb']:.0f}",
+                         f"{r['step_seconds']:.2f}", str(pv)])
     h = ", ".join(f"{k}: {v}" for k, v in head.items())
-    return "\n".join(lines) + f"\n\nTraining memory of one step ({h}); peak = {key}.\n"
+    return table_text(heads, rows, fmt, f"Training memory of one step ({h}); peak = `{key}`.")

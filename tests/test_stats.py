@@ -1,0 +1,191 @@
+"""Aggregate statistics (rliable) against values computed here by hand, partial sweeps, Wilson intervals and the
+--stats section in every format. Runs are synthetic results folders (config.yaml + eval.jsonl), scored as the
+tables score them."""
+import csv
+import io
+import json
+import math
+
+import numpy as np
+import pytest
+from typer.testing import CliRunner
+
+from omp_bench.cli import app
+from omp_bench.core.store import atomic_write_yaml
+from omp_bench.report import stats, tables
+from omp_bench.report.tables import RunScore
+
+# seeds x tasks success rates of two methods on two tasks (hand-built: ties, a spread, a clear winner)
+X = np.array([[0.9, 0.2], [0.7, 0.4], [0.8, 0.4]])
+Y = np.array([[0.6, 0.4], [0.7, 0.1], [0.5, 0.3]])
+TASKS = ("metaworld-reach", "metaworld-door-open")
+
+
+def runs_of(label_method: str, scores: np.ndarray, tasks=TASKS, seeds=(0, 1, 2)) -> list[RunScore]:
+    return [RunScore(label_method, "", t, s, float(scores[i, j]), 1, None)
+            for i, s in enumerate(seeds) for j, t in enumerate(tasks)]
+
+
+def iqm_by_hand(m: np.ndarray) -> float:
+    """25% trimmed mean of all runs x tasks scores: drop the lowest and highest quarter, average the rest."""
+    flat = np.sort(m.ravel())
+    k = int(math.floor(0.25 * flat.size))
+    return float(flat[k:flat.size - k].mean())
+
+
+def test_iqm_mean_median_and_optimality_gap_match_hand_computation():
+    point = stats.aggregate_metrics(X)
+    assert point[0] == pytest.approx(iqm_by_hand(X))  # IQM of 6 values: the middle 4 (floor(1.5) = 1 each side)
+    assert point[0] == pytest.approx(np.mean([0.4, 0.4, 0.7, 0.8]))
+    assert point[1] == pytest.approx(np.mean([np.mean(X[:, 0]), np.mean(X[:, 1])]))
+    assert point[2] == pytest.approx(np.median(X.mean(axis=0)))
+    assert point[3] == pytest.approx(1 - X.mean())
+
+
+def test_stratified_bootstrap_interval_matches_an_independent_resampling():
+    """Seed the global RNG as stats.seeded does and resample runs within each task by hand: same percentiles."""
+    reps = 300
+    (agg,) = [a for a in stats.aggregates(runs_of("omp-dde", X), reps=reps, seed=7) if a.group == stats.SUITE]
+    m = agg.block.scores  # the block's tasks are in name order: door-open, reach
+    assert agg.block.tasks == tuple(sorted(TASKS)) and np.array_equal(m, X[:, ::-1])
+    rng = np.random.RandomState(7)
+    cols = np.arange(m.shape[1])
+    iqms = []
+    for _ in range(reps):
+        rows = rng.choice(m.shape[0], m.shape, replace=True)  # a run index for every (run, task) cell
+        iqms.append(iqm_by_hand(m[rows, cols]))
+    low, high = np.percentile(iqms, [2.5, 97.5])
+    assert (agg.low["IQM"], agg.high["IQM"]) == pytest.approx((low, high))
+    assert agg.low["IQM"] <= agg.point["IQM"] <= agg.high["IQM"]
+    # a fixed seed gives the same interval again, and does not disturb the caller's numpy RNG
+    np.random.seed(123)
+    expected_next = np.random.RandomState(123).rand()
+    again = [a for a in stats.aggregates(runs_of("omp-dde", X), reps=reps, seed=7) if a.group == stats.SUITE][0]
+    assert again.low == agg.low and again.high == agg.high
+    assert np.random.rand() == expected_next
+
+
+def p_improvement_by_hand(x: np.ndarray, y: np.ndarray) -> float:
+    """Per task: pairs (run of X, run of Y) with X above, ties one half, over all pairs; then the task mean."""
+    per_task = []
+    for t in range(x.shape[1]):
+        wins = sum(1.0 if a > b else 0.5 if a == b else 0.0 for a in x[:, t] for b in y[:, t])
+        per_task.append(wins / (x.shape[0] * y.shape[0]))
+    return float(np.mean(per_task))
+
+
+def test_probability_of_improvement_for_both_orders():
+    runs = runs_of("omp-dde", X) + runs_of("mp1", Y)
+    imps = {(i.x, i.y): i for i in stats.improvements(runs, reps=200, seed=0)}
+    assert set(imps) == {("MP1", "OMP-DDE"), ("OMP-DDE", "MP1")}
+    p = p_improvement_by_hand(X, Y)
+    assert p == pytest.approx((8.5 / 9 + 6 / 9) / 2)  # reach: 8 wins + 1 tie; door-open: 5 wins + 2 ties
+    assert imps[("OMP-DDE", "MP1")].point == pytest.approx(p)
+    assert imps[("MP1", "OMP-DDE")].point == pytest.approx(p_improvement_by_hand(Y, X))
+    fwd, rev = imps[("OMP-DDE", "MP1")], imps[("MP1", "OMP-DDE")]
+    assert (rev.low, rev.high) == pytest.approx((1 - fwd.high, 1 - fwd.low))
+    assert 0 <= fwd.low <= fwd.point <= fwd.high <= 1
+    assert fwd.tasks == tuple(sorted(TASKS)) and (fwd.runs_x, fwd.runs_y) == (3, 3)
+
+
+def test_partial_sweep_uses_the_largest_complete_block_and_says_what_it_left_out():
+    runs = runs_of("omp-dde", X)  # reach and door-open with seeds 0, 1, 2
+    runs.append(RunScore("omp-dde", "", "metaworld-drawer-close", 0, 1.0, 1, None))  # one seed only
+    runs.append(RunScore("omp-dde", "", "metaworld-window-open", 0, None, 0, None))  # not evaluated yet
+    block = stats.complete_block(runs)
+    assert block.tasks == tuple(sorted(TASKS)) and block.seeds == (0, 1, 2)  # 6 runs beat 3 tasks x 1 seed
+    assert block.left_out == ("metaworld-drawer-close seed 0", "metaworld-window-open seed 0 (no score yet)")
+    aggs = {a.group: a for a in stats.aggregates(runs, reps=100)}
+    assert set(aggs) == {stats.SUITE, "Easy (21)"}  # no Adroit, Medium, Hard or Very Hard run: no row
+    assert aggs[stats.SUITE].tasks_expected == 4 and aggs[stats.SUITE].block.runs == 6
+    text = stats.render(list(aggs.values()), [], "markdown", "top5", 100, 0)
+    assert "| OMP-DDE | All tasks | 6 | 2/4 | 0,1,2 |" in text
+    assert "OMP-DDE: metaworld-drawer-close seed 0" in text
+    # a sweep of one task and one seed still gives a (degenerate) block, not an error
+    one = stats.complete_block([RunScore("mp1", "", "metaworld-reach", 0, 0.5, 1, None)])
+    assert one.scores.shape == (1, 1)
+
+
+def test_wilson_interval_matches_the_closed_form():
+    k, n, z = 17, 20, 1.959963984540054
+    p = k / n
+    centre = (p + z * z / (2 * n)) / (1 + z * z / n)
+    half = z / (1 + z * z / n) * math.sqrt(p * (1 - p) / n + z * z / (4 * n * n))
+    assert stats.wilson_interval(k, n) == pytest.approx((centre - half, centre + half))
+    low, high = stats.wilson_interval(0, 10)
+    assert low == pytest.approx(0.0, abs=1e-12) and 0.25 < high < 0.35  # 0/10 is not "certainly 0%"
+
+
+# -- the results folder through the command line ----------------------------------------------------------------
+def make_run(root, method, task, seed, rates, episodes=10):
+    from omp_bench.core.config import resolve
+
+    d = root / "exp" / method / task / f"seed{seed}"
+    d.mkdir(parents=True)
+    cfg = resolve(method, task, seed, "smoke")
+    atomic_write_yaml(d / "config.yaml", {"config_hash": cfg.config_hash(), "config": cfg.to_dict()})
+    with open(d / "eval.jsonl", "w") as f:
+        for i, r in enumerate(rates):
+            f.write(json.dumps({"epoch": i, "success_rate": r, "episodes": episodes,
+                                "successes": r * episodes}) + "\n")
+    return d
+
+
+@pytest.fixture()
+def results(tmp_path):
+    for j, task in enumerate(TASKS):
+        for i, seed in enumerate((0, 1, 2)):
+            make_run(tmp_path, "omp-dde", task, seed, [0.0, X[i, j]])
+            make_run(tmp_path, "mp1", task, seed, [0.0, Y[i, j]])
+    make_run(tmp_path, "dp3", "metaworld-reach", 0, [0.0, 0.6])
+    return tmp_path
+
+
+def test_table_stats_in_all_three_formats(results):
+    runner = CliRunner()
+    base = ["table", "--results", str(results), "--experiment", "exp", "--score", "last", "--stats",
+            "--reps", "200"]
+    md = runner.invoke(app, base)
+    assert md.exit_code == 0, md.output
+    assert "| Method | Group | Runs | Tasks | Seeds | IQM | Mean | Median | Optimality gap |" in md.output
+    expected_iqm = f"{100 * iqm_by_hand(X):.1f} ["
+    assert any(line.startswith("| OMP-DDE | All tasks | 6 | 2/2 | 0,1,2 | " + expected_iqm)
+               for line in md.output.splitlines())
+    assert "| DP3 | All tasks | 1 | 1/2 | 0 |" in md.output
+    assert f"| OMP-DDE | MP1 | {p_improvement_by_hand(X, Y):.2f} [" in md.output
+    assert "| Method | NFE |" in md.output  # the paper-style table comes first
+
+    latex = runner.invoke(app, base + ["--format", "latex"])
+    assert latex.exit_code == 0, latex.output
+    assert latex.output.count("\\begin{tabular}") == 3 and latex.output.count("\\end{tabular}") == 3
+    assert "`" not in latex.output and "\\texttt{last}" in latex.output
+    assert "P(X $>$ Y)" in latex.output
+
+    out = runner.invoke(app, base + ["--format", "csv"])
+    assert out.exit_code == 0, out.output
+    rows = list(csv.DictReader(io.StringIO(out.output)))
+    iqm = next(r for r in rows if r["kind"] == "aggregate" and r["method"] == "OMP-DDE"
+               and r["group"] == stats.SUITE and r["metric"] == "IQM")
+    assert float(iqm["value"]) == pytest.approx(iqm_by_hand(X), abs=1e-4)
+    assert float(iqm["low"]) <= float(iqm["value"]) <= float(iqm["high"])
+    assert {(r["method"], r["other"]) for r in rows if r["kind"] == "improvement"} >= {("OMP-DDE", "MP1"),
+                                                                                       ("MP1", "OMP-DDE")}
+
+
+def test_table_stats_refuses_bad_options(results):
+    runner = CliRunner()
+    r = runner.invoke(app, ["table", "--results", str(results), "--stats", "--reps", "10"])
+    assert r.exit_code != 0 and "--reps must be at least 100" in str(r.exception)
+    r = runner.invoke(app, ["table", "--results", str(results), "--stats", "--memory"])
+    assert "--stats goes with the method tables" in str(r.exception)
+
+
+def test_single_seed_cells_say_n1_with_a_wilson_interval(results):
+    text = tables.per_task_table(results, "last", "exp")
+    reach = next(line for line in text.splitlines() if line.startswith("| metaworld-reach |"))
+    low, high = stats.wilson_interval(6, 10)
+    assert f"60.0 [{100 * low:.0f}, {100 * high:.0f}] (n=1, 10 ep.)" in reach  # DP3's one seed
+    assert "(n=3)" in reach and "± 0.0" not in text
+    rows, cols = tables.build_rows("main", [r for r in tables.collect(results, "exp", "last") if r.method == "dp3"],
+                                   with_paper=False)
+    assert "60.0 (n=1)" in tables.render(rows, cols, "markdown", False, "cap")
