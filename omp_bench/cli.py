@@ -36,7 +36,8 @@ def default_run_dir(cfg) -> Path:
 def train(method: str = typer.Option(..., help="Method name (omp-bench list methods)."),
           task: str = typer.Option(..., help="Task name, e.g. metaworld-reach (omp-bench list tasks)."),
           seed: int = typer.Option(0, help="Run seed (the paper uses 0, 10, 20)."),
-          profile: str = typer.Option("quick", help="Protocol profile: paper, quick or smoke."),
+          profile: str = typer.Option("quick", help="Protocol profile (omp-bench list profiles): paper, quick, "
+                                      "smoke, or the path of a YAML file."),
           out: Optional[Path] = typer.Option(None, help="Run folder (default results/runs/single/METHOD/TASK/seedK)."),
           dataset: Optional[Path] = typer.Option(None, help="Train on this reference-layout zarr dataset."),
           device: Optional[str] = typer.Option(None, help="cuda, cpu, cuda:1 ... (default: cuda if available)."),
@@ -395,6 +396,32 @@ def list_suites():
     console.print(table)
 
 
+def _list_yaml_files(kind: str):
+    from omp_bench.core import config, resources
+
+    table = Table(title=f"{kind}s ({resources.USER_FOLDERS_ENV} folders first, then the shipped ones)")
+    for col in (kind, "from", "description"):
+        table.add_column(col)
+    for name in resources.names(kind):
+        path = resources.find(kind, name)
+        origin = "shipped" if path.is_relative_to(resources.suites_dir()) else str(path.parent)
+        description = config.load_yaml(path).get("description", "")
+        table.add_row(name, origin, " ".join(str(description).split()))
+    console.print(table)
+
+
+@list_app.command("profiles")
+def list_profiles():
+    """The protocol profiles (suites/profiles/*.yaml and the user's folders)."""
+    _list_yaml_files("profile")
+
+
+@list_app.command("grids")
+def list_grids():
+    """The ablation grids (suites/ablations/*.yaml and the user's folders)."""
+    _list_yaml_files("grid")
+
+
 @app.command()
 def show(task: str = typer.Option(..., help="Task name, e.g. adroit-door (omp-bench list tasks)."),
          out: Path = typer.Option(Path("pc.png"), help="Image file to write (png, pdf, svg, jpg)."),
@@ -534,14 +561,15 @@ def prelim_spectral(out: Path = typer.Option(PRELIM_OUT, help="Folder for the ta
 
 @app.command("run")
 def run_sweep(suite: Optional[str] = typer.Option(None, help="Task suite (omp-bench list suites), e.g. "
-                                                   "metaworld-hard."),
+                                                   "metaworld-hard, or the path of a YAML file."),
               tasks_: Optional[str] = typer.Option(None, "--tasks", help="Comma-separated tasks (instead of, or "
                                                    "within, --suite)."),
               methods_: str = typer.Option(..., "--methods", help="Comma-separated methods, or 'all'."),
               seeds: str = typer.Option("0,10,20", help="Comma-separated run seeds."),
-              profile: str = typer.Option("paper", help="Protocol profile: paper, quick or smoke."),
-              grid: Optional[str] = typer.Option(None, help="Ablation grid (suites/ablations/): loss, epsilon, "
-                                                 "horizon."),
+              profile: str = typer.Option("paper", help="Protocol profile (omp-bench list profiles): paper, "
+                                          "quick, smoke, or the path of a YAML file."),
+              grid: Optional[str] = typer.Option(None, help="Ablation grid (omp-bench list grids): loss, "
+                                                 "epsilon, horizon, or the path of a YAML file."),
               set_: Optional[List[str]] = typer.Option(None, "--set", help="Override a setting for every run: "
                                                        "section.key=value (repeatable)."),
               results: Path = typer.Option(RESULTS, "--results", help="Results folder."),

@@ -98,14 +98,13 @@ def test_bad_sweeps_are_user_errors(tmp_path, kw, needle):
     assert needle in str(err.value)
 
 
-def test_bad_grid_files_are_user_errors(tmp_path, monkeypatch):
-    monkeypatch.setattr(sweep, "GRIDS_DIR", tmp_path)
+def test_bad_grid_files_are_user_errors(tmp_path):
     (tmp_path / "g1.yaml").write_text("variants: {-L_DA: {objective: {lambda_da: 0}}}\n")
     (tmp_path / "g2.yaml").write_text("variant: {a: {}}\n")
     (tmp_path / "g3.yaml").write_text("variants: {a: 3}\n")
     for name, needle in (("g1", "not a plain folder name"), ("g2", "unknown key"), ("g3", "must map to config")):
         with pytest.raises(UserError, match=needle):
-            sweep.load_grid(name)
+            sweep.load_grid(str(tmp_path / f"{name}.yaml"))
 
 
 def test_dry_run_of_the_full_paper_sweep_is_cheap(tmp_path):

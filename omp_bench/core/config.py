@@ -17,13 +17,11 @@ import yaml
 from pydantic import Field, model_validator
 from pydantic.dataclasses import dataclass
 
+from omp_bench.core import resources
 from omp_bench.core.errors import UserError, unknown
 from omp_bench.core.validation import (Count, Flag, NonNegative, NonNegativeInt, Positive, Probability, Real, Text,
                                        build, choice)
 
-PROJECT_ROOT = Path(__file__).resolve().parents[2]
-SUITES_DIR = PROJECT_ROOT / "suites"
-PROFILES_DIR = SUITES_DIR / "profiles"
 Device = choice(r"auto|cpu|mps|cuda(:\d+)?", "auto, cpu, mps, cuda, cuda:N")
 SUCCESS_RULES = {"metaworld": ("any", "reference"), "adroit": ("end", "any")}
 
@@ -204,24 +202,19 @@ def load_yaml(path: Path) -> dict:
     return data
 
 
-def yaml_names(folder: Path) -> list[str]:
-    return sorted(p.stem for p in Path(folder).glob("*.yaml"))
-
-
-def load_named_yaml(folder: Path, kind: str, name: str) -> dict:
-    """folder/<name>.yaml, or the one-line 'unknown <kind>' error listing the names that exist."""
-    path = Path(folder) / f"{name}.yaml"
-    if not path.exists():
-        raise unknown(kind, name, yaml_names(folder))
-    return load_yaml(path)
+def load_named_yaml(kind: str, name: str) -> dict:
+    """The suite, profile or grid file of that name or path (`resources.find`), or the one-line 'unknown <kind>'
+    error listing the names that exist."""
+    return load_yaml(resources.find(kind, name))
 
 
 def available_profiles() -> list[str]:
-    return yaml_names(PROFILES_DIR)
+    return resources.names("profile")
 
 
 def load_profile(name: str) -> dict:
-    data = load_named_yaml(PROFILES_DIR, "profile", name)
+    """A protocol profile by name (suites/profiles/<name>.yaml) or by the path of a YAML file."""
+    data = load_named_yaml("profile", name)
     data.pop("description", None)
     return data
 

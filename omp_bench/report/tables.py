@@ -17,11 +17,10 @@ import numpy as np
 from omp_bench.report import scoring
 from omp_bench.core import store
 from omp_bench.envs import tasks
-from omp_bench.core.config import PROJECT_ROOT
+from omp_bench.core import resources
 from omp_bench.core.errors import UserError
 from omp_bench.report.render import latex_escape, table_text
 
-PAPER_DIR = PROJECT_ROOT / "results" / "paper"
 METHOD_DISPLAY = {"dp3": "DP3", "simple-dp3": "Simple DP3", "flowpolicy": "FlowPolicy", "mp1": "MP1",
                   "omp-jvp": "OMP-JVP", "omp-dde": "OMP-DDE"}
 PAPER_ROW_ORDER = ["DP", "AdaFlow", "CP", "DP3", "Simple DP3", "FlowPolicy", "MP1", "OMP-JVP", "OMP-DDE"]
@@ -163,10 +162,7 @@ def aggregate(runs: list[RunScore], columns: list[Column], seeds: tuple[int, ...
 
 # -- the paper's numbers --------------------------------------------------------------------------------------
 def read_paper_csv(name: str) -> list[dict]:
-    path = PAPER_DIR / name
-    if not path.exists():
-        raise UserError(f"missing file: {path} (the paper's tables as data)")
-    with open(path) as f:
+    with open(resources.paper_table(name)) as f:
         return list(csv.DictReader(f))
 
 

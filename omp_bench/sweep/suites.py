@@ -1,4 +1,5 @@
-"""Task suites: named lists of tasks (suites/<name>.yaml), optionally split into the groups a table reports.
+"""Task suites: named lists of tasks (suites/<name>.yaml, or a file of the user's: `core.resources`), optionally
+split into the groups a table reports.
 
 A suite file holds a `description` and either `tasks:` (a list of task names; each task's group is its registry
 group) or `groups:` (a mapping group -> list of task names, in table order). Every name is checked against the
@@ -7,10 +8,10 @@ task registry when the suite is loaded, so a typo fails before any run starts.
 from __future__ import annotations
 
 from dataclasses import dataclass, field
-from pathlib import Path
 
 from omp_bench.envs import tasks
-from omp_bench.core.config import SUITES_DIR, load_yaml
+from omp_bench.core import resources
+from omp_bench.core.config import load_yaml
 from omp_bench.core.errors import UserError, unknown
 
 KEYS = {"description", "tasks", "groups"}
@@ -32,18 +33,9 @@ class Suite:
 
 
 def available_suites() -> list[str]:
-    """The task suites in suites/ (protocol profiles and ablation grids live in its subfolders)."""
-    return sorted(p.stem for p in SUITES_DIR.glob("*.yaml"))
-
-
-def _suite_path(name: str) -> Path:
-    as_path = Path(name).expanduser()
-    if as_path.suffix in (".yaml", ".yml") and as_path.is_file():  # a suite file of the user's own
-        return as_path
-    path = SUITES_DIR / f"{name}.yaml"
-    if not path.is_file():
-        raise unknown("suite", name, available_suites())
-    return path
+    """The task suites in suites/ and the user's folders (protocol profiles and ablation grids live in their
+    subfolders)."""
+    return resources.names("suite")
 
 
 def _names(value, where: str) -> list[str]:
@@ -54,7 +46,7 @@ def _names(value, where: str) -> list[str]:
 
 def load_suite(name: str) -> Suite:
     """A suite by name (suites/<name>.yaml) or by the path of a YAML file."""
-    path = _suite_path(name)
+    path = resources.find("suite", name)
     data = load_yaml(path)
     extra = set(data) - KEYS
     if extra:

@@ -26,11 +26,10 @@ from functools import cached_property
 from pathlib import Path
 
 from omp_bench.core import config
-from omp_bench.core import store
-from omp_bench.core.config import PROJECT_ROOT, SUITES_DIR, RunConfig
+from omp_bench.core import resources, store
+from omp_bench.core.config import RunConfig
 from omp_bench.core.errors import UserError, unknown
 
-GRIDS_DIR = SUITES_DIR / "ablations"
 LEDGER = "sweep.json"
 DEFAULT_RESULTS = Path("results/runs")
 _SAFE_NAME = re.compile(r"^[A-Za-z0-9][A-Za-z0-9._+=-]*$")  # a folder name that needs no quoting in a shell
@@ -46,12 +45,13 @@ class Grid:
 
 
 def available_grids() -> list[str]:
-    return config.yaml_names(GRIDS_DIR)
+    return resources.names("grid")
 
 
 def load_grid(name: str) -> Grid:
-    data = config.load_named_yaml(GRIDS_DIR, "grid", name)
-    path = GRIDS_DIR / f"{name}.yaml"  # for the messages below
+    """An ablation grid by name (suites/ablations/<name>.yaml) or by the path of a YAML file."""
+    path = resources.find("grid", name)
+    data = config.load_yaml(path)
     extra = set(data) - {"description", "methods", "variants"}
     if extra:
         raise unknown(f"key in grid {path}", sorted(extra)[0], ["description", "methods", "variants"])
@@ -65,7 +65,7 @@ def load_grid(name: str) -> Grid:
         if not isinstance(overrides, dict):
             raise UserError(f"grid {path}: variant {vname!r} must map to config overrides, not {overrides!r}")
     methods = data.get("methods")
-    return Grid(name, {str(k): v or {} for k, v in variants.items()}, list(methods) if methods else None,
+    return Grid(path.stem, {str(k): v or {} for k, v in variants.items()}, list(methods) if methods else None,
                 str(data.get("description", "")).strip())
 
 
@@ -93,9 +93,10 @@ class SweepSpec:
     def experiment_name(self) -> str:
         if self.experiment:
             return self.experiment
-        base = Path(self.suite).stem if self.suite else "tasks"  # a suite may be given as a YAML file
-        return "-".join([base] + ([self.grid] if self.grid else []) +
-                        ([self.profile] if self.profile != "paper" else []))
+        # a suite, grid or profile may be given as the path of a YAML file: its stem names the experiment
+        base = Path(self.suite).stem if self.suite else "tasks"
+        return "-".join([base] + ([Path(self.grid).stem] if self.grid else []) +
+                        ([Path(self.profile).stem] if self.profile != "paper" else []))
 
 
 @dataclass
@@ -192,7 +193,7 @@ def _template(method: str, task: str, profile: str, overrides: dict) -> tuple[Ru
     """The resolved config for (method, the task's family, profile, overrides), and its to_dict()."""
     family = task.split("-", 1)[0]
     fingerprint = _code_fingerprint()
-    key_blob = json.dumps([method, family, profile, overrides], sort_keys=True, default=str)
+    key_blob = json.dumps([method, family, profile, _profile_stamp(profile), overrides], sort_keys=True, default=str)
     key = f"{fingerprint[:12]}-{hashlib.sha256(key_blob.encode()).hexdigest()[:16]}"
     if key not in _TEMPLATES:
         folder = store.cache_dir("plans")
@@ -213,14 +214,22 @@ def _template(method: str, task: str, profile: str, overrides: dict) -> tuple[Ru
     return _TEMPLATES[key]
 
 
+def _profile_stamp(profile: str) -> list | None:
+    """A profile given as a path is outside the fingerprinted folders: its own modification time and size."""
+    if not resources.is_path(profile):
+        return None
+    stat = resources.find("profile", profile).stat()
+    return [stat.st_mtime_ns, stat.st_size]
+
+
 _FINGERPRINT: list[str] = []
 
 
 def _code_fingerprint() -> str:
     if not _FINGERPRINT:
-        files = sorted([*PROJECT_ROOT.joinpath("omp_bench").rglob("*.py"), *PROJECT_ROOT.joinpath("baselines")
-                       .rglob("*.py"), *SUITES_DIR.joinpath("profiles").glob("*.yaml")])
-        stats = [(str(p.relative_to(PROJECT_ROOT)), p.stat().st_mtime_ns, p.stat().st_size) for p in files]
+        profiles = [(str(p), p) for folder in resources.folders("profile") if folder.is_dir()
+                    for p in sorted(folder.iterdir()) if p.suffix in resources.YAML_SUFFIXES]
+        stats = [(name, p.stat().st_mtime_ns, p.stat().st_size) for name, p in [*resources.code_files(), *profiles]]
         _FINGERPRINT.append(hashlib.sha256(json.dumps(stats).encode()).hexdigest())
     return _FINGERPRINT[0]
 

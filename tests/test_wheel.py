@@ -1,0 +1,100 @@
+"""The built wheel works on its own: installed into a fresh environment outside the source tree, the commands find
+the shipped suites, profiles, grids, published tables and DAPG experts, and a smoke run trains and evaluates.
+
+Nothing is downloaded: the wheel is built without build isolation and installed without dependencies, and the fresh
+environment borrows the heavy dependencies (torch, MuJoCo, ...) from this interpreter's site-packages through a
+.pth file. A .pth file in a borrowed folder is not processed, so the source tree's editable finder stays out, and
+PYTHONPATH is cleared, so nothing can import omp_bench from the tree.
+"""
+import os
+import shutil
+import subprocess
+import sys
+import sysconfig
+import zipfile
+from pathlib import Path
+
+import pytest
+
+ROOT = Path(__file__).resolve().parents[1]
+# what a build reads: the project file, its readme, the packages and the folders mapped into them
+BUILD_INPUTS = ["pyproject.toml", "README.md", "omp_bench", "baselines", "suites", "results/paper"]
+
+
+def _run(cmd, cwd, env, timeout=300):
+    out = subprocess.run([str(c) for c in cmd], cwd=cwd, env=env, capture_output=True, text=True, timeout=timeout)
+    assert out.returncode == 0, f"{cmd} failed ({out.returncode}):\n{out.stdout[-3000:]}\n{out.stderr[-3000:]}"
+    return out.stdout
+
+
+def _build_wheel(tmp_path: Path) -> Path:
+    """Build from a copy of the tree, so the build leaves no build/ or egg-info behind in the checkout."""
+    src = tmp_path / "src"
+    for name in BUILD_INPUTS:
+        if (ROOT / name).is_dir():
+            shutil.copytree(ROOT / name, src / name, ignore=shutil.ignore_patterns("__pycache__", "*.pyc"))
+        else:
+            (src / name).parent.mkdir(parents=True, exist_ok=True)
+            shutil.copy2(ROOT / name, src / name)
+    _run([sys.executable, "-m", "pip", "wheel", "-q", "--no-deps", "--no-build-isolation", "-w", tmp_path / "dist",
+          src], cwd=tmp_path, env=os.environ)
+    (wheel,) = (tmp_path / "dist").glob("omp_bench-*.whl")
+    return wheel
+
+
+def _fresh_env(tmp_path: Path, wheel: Path) -> tuple[Path, dict]:
+    venv = tmp_path / "venv"
+    subprocess.run([sys.executable, "-m", "venv", "--without-pip", venv], check=True, timeout=120)
+    python = venv / "bin" / "python"
+    site = Path(_run([python, "-c", "import sysconfig; print(sysconfig.get_paths()['purelib'])"], tmp_path,
+                     os.environ).strip())
+    env = {k: v for k, v in os.environ.items() if k not in ("PYTHONPATH", "OMP_BENCH_SUITES")}
+    env["PATH"] = f"{venv / 'bin'}{os.pathsep}{env.get('PATH', '')}"
+    # this interpreter's pip installs into the fresh environment (which has none of its own), before the borrowing
+    # and without PYTHONPATH: it would otherwise take the tree's own (editable) omp-bench as already installed
+    _run([sys.executable, "-m", "pip", "--python", python, "install", "-q", "--no-deps", "--no-index", wheel],
+         cwd=tmp_path, env=env)
+    borrowed = {sysconfig.get_paths()["purelib"], sysconfig.get_paths()["platlib"]}
+    (site / "borrowed-dependencies.pth").write_text("".join(f"{p}\n" for p in sorted(borrowed)))
+    return venv, env
+
+
+@pytest.mark.slow
+def test_the_wheel_installed_outside_the_tree_runs_the_commands_and_a_smoke_job(tmp_path):
+    wheel = _build_wheel(tmp_path)
+    names = set(zipfile.ZipFile(wheel).namelist())
+    shipped = {f"omp_bench/suites/{p.relative_to(ROOT / 'suites')}" for p in (ROOT / "suites").rglob("*.yaml")}
+    shipped |= {f"omp_bench/paper/{p.name}" for p in (ROOT / "results" / "paper").glob("*.csv")}
+    shipped |= {f"omp_bench/envs/dapg/{n}" for n in ("hammer-v0.pickle", "door-v0.pickle", "pen-v0.pickle",
+                                                      "SHA256SUMS", "LICENSE")}
+    assert {"omp_bench/suites/profiles/smoke.yaml", "omp_bench/suites/ablations/loss.yaml"} <= shipped
+    assert shipped <= names, sorted(shipped - names)
+
+    venv, env = _fresh_env(tmp_path, wheel)
+    elsewhere = tmp_path / "elsewhere"
+    elsewhere.mkdir()
+    omp_bench = venv / "bin" / "omp-bench"
+
+    where = _run([venv / "bin" / "python", "-c", "import omp_bench, baselines; from omp_bench.envs import experts; "
+                  "from omp_bench.core import resources; print(omp_bench.__file__, baselines.__file__, "
+                  "experts.BUNDLED_DIR, resources.checkout_root(), resources.suites_dir())"], elsewhere, env)
+    assert str(ROOT) not in where and where.count(str(venv)) == 4 and " None " in where, where
+
+    listed = _run([omp_bench, "list", "suites"], elsewhere, env)
+    assert all(s in listed for s in ("paper", "smoke", "metaworld-hard", "adroit")), listed
+    assert all(p in _run([omp_bench, "list", "profiles"], elsewhere, env) for p in ("paper", "quick", "smoke"))
+    assert "epsilon" in _run([omp_bench, "list", "grids"], elsewhere, env)
+    assert all(m in _run([omp_bench, "list", "methods"], elsewhere, env) for m in ("omp-dde", "mp1", "dp3"))
+    # with an empty cache the Adroit experts load from the wheel's copies (their SHA-256 checked), no download
+    bare = {**{k: v for k, v in env.items() if k != "OMP_BENCH_EXPERTS_DIR"}, "OMP_BENCH_CACHE": str(tmp_path / "bare")}
+    _run([venv / "bin" / "python", "-c", "from omp_bench.envs import experts\nfor t in experts.TASKS:\n"
+          "    assert experts.find(t).parent == experts.BUNDLED_DIR, experts.find(t)\n    experts.load(t)"],
+         elsewhere, bare)
+
+    _run([omp_bench, "train", "--method", "omp-dde", "--task", "metaworld-reach", "--profile", "smoke", "--set",
+          "train.epochs=1", "--set", "eval.episodes=1", "--quiet"], elsewhere, env, timeout=600)
+    run_dir = elsewhere / "results" / "runs" / "single" / "omp-dde" / "metaworld-reach" / "seed0"
+    assert (run_dir / "eval.jsonl").read_text().strip()
+
+    table = _run([omp_bench, "table", "--paper"], elsewhere, env)
+    assert "OMP-DDE" in table and "paper" in table.lower(), table
