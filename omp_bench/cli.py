@@ -11,6 +11,7 @@ import typer
 from rich.console import Console
 from rich.table import Table
 
+from omp_bench.core import rundir
 from omp_bench.core.errors import UserError
 
 os.environ.setdefault("MUJOCO_GL", "egl")
@@ -25,11 +26,11 @@ app.add_typer(prelim_app, name="prelim")
 experts_app = typer.Typer(no_args_is_help=True, help="Install and measure the expert policies.")
 app.add_typer(experts_app, name="experts")
 console = Console()
-RESULTS = Path("results/runs")
+RESULTS = rundir.DEFAULT_RESULTS
 
 
 def default_run_dir(cfg) -> Path:
-    return RESULTS / "single" / cfg.method / cfg.task / f"seed{cfg.seed}"
+    return rundir.single_run_dir(RESULTS, cfg.method, cfg.task, cfg.seed)
 
 
 @app.command()
@@ -56,12 +57,10 @@ def train(method: str = typer.Option(..., help="Method name (omp-bench list meth
     run_dir = out or default_run_dir(cfg)
     console.print(f"run folder [bold]{run_dir}[/]  config {cfg.config_hash()}  epochs {cfg.epochs}")
     status = train_mod.run(cfg, run_dir, show_progress=not quiet)
-    from omp_bench.core.store import read_jsonl
-
-    evals = read_jsonl(Path(run_dir) / "eval.jsonl")
+    evals = rundir.evaluations(run_dir)
     _print_curve(evals)
     console.print(f"done: best success {status.get('best_success', 0):.0%} over {len(evals)} evaluations "
-                  f"of {cfg.eval.episodes} seeded episodes ({run_dir}/eval.jsonl)")
+                  f"of {cfg.eval.episodes} seeded episodes ({rundir.eval_log(run_dir)})")
 
 
 def _print_curve(evals: list[dict]) -> None:
@@ -690,7 +689,7 @@ def eval_cmd(run: Path = typer.Option(..., "--run", help="Run folder."),
     console.print(f"{checkpoint} checkpoint (epoch {result['checkpoint_epoch']}): success "
                   f"{result['success_rate']:.1%} over {result['episodes']} fresh episodes (seeds "
                   f"{result['seeds'][0]}..{result['seeds'][-1]}) on {result['environment']['device_name']}; "
-                  f"wrote {Path(run) / f'reeval-{checkpoint}.json'}", highlight=False)
+                  f"wrote {rundir.reeval_file(run, checkpoint)}", highlight=False)
 
 
 def main() -> None:

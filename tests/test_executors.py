@@ -8,7 +8,7 @@ from pathlib import Path
 import pytest
 
 from omp_bench.sweep import executors
-from omp_bench.core import store
+from omp_bench.core import rundir, store
 from omp_bench.sweep import sweeper as sweep
 from omp_bench.core.errors import UserError
 
@@ -94,7 +94,7 @@ def smoke_runs(tmp_path, seeds, experiment):
 
 def check_done(runs):
     for r in runs:
-        status = store.read_status(r.dir)
+        status = rundir.read_status(r.dir)
         assert status["state"] == "done", status
         assert [e["epoch"] for e in store.read_jsonl(r.dir / "eval.jsonl")] == [0, 1]
         assert json.loads((r.dir / "environment.json").read_text())["torch_threads"] == 1

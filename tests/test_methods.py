@@ -11,6 +11,7 @@ from omp_bench.methods import registry as methods
 from omp_bench.core.config import available_profiles, resolve
 from omp_bench.core.errors import UserError
 from omp_bench.model.unet1d import ConditionalUnet1D
+from omp_bench.run.step import train_step
 
 # -- a synthetic conditional, two-mode action distribution ------------------------------------------------------
 # The condition c in {-1, +1} is given as (c, -c). For each c the action chunk (T = 4 steps, A = 4 dims, constant
@@ -46,23 +47,31 @@ def trained_samples(method: str, overrides: tuple = ()):
     steps, lr = BUDGET.get(method, MEANFLOW_BUDGET)
     spec = methods.get(method)
     objective = spec.build(spec.objective_settings(dict(overrides)))
-    net = tiny_unet(objective.uses_r)
-    opt = torch.optim.AdamW(net.parameters(), lr=lr, weight_decay=0.0)
+    model = ObjectiveOnNet(objective, tiny_unet(objective.uses_r))
+    opt = torch.optim.AdamW(model.parameters(), lr=lr, weight_decay=0.0)
     sched = torch.optim.lr_scheduler.LambdaLR(opt, lambda i: 1.0 - i / steps)
     gen = torch.Generator().manual_seed(0)
     torch.manual_seed(0)
-    for _ in range(steps):
+    for i in range(steps):
         x, cond, _ = two_mode_batch(BATCH, gen)
-        loss, _ = objective.loss(net, x, cond)
-        opt.zero_grad()
-        loss.backward()
-        torch.nn.utils.clip_grad_norm_(net.parameters(), 1.0)
-        opt.step()
-        sched.step()
+        # training's step; no EMA: at a few hundred steps its warm-up average still lags the weights
+        train_step(model, {"action": x, "cond": cond}, opt, sched, ema=None, grad_clip=1.0, step=i)
     _, cond, c = two_mode_batch(EVAL, gen)
     with torch.no_grad():
-        out = objective.sample(net, torch.randn(EVAL, T, A, generator=gen), cond)
+        out = objective.sample(model.net, torch.randn(EVAL, T, A, generator=gen), cond)
     return out, c
+
+
+class ObjectiveOnNet(torch.nn.Module):
+    """A bare objective on a tiny net, with the Policy's training interface (compute_loss on a batch), so the toy
+    trains with run/step.py's train_step like any run."""
+
+    def __init__(self, objective, net):
+        super().__init__()
+        self.objective, self.net = objective, net
+
+    def compute_loss(self, batch: dict):
+        return self.objective.loss(self.net, batch["action"], batch["cond"])
 
 
 def mode_stats(out: torch.Tensor, c: torch.Tensor) -> dict:

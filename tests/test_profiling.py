@@ -51,3 +51,20 @@ def test_latency_timer_synchronises_around_every_call(monkeypatch):
     times = profiling.time_calls(lambda: events.append("call"), "cuda", calls=3, warmup=1)
     assert len(times) == 3
     assert events == ["call"] + ["sync", "call", "sync"] * 3
+
+
+def test_profilers_time_and_measure_the_training_step(monkeypatch):
+    """Both profilers run run/step.py's train_step with training's scheduler, EMA and clip, not a step of their own."""
+    from omp_bench.run import step as step_mod
+
+    calls = []
+
+    def recording_step(policy, batch, optimizer, scheduler=None, ema=None, grad_clip=None, step=None):
+        calls.append((scheduler is not None, ema is not None, grad_clip))
+        return step_mod.train_step(policy, batch, optimizer, scheduler, ema, grad_clip, step)
+
+    monkeypatch.setattr(profiling, "train_step", recording_step)
+    profiling.measure_train_step("mp1", "metaworld-reach", "smoke", "unfold", batch=2, points=32, steps=1)
+    mem = profiling.measure_step_memory("omp-dde", "metaworld-reach", 4, 32, 2, "smoke", "cpu")
+    assert calls == [(True, True, 1.0)] * 4  # a warm-up and a timed step each
+    assert mem.saved_for_backward_mb > 0

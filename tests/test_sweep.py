@@ -13,7 +13,7 @@ import pytest
 from omp_bench.sweep import executors
 from omp_bench.core import config
 from omp_bench.sweep import progress
-from omp_bench.core import store
+from omp_bench.core import rundir, store
 from omp_bench.sweep import sweeper as sweep
 from omp_bench.core.errors import UserError
 
@@ -141,10 +141,10 @@ def test_actions_skip_done_resume_unfinished_refuse_another_config(tmp_path):
     assert [sweep.action_of(r)[0] for r in runs] == ["run"] * 4
     for r in runs:
         sweep.write_config(r)
-    store.write_status(runs[0].dir, state="done")
+    rundir.write_status(runs[0].dir, state="done")
     (runs[1].dir / "checkpoints").mkdir()
     (runs[1].dir / "checkpoints" / "latest.pt").write_bytes(b"")
-    store.write_status(runs[1].dir, state="failed", error="boom")
+    rundir.write_status(runs[1].dir, state="failed", error="boom")
     assert [sweep.action_of(r)[0] for r in runs] == ["skip", "resume", "run", "run"]
     other = sweep.plan(spec(tmp_path, overrides={"train": {"epochs": 3}}))
     action, message = sweep.action_of(other[0])
@@ -157,7 +157,7 @@ def test_written_config_is_the_one_train_reads_and_accepts(tmp_path):
 
     run = sweep.plan(spec(tmp_path))[0]
     sweep.write_config(run)
-    assert train.config_of(run.dir).config_hash() == run.hash
+    assert rundir.read_config(run.dir).config_hash() == run.hash
     train.prepare_run_dir(run.cfg, run.dir)  # the worker's check: same config, no error
 
 
@@ -167,10 +167,10 @@ def test_status_lists_planned_runs_and_refuses_unknown_experiments(tmp_path):
     sweep.write_ledger(tmp_path / "runs" / "exp", runs, {runs[3].rel: "holds a different config"}, s)
     for r in runs[:3]:
         sweep.write_config(r)
-    store.write_status(runs[0].dir, state="done", epoch=2, epochs=2, best_success=0.5)
-    store.write_status(runs[1].dir, state="running", epoch=1, epochs=2, pid=os.getpid(), host=socket.gethostname(),
+    rundir.write_status(runs[0].dir, state="done", epoch=2, epochs=2, best_success=0.5)
+    rundir.write_status(runs[1].dir, state="running", epoch=1, epochs=2, pid=os.getpid(), host=socket.gethostname(),
                        started=time.time() - 10, start_epoch=0, last_success=0.25)
-    store.write_status(runs[2].dir, state="running", epoch=1, epochs=2, pid=2 ** 22 + 12345,  # no such process
+    rundir.write_status(runs[2].dir, state="running", epoch=1, epochs=2, pid=2 ** 22 + 12345,  # no such process
                        host=socket.gethostname())
     states = {s.rel: s for s in progress.collect(tmp_path / "runs")["exp"]}
     assert [states[r.rel].state for r in runs] == ["done", "running", "stopped", "conflict"]
@@ -193,20 +193,20 @@ def test_live_view_redraws_in_a_terminal_and_prints_lines_in_a_log(tmp_path):
     runs = sweep.plan(spec(tmp_path))
     for r in runs:
         sweep.write_config(r)
-    store.write_status(runs[0].dir, state="done", epoch=2, epochs=2, best_success=1.0)
-    store.write_status(runs[1].dir, state="failed", error="boom")  # retried by this sweep: shown as queued
+    rundir.write_status(runs[0].dir, state="done", epoch=2, epochs=2, best_success=1.0)
+    rundir.write_status(runs[1].dir, state="failed", error="boom")  # retried by this sweep: shown as queued
     by_dir = {r.dir: (r.rel, 2) for r in runs}
     todo = {r.dir for r in runs[1:]}
     out = io.StringIO()
     with progress.LiveProgress("exp", by_dir, todo, Console(file=out, force_terminal=True, width=150)) as live:
         assert [s.state for s in live.snapshot()] == ["done", "queued", "queued", "queued"]
-        store.write_status(runs[1].dir, state="running", epoch=1, epochs=2, last_success=0.5, error=None)
+        rundir.write_status(runs[1].dir, state="running", epoch=1, epochs=2, last_success=0.5, error=None)
         live.update({runs[1].dir})
     text = out.getvalue()
     assert runs[1].rel in text and "1/2" in text and "50%" in text and "running" in text
     log = io.StringIO()
     with progress.LiveProgress("exp", by_dir, todo, Console(file=log, force_terminal=False)) as live:
-        store.write_status(runs[1].dir, state="done", epoch=2, epochs=2, best_success=0.5)
+        rundir.write_status(runs[1].dir, state="done", epoch=2, epochs=2, best_success=0.5)
         live.update(set(), [runs[1].dir])
     assert log.getvalue().strip() == f"[1/3] done {runs[1].rel} (best 50%)"
 

@@ -3,7 +3,7 @@ import sys
 
 import pytest
 
-from omp_bench.core import store
+from omp_bench.core import rundir, store
 from omp_bench.run import train
 from omp_bench.core.config import resolve
 
@@ -26,7 +26,7 @@ def test_run_stopped_after_first_evaluation_resumes_without_repeating_or_losing(
         train.run(cfg, run_dir, show_progress=False, on_event=stop_after_first_eval)
     evals = store.read_jsonl(run_dir / "eval.jsonl")
     assert [r["epoch"] for r in evals] == [0, 1]
-    assert store.read_status(run_dir)["state"] == "running"
+    assert rundir.read_status(run_dir)["state"] == "running"
 
     resumed = []
     status = train.run(cfg, run_dir, show_progress=False, on_event=lambda kind, **kw: resumed.append((kind, kw)))

@@ -25,6 +25,7 @@ import torch
 from omp_bench.core import stack as envinfo
 from omp_bench.envs import tasks
 from omp_bench.core.config import resolve
+from omp_bench.run.step import optimisation, train_step
 
 
 def synthetic_batch(cfg, batch: int, points: int, device) -> dict:
@@ -46,6 +47,13 @@ def build(cfg, device):
     b = synthetic_batch(cfg, 8, 64, "cpu")
     policy.fit_normalizers(b["action"], b["obs"]["agent_pos"], b["obs"]["point_cloud"])
     return policy.to(device)
+
+
+def training_step(cfg, policy, batch: dict):
+    """A call that runs one training step on `batch` exactly as training does (run/step.py `train_step`, with
+    training's AdamW, cosine schedule, EMA and gradient clip from cfg.train)."""
+    optimizer, scheduler, ema = optimisation(cfg, policy, total_steps=10**6)  # its length changes no work
+    return lambda: train_step(policy, batch, optimizer, scheduler, ema, cfg.train.grad_clip)
 
 
 def sync(device) -> None:
@@ -129,27 +137,21 @@ class MemoryResult:
 
 def measure_step_memory(method: str, task: str, horizon: int, points: int, batch: int, profile: str,
                         device: str, overrides: dict | None = None) -> MemoryResult:
-    """One training step (forward, backward, optimiser) of one configuration, in this process."""
+    """One training step (run/step.py's, as training runs it) of one configuration, in this process."""
     torch.set_num_threads(int(os.environ.get("OMP_BENCH_THREADS", "1")))
     n_act = min(3, horizon - 1) if horizon <= 4 else horizon // 2
     cfg = resolve(method, task, 0, profile, {"horizon": {"horizon": horizon, "n_action_steps": n_act},
                                              **(overrides or {})})
     policy = build(cfg, device)
-    opt = torch.optim.AdamW(policy.parameters(), lr=1e-4)
-    b = synthetic_batch(cfg, batch, points, device)
+    step = training_step(cfg, policy, synthetic_batch(cfg, batch, points, device))
     is_cuda = torch.device(device).type == "cuda"
     counter = SavedTensorCounter()
 
-    def step():
-        loss, _ = policy.compute_loss(b)
-        opt.zero_grad(set_to_none=False)
-        loss.backward()
-        opt.step()
-
-    # A warm-up step first allocates the gradients and AdamW's state (3x the weights), which would otherwise be
-    # most of the CPU figure; the measured step then shows what the objective itself needs (activations, saved
-    # tensors, derivative temporaries). On CUDA the peak still includes weights, gradients and optimiser state,
-    # as the paper's table does.
+    # A warm-up step first allocates AdamW's state (2x the weights), which would otherwise be most of the CPU
+    # figure; the measured step then shows what the step itself needs (activations, saved tensors, derivative
+    # temporaries, the gradients it allocates again after zero_grad(set_to_none=True), the clip's and the EMA's
+    # temporaries). On CUDA the peak still includes weights, EMA copy, gradients and optimiser state, as the
+    # paper's table does.
     step()
     if is_cuda:
         sync(device)
@@ -157,11 +159,8 @@ def measure_step_memory(method: str, task: str, horizon: int, points: int, batch
     reset_rss_peak()
     baseline_rss = current_rss_bytes()
     t0 = time.perf_counter()
-    with counter.hooks():
-        loss, _ = policy.compute_loss(b)
-    opt.zero_grad(set_to_none=False)
-    loss.backward()
-    opt.step()
+    with counter.hooks():  # only the forward saves tensors; the optimiser, clip and EMA run without autograd
+        step()
     sync(device)
     seconds = time.perf_counter() - t0
     res = MemoryResult(method, task, horizon, points, batch, str(device),
@@ -178,7 +177,7 @@ def memory_in_subprocess(method, task, horizon, points, batch, profile, device, 
     """Run measure_step_memory in a fresh interpreter and return its result."""
     args = json.dumps({"method": method, "task": task, "horizon": horizon, "points": points, "batch": batch,
                        "profile": profile, "device": device, "overrides": overrides or {}})
-    code = ("import json,sys; from dataclasses import asdict; from omp_bench.profiling import measure_step_memory;"
+    code = ("import json,sys; from dataclasses import asdict; from omp_bench.bench.profiling import measure_step_memory;"
             "a=json.loads(sys.argv[1]); print('RESULT', json.dumps(asdict(measure_step_memory(**a))))")
     out = subprocess.run([sys.executable, "-c", code, args], capture_output=True, text=True)
     if out.returncode != 0:
@@ -287,18 +286,10 @@ def measure_train_step(method: str, task: str, profile: str, conv_impl: str, bat
     torch.set_num_threads(int(os.environ.get("OMP_BENCH_THREADS", "1")))
     cfg = resolve(method, task, 0, profile, {"network": {"conv_impl": conv_impl}})
     policy = build(cfg, device)
-    opt = torch.optim.AdamW(policy.parameters(), lr=1e-4)
     b = synthetic_batch(cfg, batch, points, device)
+    times = time_calls(training_step(cfg, policy, b), device, steps, warmup=1)
 
-    def step():
-        loss, _ = policy.compute_loss(b)
-        opt.zero_grad(set_to_none=True)
-        loss.backward()
-        opt.step()
-
-    times = time_calls(step, device, steps, warmup=1)
-
-    def encoder_fwd_bwd():
+    def encoder_fwd_bwd():  # a timing probe of the encoder's share, not a training step: nothing is updated
         policy.encode(b["obs"]).sum().backward()
 
     enc = time_calls(encoder_fwd_bwd, device, steps, warmup=1)

@@ -1,4 +1,5 @@
-"""Files on disk: atomic writes, locks, the cache folder, and the run folder layout."""
+"""Files on disk: atomic writes, locks, jsonl logs, small state files and the cache folder (the run folder's own
+names are in omp_bench.core.rundir)."""
 from __future__ import annotations
 
 import contextlib
@@ -129,7 +130,7 @@ def replace_dir(tmp: Path, final: Path) -> None:
         os.replace(tmp, final)
 
 
-# -- run folders ----------------------------------------------------------------------------------------------
+# -- small state files ----------------------------------------------------------------------------------------
 def read_json_or_empty(path: Path) -> dict:
     """A small state file (status.json, sweep.json): {} when absent or half-written by a killed process."""
     path = Path(path)
@@ -139,16 +140,6 @@ def read_json_or_empty(path: Path) -> dict:
         return json.loads(path.read_text())
     except json.JSONDecodeError:
         return {}
-
-
-def read_status(run_dir: Path) -> dict:
-    return read_json_or_empty(Path(run_dir) / "status.json")
-
-
-def write_status(run_dir: Path, **fields: Any) -> None:
-    status = read_status(run_dir)
-    status.update(fields)
-    atomic_write_json(Path(run_dir) / "status.json", status)
 
 
 def load_yaml_safe(path: Path) -> dict:

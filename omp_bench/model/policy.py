@@ -83,12 +83,13 @@ class Policy(nn.Module):
         """Weights (safetensors, no pickle) + the resolved config, enough to rebuild with `load_policy`."""
         from safetensors.torch import save_file
 
+        from omp_bench.core import rundir
         from omp_bench.core.store import atomic_write_yaml
 
         path = Path(path)
         path.mkdir(parents=True, exist_ok=True)
-        save_file({k: v.contiguous() for k, v in self.state_dict().items()}, str(path / "model.safetensors"))
-        atomic_write_yaml(path / "config.yaml", config)
+        save_file({k: v.contiguous() for k, v in self.state_dict().items()}, str(path / rundir.EXPORT_WEIGHTS))
+        atomic_write_yaml(path / rundir.CONFIG, config)
 
 
 def build_policy(cfg, action_dim: int, state_dim: int, device) -> Policy:

@@ -7,7 +7,7 @@ from pathlib import Path
 
 import numpy as np
 
-from omp_bench.core import store
+from omp_bench.core import rundir
 from omp_bench.report import tables
 from omp_bench.core.errors import UserError
 from omp_bench.report.plots import pyplot, save_figure
@@ -29,7 +29,7 @@ def training_curves(results: Path, out: Path, experiment: str | None = None) -> 
             if r.task != task:
                 continue
             label = tables.METHOD_DISPLAY.get(r.method, r.method) + (f" {r.variant}" if r.variant else "")
-            curve = {e["epoch"]: 100 * e["success_rate"] for e in store.read_jsonl(r.path / "eval.jsonl")}
+            curve = {e["epoch"]: 100 * e["success_rate"] for e in rundir.evaluations(r.path)}
             by_key.setdefault(label, []).append(curve)
         for label, curves in sorted(by_key.items()):
             epochs = sorted(set().union(*curves))

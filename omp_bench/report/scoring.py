@@ -20,7 +20,8 @@ from pathlib import Path
 from typing import Callable
 
 from omp_bench.core.errors import UserError
-from omp_bench.core.store import read_json_or_empty, read_jsonl
+from omp_bench.core import rundir
+from omp_bench.core.store import read_json_or_empty
 
 _TOP = re.compile(r"top-?(\d+)$")
 _LAST_K = re.compile(r"last-(\d+)$")
@@ -34,7 +35,7 @@ def _last(k: int) -> Callable[[list[float]], float]:
     return lambda rates: sum(rates[-k:]) / min(k, len(rates))
 
 
-REEVAL_SCORES = {"top5-reeval": "reeval-top5.json"}  # score -> the re-evaluation file it reads
+REEVAL_SCORES = {"top5-reeval": "top5"}  # score -> the re-evaluation it reads (reeval-top5.json)
 
 
 def _selector(name: str) -> Callable[[list[dict]], list[dict]]:
@@ -91,7 +92,7 @@ def score_with_episodes(run_dir: Path, evals: list[dict], name: str = "top5") ->
     name = name.strip().lower()
     scorer(name)
     if name in REEVAL_SCORES:
-        path = Path(run_dir) / REEVAL_SCORES[name]
+        path = rundir.reeval_file(run_dir, REEVAL_SCORES[name])
         if not path.exists():
             return None, 0.0, 0
         data = read_json_or_empty(path)
@@ -109,4 +110,4 @@ def score_with_episodes(run_dir: Path, evals: list[dict], name: str = "top5") ->
 
 def score_run(run_dir: Path, name: str = "top5") -> float | None:
     """The named score of a run folder (a truncated last line of eval.jsonl, from a killed writer, is skipped)."""
-    return score_with_episodes(run_dir, read_jsonl(Path(run_dir) / "eval.jsonl"), name)[0]
+    return score_with_episodes(run_dir, rundir.evaluations(run_dir), name)[0]

@@ -15,7 +15,7 @@ from pathlib import Path
 import numpy as np
 
 from omp_bench.report import scoring
-from omp_bench.core import store
+from omp_bench.core import rundir
 from omp_bench.envs import tasks
 from omp_bench.core import resources
 from omp_bench.core.errors import UserError
@@ -60,19 +60,6 @@ class RunScore:
     episodes: int = 0
 
 
-def parse_run_path(rel: Path) -> tuple[str, str, str, int] | None:
-    """<method>[/<variant>]/<task>/seed<k> (relative to the experiment folder) -> its parts."""
-    parts = rel.parts
-    if len(parts) not in (3, 4) or not parts[-1].startswith("seed"):
-        return None
-    try:
-        seed = int(parts[-1][4:])
-    except ValueError:
-        return None
-    variant = parts[1] if len(parts) == 4 else ""
-    return parts[0], variant, parts[-2], seed
-
-
 def collect(results: Path, experiment: str | None = None, score: str = "top5") -> list[RunScore]:
     """Every run folder under results[/experiment] with its score."""
     results = Path(results)
@@ -84,13 +71,11 @@ def collect(results: Path, experiment: str | None = None, score: str = "top5") -
                         f"{', '.join(sorted(p.name for p in results.iterdir() if p.is_dir()))}")
     runs = []
     for exp in experiments:
-        for cfg_path in sorted(exp.rglob("config.yaml")):
-            parsed = parse_run_path(cfg_path.parent.relative_to(exp))
-            if parsed is None:
-                continue
-            evals = store.read_jsonl(cfg_path.parent / "eval.jsonl")
-            value, successes, episodes = scoring.score_with_episodes(cfg_path.parent, evals, score)
-            runs.append(RunScore(*parsed, value, len(evals), cfg_path.parent, successes, episodes))
+        for key, run_dir in rundir.find_runs(exp):
+            evals = rundir.evaluations(run_dir)
+            value, successes, episodes = scoring.score_with_episodes(run_dir, evals, score)
+            runs.append(RunScore(key.method, key.variant, key.task, key.seed, value, len(evals), run_dir, successes,
+                                 episodes))
     return runs
 
 
@@ -283,11 +268,10 @@ def build_rows(kind: str, runs: list[RunScore], with_paper: bool, seeds=None) ->
 
 
 def _nfe_of_runs(runs: list[RunScore]) -> int:
-    from omp_bench.run.train import config_of
     from omp_bench.methods import registry as methods
 
-    cfg = config_of(runs[0].path)
-    return methods.get(cfg.method).build(cfg.objective).nfe
+    cfg = rundir.read_config_dict(runs[0].path)
+    return methods.get(cfg["method"]).build(cfg["objective"]).nfe
 
 
 # Rounding alone moves the recomputed Average by at most ~0.14: groups printed to 0.1 (<= 0.05), the Average
@@ -399,7 +383,7 @@ def _environment_line(runs: list[RunScore]) -> str:
 
     stacks = set()
     for r in runs:
-        p = r.path / "environment.json"
+        p = rundir.environment_file(r.path)
         if p.exists():
             try:
                 e = json.loads(p.read_text())

@@ -11,28 +11,26 @@ import time
 from pathlib import Path
 
 from omp_bench.core import stack as envinfo
-from omp_bench.core import store
+from omp_bench.core import rundir, store
 from omp_bench.core.errors import UserError, unknown
 
-CHECKPOINTS = ("best", "last")
+CHECKPOINTS = tuple(rundir.CHECKPOINT_FILES)
 # Training evaluations use seeds seed_base + 1000 * seed + i for i < eval.episodes; re-evaluation starts this far
 # above, so the two never meet (checked against the run's eval.jsonl all the same).
 SEED_OFFSET = 100_000_000
 
 
 def load_checkpoint_policy(run_dir: Path, checkpoint: str, device: str):
-    """The EMA policy of a run's checkpoint, rebuilt from the run's config; returns (policy, info)."""
+    """The EMA policy of a run's checkpoint, rebuilt from the run's config; returns (cfg, policy, info)."""
     import torch
 
     from omp_bench.model.ema import EMA
     from omp_bench.model.policy import build_policy
-    from omp_bench.run.train import config_of, load_checkpoint
+    from omp_bench.run.train import load_checkpoint
 
-    if checkpoint not in CHECKPOINTS:
-        raise unknown("checkpoint", checkpoint, CHECKPOINTS)
     run_dir = Path(run_dir)
-    cfg = config_of(run_dir)
-    path = run_dir / "checkpoints" / ("best.pt" if checkpoint == "best" else "latest.pt")
+    path = rundir.checkpoint_file(run_dir, checkpoint)  # refuses a name other than best / last
+    cfg = rundir.read_config(run_dir)
     if not path.exists():
         raise UserError(f"run folder {run_dir} has no {path.relative_to(run_dir)} (has the run evaluated yet?)")
     ck = load_checkpoint(path)
@@ -55,7 +53,7 @@ def fresh_seeds(cfg, run_dir: Path, episodes: int) -> list[int]:
     from omp_bench.run.evaluate import episode_seeds
 
     seeds = episode_seeds(cfg, episodes, offset=SEED_OFFSET)
-    used = {s for r in store.read_jsonl(Path(run_dir) / "eval.jsonl") for s in r.get("seeds", [])}
+    used = {s for r in rundir.evaluations(run_dir) for s in r.get("seeds", [])}
     if used & set(seeds):
         raise UserError(f"re-evaluation seeds overlap the run's training evaluation seeds "
                         f"(e.g. {min(used & set(seeds))}); lower --episodes")
@@ -74,11 +72,7 @@ def reevaluate(run_dir: Path, episodes: int = 100, checkpoint: str = "best", dev
     if episodes < 1:
         raise UserError(f"--episodes must be at least 1, not {episodes}")
     run_dir = Path(run_dir)
-    if not (run_dir / "config.yaml").exists():
-        raise UserError(f"not a run folder (no config.yaml): {run_dir}")
-    from omp_bench.run.train import config_of
-
-    cfg = config_of(run_dir)
+    cfg = rundir.read_config(run_dir)  # refuses a folder without config.yaml
     torch.set_num_threads(cfg.train.threads)
     device = envinfo.resolve_device(device or cfg.train.device)
     cfg, policy, info = load_checkpoint_policy(run_dir, checkpoint, device)
@@ -98,5 +92,5 @@ def reevaluate(run_dir: Path, episodes: int = 100, checkpoint: str = "best", dev
               "successes": float(sum(per_episode)), "success_rate": float(sum(per_episode) / len(per_episode)),
               "seconds": round(time.time() - t0, 2), "seed_offset": SEED_OFFSET,
               "environment": envinfo.stack(device)}
-    store.atomic_write_json(run_dir / f"reeval-{checkpoint}.json", result)
+    store.atomic_write_json(rundir.reeval_file(run_dir, checkpoint), result)
     return result

@@ -40,5 +40,19 @@ def train_step(policy, batch: dict, optimizer, scheduler=None, ema=None, grad_cl
     return {**metrics, "grad_norm": round(grad_norm, 6)}
 
 
+def optimisation(cfg, policy, total_steps: int):
+    """The optimiser, learning-rate schedule and EMA that training uses for `policy`, from cfg.train:
+    AdamW, a cosine schedule with linear warm-up over `total_steps`, DP3's EMA. Returns (optimizer, scheduler, ema).
+    Training and both profilers build them here, so a profiled step carries the same state as a trained one."""
+    from diffusers.optimization import get_cosine_schedule_with_warmup
+
+    from omp_bench.model.ema import EMA
+
+    t = cfg.train
+    optimizer = torch.optim.AdamW(policy.parameters(), lr=t.lr, betas=tuple(t.betas), weight_decay=t.weight_decay)
+    scheduler = get_cosine_schedule_with_warmup(optimizer, t.warmup_steps, total_steps)
+    return optimizer, scheduler, EMA(policy, t.ema_power, t.ema_max)
+
+
 def _terms(metrics: dict) -> str:
     return ", ".join(f"{k}={v:.4g}" if isinstance(v, float) else f"{k}={v}" for k, v in metrics.items())

@@ -15,29 +15,19 @@ import numpy as np
 import torch
 
 from omp_bench.core import stack as envinfo
-from omp_bench.core import store
-from omp_bench.core.config import RunConfig, from_dict
+from omp_bench.core import rundir, store
+from omp_bench.core.config import RunConfig
 from omp_bench.data.demos import dataset_for_run
 from omp_bench.data.replay import SequenceDataset
 from omp_bench.core.errors import UserError
 from omp_bench.run.evaluate import Evaluator, episode_seeds
-from omp_bench.run.step import train_step
-from omp_bench.model.ema import EMA
+from omp_bench.run.step import optimisation, train_step
 from omp_bench.model.policy import build_policy
 
 
 def prepare_run_dir(cfg: RunConfig, run_dir: Path) -> None:
     """Write config.yaml, or check that an existing run folder holds the same config (refuse otherwise)."""
-    run_dir.mkdir(parents=True, exist_ok=True)
-    path = run_dir / "config.yaml"
-    h = cfg.config_hash()
-    if path.exists():
-        old = store.load_yaml_safe(path)
-        if old.get("config_hash") != h:
-            raise UserError(f"run folder {run_dir} holds a different config (hash {old.get('config_hash')} != {h}); "
-                            f"use another --out or remove the folder")
-        return
-    store.atomic_write_yaml(path, {"config_hash": h, "config": cfg.to_dict()})
+    rundir.claim(run_dir, cfg.config_hash(), cfg.to_dict())
 
 
 def load_checkpoint(path: Path) -> dict:
@@ -65,14 +55,12 @@ def seed_everything(seed: int) -> torch.Generator:
 
 def run(cfg: RunConfig, run_dir: Path, show_progress: bool = True, on_event=None) -> dict:
     """Train one run to completion (resuming if its folder has a checkpoint). Returns the final status."""
-    from diffusers.optimization import get_cosine_schedule_with_warmup
-
     torch.set_num_threads(cfg.train.threads)
     run_dir = Path(run_dir)
     prepare_run_dir(cfg, run_dir)
     device = envinfo.resolve_device(cfg.train.device)
-    store.atomic_write_json(run_dir / "environment.json", envinfo.stack(device))
-    store.write_status(run_dir, state="running", config_hash=cfg.config_hash(), error=None)
+    store.atomic_write_json(rundir.environment_file(run_dir), envinfo.stack(device))
+    rundir.write_status(run_dir, state="running", config_hash=cfg.config_hash(), error=None)
     say = on_event or (lambda **kw: None)
 
     data_path = dataset_for_run(cfg)
@@ -81,17 +69,15 @@ def run(cfg: RunConfig, run_dir: Path, show_progress: bool = True, on_event=None
     gen = seed_everything(cfg.seed)
     policy = build_policy(cfg, ds.action_dim, ds.state_dim, device)
     policy.fit_normalizers(ds.action, ds.state, ds.point_cloud)
-    ema = EMA(policy, cfg.train.ema_power, cfg.train.ema_max)
-    optimizer = torch.optim.AdamW(policy.parameters(), lr=cfg.train.lr, betas=tuple(cfg.train.betas),
-                                  weight_decay=cfg.train.weight_decay)
     steps_per_epoch = cfg.train.steps_per_epoch or max(1, len(ds) // cfg.train.batch_size)
     epochs = cfg.epochs
-    scheduler = get_cosine_schedule_with_warmup(optimizer, cfg.train.warmup_steps, epochs * steps_per_epoch)
+    optimizer, scheduler, ema = optimisation(cfg, policy, epochs * steps_per_epoch)
 
-    ckpt_dir = run_dir / "checkpoints"
+    latest, best_file = rundir.checkpoint_file(run_dir, "last"), rundir.checkpoint_file(run_dir, "best")
+    eval_log, train_log = rundir.eval_log(run_dir), rundir.train_log(run_dir)
     epoch, step, last_eval, best = 0, 0, -1, -1.0
-    if (ckpt_dir / "latest.pt").exists():
-        ck = load_checkpoint(ckpt_dir / "latest.pt")
+    if latest.exists():
+        ck = load_checkpoint(latest)
         policy.load_state_dict(ck["policy"])
         ema.load_state_dict(ck["ema"])
         optimizer.load_state_dict(ck["optimizer"])
@@ -100,12 +86,12 @@ def run(cfg: RunConfig, run_dir: Path, show_progress: bool = True, on_event=None
         torch.set_rng_state(ck["torch_rng"])
         epoch, step, last_eval, best = ck["epoch"], ck["step"], ck["last_eval"], ck["best_success"]
         # evaluation lines written after this checkpoint would be repeated: drop them
-        kept = [r for r in store.read_jsonl(run_dir / "eval.jsonl") if r["epoch"] <= last_eval]
-        store.rewrite_jsonl(run_dir / "eval.jsonl", kept)
+        kept = [r for r in store.read_jsonl(eval_log) if r["epoch"] <= last_eval]
+        store.rewrite_jsonl(eval_log, kept)
         say(kind="resume", epoch=epoch)
     else:  # an attempt killed before its first checkpoint may have logged: start its logs afresh too
-        for log in ("eval.jsonl", "train.jsonl"):
-            (run_dir / log).unlink(missing_ok=True)
+        for log in (eval_log, train_log):
+            log.unlink(missing_ok=True)
 
     evaluator = Evaluator(cfg, device)
     ckpt_every = cfg.train.checkpoint_every or cfg.train.eval_every
@@ -118,19 +104,19 @@ def run(cfg: RunConfig, run_dir: Path, show_progress: bool = True, on_event=None
                 seeds = episode_seeds(cfg, cfg.eval.episodes, offset=0)  # the same seeds at every evaluation: comparable across epochs
                 rec = {"epoch": epoch, "step": step, "time": round(time.time(), 1),
                        **evaluator.evaluate(ema_policy, seeds)}
-                store.append_jsonl(run_dir / "eval.jsonl", rec)
+                store.append_jsonl(eval_log, rec)
                 last_eval, last_success = epoch, rec["success_rate"]
                 if rec["success_rate"] > best:
                     best = rec["success_rate"]
                     store.atomic_torch_save({"policy": ema_policy.state_dict(), "epoch": epoch,
-                                             "success_rate": best}, ckpt_dir / "best.pt")
-                save_checkpoint(ckpt_dir / "latest.pt", policy, ema, optimizer, scheduler, gen, epoch, step,
+                                             "success_rate": best}, best_file)
+                save_checkpoint(latest, policy, ema, optimizer, scheduler, gen, epoch, step,
                                 last_eval, best)
                 say(kind="eval", epoch=epoch, success=rec["success_rate"])
             elif epoch % ckpt_every == 0 and epoch > 0:
-                save_checkpoint(ckpt_dir / "latest.pt", policy, ema, optimizer, scheduler, gen, epoch, step,
+                save_checkpoint(latest, policy, ema, optimizer, scheduler, gen, epoch, step,
                                 last_eval, best)
-            store.write_status(run_dir, epoch=epoch, epochs=epochs, last_success=last_success, best_success=best)
+            rundir.write_status(run_dir, epoch=epoch, epochs=epochs, last_success=last_success, best_success=best)
             if epoch >= epochs:
                 break
             t0 = t_log = time.time()  # evaluation time is not counted in a step
@@ -142,7 +128,7 @@ def run(cfg: RunConfig, run_dir: Path, show_progress: bool = True, on_event=None
                 steps_since_log += 1
                 if step % cfg.train.log_every == 0:
                     now = time.time()
-                    store.append_jsonl(run_dir / "train.jsonl", {
+                    store.append_jsonl(train_log, {
                         "step": step, "epoch": epoch, "lr": scheduler.get_last_lr()[0], **metrics,
                         "seconds_per_step": round((now - t_log) / steps_since_log, 4)})  # wall time
                     t_log, steps_since_log = now, 0
@@ -152,10 +138,9 @@ def run(cfg: RunConfig, run_dir: Path, show_progress: bool = True, on_event=None
     finally:
         progress.close()
         evaluator.close()
-    policy_export = run_dir / "export"
-    ema.sync(policy).export(policy_export, cfg.to_dict())
-    store.write_status(run_dir, state="done", epoch=epoch, epochs=epochs, best_success=best)
-    return store.read_status(run_dir)
+    ema.sync(policy).export(rundir.export_dir(run_dir), cfg.to_dict())
+    rundir.write_status(run_dir, state="done", epoch=epoch, epochs=epochs, best_success=best)
+    return rundir.read_status(run_dir)
 
 
 def _to(batch: dict, device) -> dict:
@@ -184,7 +169,3 @@ class _progress:
     def close(self):
         if self.bar:
             self.bar.stop()
-
-
-def config_of(run_dir: Path) -> RunConfig:
-    return from_dict(store.load_yaml_safe(Path(run_dir) / "config.yaml")["config"])

@@ -10,7 +10,6 @@ Exit codes: 0 done, 1 failed, 75 busy (another worker holds the folder), 130 sto
 """
 from __future__ import annotations
 
-import fcntl
 import os
 import signal
 import socket
@@ -19,8 +18,9 @@ import time
 import traceback
 from pathlib import Path
 
+from omp_bench.core import rundir
+
 EXIT_DONE, EXIT_FAILED, EXIT_BUSY, EXIT_STOPPED = 0, 1, 75, 130
-LOCK_NAME = ".worker.lock"
 
 
 class Stopped(BaseException):
@@ -43,17 +43,6 @@ def _stop_on_signals() -> None:
     signal.signal(signal.SIGTERM, handler)
 
 
-def _try_lock(run_dir: Path):
-    """An exclusive, non-blocking lock on the run folder; None when another worker holds it."""
-    f = open(run_dir / LOCK_NAME, "a+")
-    try:
-        fcntl.flock(f.fileno(), fcntl.LOCK_EX | fcntl.LOCK_NB)
-    except BlockingIOError:
-        f.close()
-        return None
-    return f
-
-
 def egl_device_from_cuda() -> None:
     """MuJoCo's EGL renderer picks its GPU by MUJOCO_EGL_DEVICE_ID; follow the CUDA device a scheduler gave us."""
     visible = os.environ.get("CUDA_VISIBLE_DEVICES", "").split(",")[0].strip()
@@ -68,7 +57,7 @@ class TensorBoardEvents:
         require_tensorboard()
         from torch.utils.tensorboard import SummaryWriter
 
-        self.writer = SummaryWriter(log_dir=str(Path(run_dir) / "tensorboard"))
+        self.writer = SummaryWriter(log_dir=str(rundir.tensorboard_dir(run_dir)))
 
     def __call__(self, kind: str, **kw) -> None:
         if kind == "epoch" and kw.get("loss") is not None:
@@ -94,36 +83,34 @@ def run_job(run_dir: str | Path, tensorboard: bool = False) -> int:
     """Train the run in RUN_DIR in this process and record its outcome; returns the exit code."""
     os.environ.setdefault("MUJOCO_GL", "egl")
     egl_device_from_cuda()
-    from omp_bench.core import store
-
     run_dir = Path(run_dir)
-    lock = _try_lock(run_dir)
+    lock = rundir.try_lock(run_dir)
     if lock is None:
         return EXIT_BUSY
     events = None
     try:
-        start_epoch = store.read_status(run_dir).get("epoch") or 0  # for the ETA: epochs done before this worker
-        store.write_status(run_dir, state="running", pid=os.getpid(), host=socket.gethostname(),
+        start_epoch = rundir.read_status(run_dir).get("epoch") or 0  # for the ETA: epochs done before this worker
+        rundir.write_status(run_dir, state="running", pid=os.getpid(), host=socket.gethostname(),
                            started=time.time(), start_epoch=start_epoch, error=None, finished=None)
         import torch
 
         torch.set_num_threads(1)  # train.run then applies train.threads (1 unless a config asks for more)
         from omp_bench.run import train
 
-        cfg = train.config_of(run_dir)
+        cfg = rundir.read_config(run_dir)
         events = TensorBoardEvents(run_dir) if tensorboard else None
         train.run(cfg, run_dir, show_progress=False, on_event=events)
         return EXIT_DONE
     except (Stopped, KeyboardInterrupt) as exc:
-        store.write_status(run_dir, state="stopped", error=f"stopped by {exc or 'SIGINT'}", finished=time.time())
+        rundir.write_status(run_dir, state="stopped", error=f"stopped by {exc or 'SIGINT'}", finished=time.time())
         return EXIT_STOPPED
     except Exception as exc:  # a failed run is recorded, never fatal to the sweep
         if _stop_signal:  # the stop arrived inside code that re-raised it as another error (an import, say)
-            store.write_status(run_dir, state="stopped", error=f"stopped by {_stop_signal[0]}", finished=time.time())
+            rundir.write_status(run_dir, state="stopped", error=f"stopped by {_stop_signal[0]}", finished=time.time())
             return EXIT_STOPPED
-        (run_dir / "error.log").write_text(traceback.format_exc())
+        rundir.error_log(run_dir).write_text(traceback.format_exc())
         message = str(exc).splitlines()[0][:300] if str(exc) else ""
-        store.write_status(run_dir, state="failed", error=f"{type(exc).__name__}: {message}", finished=time.time())
+        rundir.write_status(run_dir, state="failed", error=f"{type(exc).__name__}: {message}", finished=time.time())
         return EXIT_FAILED
     finally:
         if events is not None:

@@ -19,7 +19,7 @@ from rich.console import Console, Group
 from rich.live import Live
 from rich.table import Table
 
-from omp_bench.core import store
+from omp_bench.core import rundir
 
 STATES = ("queued", "running", "done", "failed", "stopped", "conflict")
 STYLE = {"queued": "dim", "running": "cyan", "done": "green", "failed": "red", "stopped": "yellow",
@@ -55,8 +55,8 @@ def read_state(run_dir: Path, rel: str, epochs: int | None = None, conflict: str
     """One run's state from its folder (`epochs` from the plan fills in a run that has not started)."""
     if conflict:
         return RunState(rel, "conflict", epochs=epochs, error=conflict)
-    path = Path(run_dir) / "status.json"
-    status = store.read_status(run_dir)
+    path = rundir.status_file(run_dir)
+    status = rundir.read_status(run_dir)
     if not status:
         return RunState(rel, "queued", epoch=0, epochs=epochs)
     now = time.time() if now is None else now
@@ -145,7 +145,6 @@ def collect(results: Path, experiment: str | None = None) -> dict[str, list[RunS
     """experiment -> its runs' states: the runs its sweep.json planned (so queued ones count) and any other run
     folder in it (e.g. runs made by `omp-bench train --out`)."""
     from omp_bench.core.errors import UserError
-    from omp_bench.sweep.sweeper import read_ledger
 
     results = Path(results)
     if not results.is_dir():
@@ -157,13 +156,12 @@ def collect(results: Path, experiment: str | None = None) -> dict[str, list[RunS
     out: dict[str, list[RunState]] = {}
     for exp in [experiment] if experiment else found:
         exp_dir = results / exp
-        planned = read_ledger(exp_dir).get("runs", {})
+        planned = rundir.read_ledger(exp_dir).get("runs", {})
         states = {rel: read_state(exp_dir / rel, rel, e.get("epochs"), e.get("conflict"), now)
                   for rel, e in planned.items()}
-        for cfg_path in exp_dir.rglob("config.yaml"):
-            rel = cfg_path.parent.relative_to(exp_dir).as_posix()
-            if rel not in states and cfg_path.parent.name.startswith("seed"):
-                states[rel] = read_state(cfg_path.parent, rel, now=now)
+        for key, run_dir in rundir.find_runs(exp_dir):
+            if key.rel not in states:
+                states[key.rel] = read_state(run_dir, key.rel, now=now)
         if states:
             out[exp] = [states[k] for k in sorted(states)]
     return out

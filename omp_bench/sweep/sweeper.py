@@ -26,12 +26,11 @@ from functools import cached_property
 from pathlib import Path
 
 from omp_bench.core import config
-from omp_bench.core import resources, store
+from omp_bench.core import resources, rundir, store
 from omp_bench.core.config import RunConfig
 from omp_bench.core.errors import UserError, unknown
 
-LEDGER = "sweep.json"
-DEFAULT_RESULTS = Path("results/runs")
+DEFAULT_RESULTS = rundir.DEFAULT_RESULTS
 _SAFE_NAME = re.compile(r"^[A-Za-z0-9][A-Za-z0-9._+=-]*$")  # a folder name that needs no quoting in a shell
 
 
@@ -110,8 +109,12 @@ class Run:
     hash: str
 
     @property
+    def key(self) -> rundir.RunKey:
+        return rundir.RunKey(self.method, self.variant, self.task, self.seed)
+
+    @property
     def rel(self) -> str:
-        return "/".join(p for p in (self.method, self.variant, self.task, f"seed{self.seed}") if p)
+        return self.key.rel
 
     @cached_property
     def cfg(self) -> RunConfig:
@@ -160,7 +163,7 @@ def plan(spec: SweepSpec) -> list[Run]:
             for task in task_names:
                 template, as_dict = _template(method, task, spec.profile, overrides)
                 for seed in seeds:
-                    run_dir = root.joinpath(*[p for p in (method, vname, task, f"seed{seed}") if p])
+                    run_dir = rundir.RunKey(method, vname, task, seed).path(root)
                     h = config.hash_of({**as_dict, "task": task, "seed": seed})
                     runs.append(Run(method, vname, task, seed, template, run_dir, h))
     return runs
@@ -235,60 +238,33 @@ def _code_fingerprint() -> str:
 
 
 # -- what to do with each run ---------------------------------------------------------------------------------
-_HASH_LINE = re.compile(r"^config_hash:\s*['\"]?([0-9a-f]+)['\"]?\s*$")
-
-
-def folder_hash(run_dir: Path) -> str | None:
-    """The config hash recorded in a run folder (None: no config yet). Reads only the first line when it can:
-    a dry run over hundreds of existing folders should not parse hundreds of YAML files."""
-    path = Path(run_dir) / "config.yaml"
-    if not path.exists():
-        return None
-    with open(path) as f:
-        m = _HASH_LINE.match(f.readline())
-    if m:
-        return m.group(1)
-    return str(store.load_yaml_safe(path).get("config_hash"))
-
-
 def action_of(run: Run) -> tuple[str, str | None]:
     """run (a fresh folder) | resume | skip (done) | conflict (the folder holds another config), with a message."""
     try:
-        old = folder_hash(run.dir)
+        conflict = rundir.different_config(run.dir, run.hash, "use another --experiment or remove the folder")
     except UserError as exc:
         return "conflict", str(exc)
-    if old is None:
+    if conflict:
+        return "conflict", conflict
+    if not rundir.is_run_dir(run.dir):
         return "run", None
-    if old != run.hash:
-        return "conflict", (f"run folder {run.dir} holds a different config (hash {old} != {run.hash}); "
-                            f"use another --experiment or remove the folder")
-    if store.read_status(run.dir).get("state") == "done":
+    if rundir.read_status(run.dir).get("state") == "done":
         return "skip", None
-    return ("resume" if (run.dir / "checkpoints" / "latest.pt").exists() else "run"), None
+    return ("resume" if rundir.checkpoint_file(run.dir, "last").exists() else "run"), None
 
 
 def write_config(run: Run) -> None:
-    """The run's config.yaml, in train.prepare_run_dir's format (the worker's train.run re-checks it)."""
-    if not (run.dir / "config.yaml").exists():
-        store.atomic_write_yaml(run.dir / "config.yaml", {"config_hash": run.hash, "config": run.cfg.to_dict()})
-
-
-# -- the ledger (sweep.json) ----------------------------------------------------------------------------------
-def read_ledger(exp_dir: Path) -> dict:
-    return store.read_json_or_empty(Path(exp_dir) / LEDGER)
+    """The run's config.yaml (the worker's train.run re-checks it)."""
+    rundir.write_config(run.dir, run.hash, run.cfg.to_dict())
 
 
 def write_ledger(exp_dir: Path, runs: list[Run], conflicts: dict[str, str], spec: SweepSpec) -> None:
-    """Add this invocation's runs to the experiment's list (an experiment may be filled by several commands)."""
-    ledger = read_ledger(exp_dir)
-    entries = ledger.get("runs", {})
-    for r in runs:
-        entries[r.rel] = {"method": r.method, "variant": r.variant, "task": r.task, "seed": r.seed,
-                          "config_hash": r.hash, "epochs": r.epochs, "conflict": conflicts.get(r.rel)}
+    """Add this invocation's runs to the experiment's sweep.json."""
+    entries = {r.rel: {"method": r.method, "variant": r.variant, "task": r.task, "seed": r.seed,
+                       "config_hash": r.hash, "epochs": r.epochs, "conflict": conflicts.get(r.rel)} for r in runs}
     invocation = {"time": time.time(), "suite": spec.suite, "tasks": spec.tasks, "methods": spec.methods,
                   "seeds": spec.seeds, "profile": spec.profile, "grid": spec.grid, "overrides": spec.overrides}
-    store.atomic_write_json(Path(exp_dir) / LEDGER, {"experiment": Path(exp_dir).name, "runs": entries,
-                                                     "invocations": ledger.get("invocations", []) + [invocation]})
+    rundir.add_to_ledger(exp_dir, entries, invocation)
 
 
 # -- execution ------------------------------------------------------------------------------------------------
@@ -325,11 +301,11 @@ def _finish(run: Run, code: int | None, stopping: bool = False) -> str:
 
     if code == EXIT_BUSY:
         return "busy"
-    status = store.read_status(run.dir)
+    status = rundir.read_status(run.dir)
     if status.get("state") in ("done", "failed", "stopped"):
         return status["state"]
     state = "stopped" if stopping else "failed"
-    store.write_status(run.dir, state=state, error=describe_exit(code), finished=time.time())
+    rundir.write_status(run.dir, state=state, error=describe_exit(code), finished=time.time())
     return state
 
 
@@ -388,6 +364,6 @@ def execute(runs: list[Run], spec: SweepSpec, executor, console=None, wait: bool
         executor.close()
     for run in todo:
         if summary.states.get(run.rel) != "done":
-            summary.errors[run.rel] = store.read_status(run.dir).get("error") or summary.states.get(run.rel, "")
+            summary.errors[run.rel] = rundir.read_status(run.dir).get("error") or summary.states.get(run.rel, "")
     summary.seconds = time.time() - t0
     return summary

@@ -1,0 +1,80 @@
+"""The run folder's on-disk contract (omp_bench/core/rundir.py): paths, config.yaml, status.json, the ledger."""
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+from omp_bench.core import rundir
+from omp_bench.core.errors import UserError
+
+
+@pytest.mark.parametrize("key", [rundir.RunKey("omp-dde", "", "metaworld-reach", 0),
+                                 rundir.RunKey("mp1", "-L_DA", "adroit-pen", 20)])
+def test_run_path_builds_and_parses_back(tmp_path, key):
+    path = key.path(tmp_path / "exp")
+    assert path.name == f"seed{key.seed}"
+    assert rundir.RunKey.parse(path.relative_to(tmp_path / "exp")) == key
+
+
+@pytest.mark.parametrize("rel", ["omp-dde/metaworld-reach", "omp-dde/metaworld-reach/seedx", "a/b/c/d/seed0",
+                                 "omp-dde/metaworld-reach/0"])
+def test_other_paths_are_not_runs(rel):
+    assert rundir.RunKey.parse(rel) is None
+
+
+def test_config_is_claimed_once_and_a_different_one_refused(tmp_path):
+    run_dir = tmp_path / "run"
+    rundir.claim(run_dir, "abc123", {"method": "mp1"})
+    assert rundir.config_hash_of(run_dir) == "abc123"  # read from the first line
+    assert rundir.read_config_dict(run_dir) == {"method": "mp1"}
+    rundir.claim(run_dir, "abc123", {"method": "mp1"})  # the same config: fine
+    with pytest.raises(UserError, match="holds a different config"):
+        rundir.claim(run_dir, "def456", {"method": "dp3"})
+    assert rundir.config_hash_of(run_dir) == "abc123"  # nothing already written is lost
+
+
+def test_a_folder_without_config_is_refused(tmp_path):
+    with pytest.raises(UserError, match="not a run folder"):
+        rundir.read_config(tmp_path)
+
+
+def test_status_updates_fields_and_survives_a_torn_file(tmp_path):
+    rundir.write_status(tmp_path, state="running", epoch=1)
+    rundir.write_status(tmp_path, epoch=2)
+    assert rundir.read_status(tmp_path) == {"state": "running", "epoch": 2}
+    rundir.status_file(tmp_path).write_text('{"state": "runn')  # a reader never sees this, but a copy might
+    assert rundir.read_status(tmp_path) == {}
+
+
+def test_find_runs_lists_only_run_folders(tmp_path):
+    exp = tmp_path / "exp"
+    keys = [rundir.RunKey("dp3", "", "adroit-door", 10), rundir.RunKey("omp-jvp", "full", "metaworld-reach", 0)]
+    for k in keys:
+        rundir.write_config(k.path(exp), "h", {})
+    rundir.write_config(exp / "scratch" / "seed0", "h", {})  # too shallow to be a run
+    assert [k for k, _ in rundir.find_runs(exp)] == sorted(keys, key=lambda k: k.rel)
+
+
+def test_ledger_keeps_earlier_invocations(tmp_path):
+    rundir.add_to_ledger(tmp_path, {"a/t/seed0": {"epochs": 1}}, {"methods": ["a"]})
+    rundir.add_to_ledger(tmp_path, {"b/t/seed0": {"epochs": 2}}, {"methods": ["b"]})
+    ledger = rundir.read_ledger(tmp_path)
+    assert set(ledger["runs"]) == {"a/t/seed0", "b/t/seed0"} and len(ledger["invocations"]) == 2
+
+
+def test_lock_is_exclusive_across_processes(tmp_path):
+    lock = rundir.try_lock(tmp_path)
+    assert lock is not None
+    probe = ("import sys; from omp_bench.core import rundir; "
+             "sys.exit(0 if rundir.try_lock(sys.argv[1]) is None else 1)")
+    assert subprocess.run([sys.executable, "-c", probe, str(tmp_path)]).returncode == 0
+    lock.close()
+    assert subprocess.run([sys.executable, "-c", probe, str(tmp_path)]).returncode == 1
+
+
+def test_reading_results_imports_no_torch(tmp_path):
+    """report/ and `omp-bench status` read run folders through rundir, which must not pull in the training stack."""
+    code = ("import sys; from omp_bench.core import rundir; from omp_bench.report import tables, scoring; "
+            "from omp_bench.sweep import progress; sys.exit('torch' in sys.modules)")
+    assert subprocess.run([sys.executable, "-c", code], cwd=Path(__file__).resolve().parents[1]).returncode == 0
