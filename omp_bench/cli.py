@@ -349,20 +349,30 @@ def table(results: Path = typer.Option(Path("results/runs"), help="Results folde
 
 
 @app.command()
-def plot(kind: str = typer.Argument(..., help="curves, speed-success or velocity."),
+def plot(kind: str = typer.Argument(..., help="curves, speed-success, velocity, intervals, profiles or "
+                                    "improvement."),
          results: Path = typer.Option(Path("results/runs"), help="Results folder."),
          experiment: Optional[str] = typer.Option(None, help="One experiment folder."),
+         score: str = typer.Option("top5", help="Per-run score (speed-success and the statistics' figures)."),
+         reps: int = typer.Option(2000, help="Bootstrap resamples (intervals, profiles, improvement)."),
+         stats_seed: int = typer.Option(0, "--stats-seed", help="Seed of the bootstrap."),
          latency_json: Path = typer.Option(Path("results/bench/latency.json"), help="For speed-success."),
          tasks_: str = typer.Option("metaworld-plate-slide,metaworld-reach,metaworld-door-open,adroit-door",
                                     "--tasks", help="For velocity: tasks whose demos are plotted."),
          out: Path = typer.Option(Path("results/figures"), help="Output folder.")):
-    """Figures: training curves, speed vs success, demonstration velocity magnitudes (PNG + PDF)."""
-    from omp_bench.report import figures
+    """Figures (PNG + PDF): training curves, speed vs success, demonstration velocity magnitudes, and the
+    statistics: aggregate intervals, performance profiles, probability of improvement."""
+    from omp_bench.report import figures, stats_plots
 
-    if kind == "curves":
+    if kind in stats_plots.KINDS:
+        if reps < 100:
+            raise UserError(f"--reps must be at least 100 for a 95% interval, got {reps}")
+        with console.status(f"bootstrapping ({reps} resamples) ..."):
+            paths = stats_plots.KINDS[kind](results, out, experiment, score, reps, stats_seed)
+    elif kind == "curves":
         paths = figures.training_curves(results, out, experiment)
     elif kind == "speed-success":
-        paths = figures.speed_success(results, latency_json, out, experiment)
+        paths = figures.speed_success(results, latency_json, out, experiment, score)
     elif kind == "velocity":
         from omp_bench.core import config
         from omp_bench.data.demos import DemoSettings, ensure
@@ -375,7 +385,8 @@ def plot(kind: str = typer.Argument(..., help="curves, speed-success or velocity
                 datasets[t] = ensure(DemoSettings.from_run(cfg))
         paths = figures.velocity_distribution(datasets, out)
     else:
-        raise UserError(f"unknown plot {kind!r}; allowed: curves, speed-success, velocity")
+        raise UserError(f"unknown plot {kind!r}; allowed: curves, speed-success, velocity, "
+                        f"{', '.join(stats_plots.KINDS)}")
     for p in paths:
         console.print(f"wrote {p}")
 

@@ -50,24 +50,35 @@ def training_curves(results: Path, out: Path, experiment: str | None = None) -> 
 
 def speed_success(results: Path, latency_json: Path, out: Path, experiment: str | None = None,
                   score: str = "top5") -> list[Path]:
-    """Control frequency (chunks/s from the latency profiler) against average success; marker size = std."""
+    """Control frequency (chunks/s from the latency profiler) against average success, the score the table uses,
+    with its std over seeds as an error bar. Methods are told apart by a legend, not by labels beside the points:
+    one-step methods run at nearly the same frequency and their points overlap."""
+    import re
+
     if not Path(latency_json).exists():
         raise UserError(f"missing file: {latency_json}; run `omp-bench profile-latency` first")
     lat = json.loads(Path(latency_json).read_text())
     hz = {r["method"]: r["chunk_hz"] for r in lat["rows"]}
-    rows, _ = tables.build_rows("main", tables.collect(results, experiment, score), with_paper=False)
+    runs = tables.collect(results, experiment, score)
+    rows, _ = tables.build_rows("main", runs, with_paper=False)
     plt = pyplot()
-    fig, ax = plt.subplots(figsize=(5, 4))
+    fig, ax = plt.subplots(figsize=(5.5, 4))
     shown = [r for r in rows if r.cells["average"].mean is not None and r.method in hz]
+    markers = "osD^vP*X"
     for i, r in enumerate(shown):
         cell = r.cells["average"]
-        ax.scatter(hz[r.method], cell.mean, s=40 + 40 * (cell.std or 0), alpha=0.7)
-        # staggered labels: methods with equal NFE sit on top of each other
-        ax.annotate(f"{r.label} (NFE {r.nfe})", (hz[r.method], cell.mean), fontsize=7,
-                    xytext=(6, -12 + 9 * (i % 4)), textcoords="offset points")
+        ax.errorbar(hz[r.method], cell.mean, yerr=cell.std if cell.max_seeds > 1 else None, fmt=markers[i % 8],
+                    ms=7, capsize=3, alpha=0.8, label=f"{r.label} (NFE {r.nfe}; {cell.tasks_present} tasks, "
+                                                     f"n={cell.max_seeds})")
     ax.set_xscale("log")
     ax.set_xlabel(f"control frequency (action chunks / s), {lat['header'].get('device')}")
     ax.set_ylabel(f"average success (%), {score}")
+    ax.legend(fontsize=7, loc="best")
+    top = re.fullmatch(r"top-?(\d+)", score.strip().lower())
+    short = [r for r in runs if top and r.score is not None and r.evaluations < int(top.group(1))]
+    if short:  # the top-k of fewer than k evaluations averages every one of them, the untrained epoch 0 too
+        ax.set_title(f"{len(short)} of {len(runs)} runs have fewer than {top.group(1)} evaluations: their {score} "
+                     "includes the epoch-0 evaluation", fontsize=7)
     fig.tight_layout()
     return save_figure(fig, Path(out) / "speed_success")
 

@@ -1,0 +1,31 @@
+"""The statistics' figures and speed-success from synthetic results folders: files written, legends right."""
+import json
+
+import imageio.v3 as iio
+import pytest
+
+from omp_bench.report import figures, stats_plots
+from test_stats import results  # noqa: F401 (the fixture: OMP-DDE and MP1 on two tasks x 3 seeds, one DP3 run)
+
+
+@pytest.mark.parametrize("kind", sorted(stats_plots.KINDS))
+def test_statistics_figures_are_written_as_png_and_pdf(results, tmp_path, kind):
+    paths = stats_plots.KINDS[kind](results, tmp_path / "fig", "exp", "last", 200, 0)
+    assert [p.suffix for p in paths] == [".png", ".pdf"]
+    image = iio.imread(paths[0])
+    assert image.ndim == 3 and image.shape[0] > 100 and image.shape[1] > 300
+    assert paths[1].read_bytes()[:5] == b"%PDF-"
+
+
+def test_speed_success_has_one_legend_entry_per_method_and_notes_short_top5(results, tmp_path, monkeypatch):
+    latency = tmp_path / "latency.json"
+    latency.write_text(json.dumps({"header": {"device": "cpu"}, "rows": [
+        {"method": "omp-dde", "chunk_hz": 100.0}, {"method": "mp1", "chunk_hz": 101.0}]}))
+    seen = {}
+    monkeypatch.setattr(figures, "save_figure", lambda fig, stem: seen.update(fig=fig) or [stem])
+    figures.speed_success(results, latency, tmp_path, "exp", "top5")
+    ax = seen["fig"].axes[0]
+    labels = [t.get_text() for t in ax.get_legend().get_texts()]
+    assert len(labels) == 2 and labels[0].startswith("MP1 (NFE 1") and labels[1].startswith("OMP-DDE (NFE 1")
+    assert "n=3" in labels[0]
+    assert "fewer than 5 evaluations" in ax.get_title()  # two evaluations each: top5 averages epoch 0 in
