@@ -96,3 +96,12 @@ def test_a_profile_given_by_path_is_planned_from_its_current_content(tmp_path):
     assert sweep.plan(spec)[0].cfg.train.epochs == 3
     profile.write_text("train: {epochs: 12}\n")
     assert sweep.plan(spec)[0].cfg.train.epochs == 12
+
+
+def test_an_install_without_its_package_data_says_so(tmp_path, monkeypatch):
+    """Not a checkout (no pyproject.toml beside the package) and no omp_bench/suites: a clear error, not an empty
+    list of allowed names."""
+    monkeypatch.setattr(resources, "_PACKAGE", tmp_path / "site-packages" / "omp_bench")
+    assert resources.checkout_root() is None
+    with pytest.raises(UserError, match="shipped suites folder is missing: .*omp_bench/suites .reinstall"):
+        config.load_profile("smoke")

@@ -1,5 +1,6 @@
 """The built wheel works on its own: installed into a fresh environment outside the source tree, the commands find
-the shipped suites, profiles, grids, published tables and DAPG experts, and a smoke run trains and evaluates.
+the shipped suites, profiles, grids, published tables and DAPG experts, and a smoke run trains and evaluates. And
+the editable install (`make install`) reads the clone's own folders.
 
 Nothing is downloaded: the wheel is built without build isolation and installed without dependencies, and the fresh
 environment borrows the heavy dependencies (torch, MuJoCo, ...) from this interpreter's site-packages through a
@@ -27,8 +28,8 @@ def _run(cmd, cwd, env, timeout=300):
     return out.stdout
 
 
-def _build_wheel(tmp_path: Path) -> Path:
-    """Build from a copy of the tree, so the build leaves no build/ or egg-info behind in the checkout."""
+def _copy_tree(tmp_path: Path) -> Path:
+    """The build inputs copied out, so a build leaves no build/ or egg-info behind in the checkout."""
     src = tmp_path / "src"
     for name in BUILD_INPUTS:
         if (ROOT / name).is_dir():
@@ -36,27 +37,37 @@ def _build_wheel(tmp_path: Path) -> Path:
         else:
             (src / name).parent.mkdir(parents=True, exist_ok=True)
             shutil.copy2(ROOT / name, src / name)
+    return src
+
+
+def _build_wheel(tmp_path: Path) -> Path:
     _run([sys.executable, "-m", "pip", "wheel", "-q", "--no-deps", "--no-build-isolation", "-w", tmp_path / "dist",
-          src], cwd=tmp_path, env=os.environ)
+          _copy_tree(tmp_path)], cwd=tmp_path, env=os.environ)
     (wheel,) = (tmp_path / "dist").glob("omp_bench-*.whl")
     return wheel
 
 
-def _fresh_env(tmp_path: Path, wheel: Path) -> tuple[Path, dict]:
+def _fresh_env(tmp_path: Path) -> tuple[Path, dict]:
+    """A venv with no packages of its own and an environment without PYTHONPATH (which would let the tree's own
+    omp_bench, or its egg-info, stand in for the installed one)."""
     venv = tmp_path / "venv"
     subprocess.run([sys.executable, "-m", "venv", "--without-pip", venv], check=True, timeout=120)
-    python = venv / "bin" / "python"
-    site = Path(_run([python, "-c", "import sysconfig; print(sysconfig.get_paths()['purelib'])"], tmp_path,
-                     os.environ).strip())
     env = {k: v for k, v in os.environ.items() if k not in ("PYTHONPATH", "OMP_BENCH_SUITES")}
     env["PATH"] = f"{venv / 'bin'}{os.pathsep}{env.get('PATH', '')}"
-    # this interpreter's pip installs into the fresh environment (which has none of its own), before the borrowing
-    # and without PYTHONPATH: it would otherwise take the tree's own (editable) omp-bench as already installed
-    _run([sys.executable, "-m", "pip", "--python", python, "install", "-q", "--no-deps", "--no-index", wheel],
-         cwd=tmp_path, env=env)
-    borrowed = {sysconfig.get_paths()["purelib"], sysconfig.get_paths()["platlib"]}
-    (site / "borrowed-dependencies.pth").write_text("".join(f"{p}\n" for p in sorted(borrowed)))
     return venv, env
+
+
+def _borrow_dependencies(venv: Path, env: dict) -> None:
+    site = _run([venv / "bin" / "python", "-c", "import sysconfig; print(sysconfig.get_paths()['purelib'])"],
+                venv, env).strip()
+    borrowed = {sysconfig.get_paths()["purelib"], sysconfig.get_paths()["platlib"]}
+    (Path(site) / "borrowed-dependencies.pth").write_text("".join(f"{p}\n" for p in sorted(borrowed)))
+
+
+def _pip_into(venv: Path, env: dict, *args) -> None:
+    """This interpreter's pip installs into the fresh environment (which has none of its own)."""
+    _run([sys.executable, "-m", "pip", "--python", venv / "bin" / "python", "install", "-q", "--no-deps",
+          "--no-index", *args], cwd=venv.parent, env=env)
 
 
 @pytest.mark.slow
@@ -70,7 +81,9 @@ def test_the_wheel_installed_outside_the_tree_runs_the_commands_and_a_smoke_job(
     assert {"omp_bench/suites/profiles/smoke.yaml", "omp_bench/suites/ablations/loss.yaml"} <= shipped
     assert shipped <= names, sorted(shipped - names)
 
-    venv, env = _fresh_env(tmp_path, wheel)
+    venv, env = _fresh_env(tmp_path)
+    _pip_into(venv, env, wheel)  # before the borrowing, which would show the tree's editable omp-bench as installed
+    _borrow_dependencies(venv, env)
     elsewhere = tmp_path / "elsewhere"
     elsewhere.mkdir()
     omp_bench = venv / "bin" / "omp-bench"
@@ -98,3 +111,21 @@ def test_the_wheel_installed_outside_the_tree_runs_the_commands_and_a_smoke_job(
 
     table = _run([omp_bench, "table", "--paper"], elsewhere, env)
     assert "OMP-DDE" in table and "paper" in table.lower(), table
+
+
+@pytest.mark.slow
+def test_the_editable_install_reads_the_clones_own_folders(tmp_path):
+    """What `make install` does (pip install -e), into a fresh environment: the commands read the clone's suites/
+    and results/paper/ from any folder (setuptools' editable finder cannot import the mapped data folders)."""
+    src = _copy_tree(tmp_path)
+    (src / "suites" / "profiles" / "extra.yaml").write_text("description: only in this clone\n")
+    venv, env = _fresh_env(tmp_path)
+    _borrow_dependencies(venv, env)  # first: the editable build runs setuptools in the fresh environment
+    _pip_into(venv, env, "--no-build-isolation", "-e", src)
+    elsewhere = tmp_path / "elsewhere"
+    elsewhere.mkdir()
+    where = _run([venv / "bin" / "python", "-c", "import omp_bench; from omp_bench.core import resources; "
+                  "print(omp_bench.__file__, resources.suites_dir(), resources.paper_dir())"], elsewhere, env).split()
+    assert where == [str(src / "omp_bench" / "__init__.py"), str(src / "suites"), str(src / "results" / "paper")]
+    profiles = _run([venv / "bin" / "omp-bench", "list", "profiles"], elsewhere, env)
+    assert "extra" in profiles and "only in this clone" in profiles, profiles

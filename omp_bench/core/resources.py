@@ -45,7 +45,10 @@ def _package_data(name: str) -> Path:
 def suites_dir() -> Path:
     """The shipped suites folder (profiles/ and ablations/ inside it)."""
     root = checkout_root()
-    return root / "suites" if root else _package_data("suites")
+    path = root / "suites" if root else _package_data("suites")
+    if not path.is_dir():  # a wheel built without its package data: say so rather than list no names
+        raise UserError(f"the shipped suites folder is missing: {path} (reinstall omp-bench)")
+    return path
 
 
 def paper_dir() -> Path:
