@@ -1,11 +1,10 @@
 """Where suites, profiles, grids and the paper's tables come from: the shipped folders, the user's own folders
-($OMP_BENCH_SUITES) and files named by path; and the packaging that ships them (the wheel itself: test_wheel.py)."""
+($OMP_BENCH_SUITES) and files named by path (the packaging that ships them: test_wheel.py)."""
 import subprocess
 import sys
 from pathlib import Path
 
 import pytest
-import setuptools
 
 from omp_bench.core import config, resources
 from omp_bench.core.errors import UserError
@@ -29,26 +28,6 @@ def test_the_checkout_folders_are_read_from_a_checkout():
         resources.names("profile"))
     assert {"loss", "epsilon", "horizon"} <= set(resources.names("grid"))
     assert tables.read_paper_csv("main_results.csv")
-
-
-def test_every_code_package_and_data_folder_is_in_the_wheel_configuration():
-    """pyproject lists packages by hand (discovery cannot see the mapped folders): a new subpackage missing from
-    the list would be missing from the wheel."""
-    tomllib = pytest.importorskip("tomllib")
-    tool = tomllib.loads((ROOT / "pyproject.toml").read_text())["tool"]["setuptools"]
-    listed = set(tool["packages"])
-    assert set(setuptools.find_packages(str(ROOT), include=["omp_bench*", "baselines*"])) <= listed
-    mapped = tool["package-dir"]
-    assert mapped == {"omp_bench.suites": "suites", "omp_bench.paper": "results/paper"}
-    for sub in resources.KIND_FOLDERS.values():
-        if sub:
-            assert f"omp_bench.suites.{sub}" in listed and (ROOT / "suites" / sub).is_dir()
-    for package in listed:  # every listed package is a real folder with files the wheel takes
-        folder = next((ROOT / mapped[m] / package[len(m) + 1:].replace(".", "/") for m in mapped
-                       if package == m or package.startswith(m + ".")), ROOT / package.replace(".", "/"))
-        assert folder.is_dir(), package
-        if not (folder / "__init__.py").exists():
-            assert tool["package-data"][package], package
 
 
 def test_a_users_folder_adds_suites_profiles_and_grids_and_wins_over_the_shipped(tmp_path, monkeypatch):

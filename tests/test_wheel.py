@@ -1,4 +1,5 @@
-"""The built wheel works on its own: installed into a fresh environment outside the source tree, the commands find
+"""Packaging. The wheel's configuration takes every package and every dependency the code imports; and the built
+wheel works on its own: installed into a fresh environment outside the source tree, the commands find
 the shipped suites, profiles, grids, published tables and DAPG experts, and a smoke run trains and evaluates. And
 the editable install (`make install`) reads the clone's own folders.
 
@@ -7,6 +8,8 @@ environment borrows the heavy dependencies (torch, MuJoCo, ...) from this interp
 .pth file. A .pth file in a borrowed folder is not processed, so the source tree's editable finder stays out, and
 PYTHONPATH is cleared, so nothing can import omp_bench from the tree.
 """
+import ast
+import importlib.metadata
 import os
 import shutil
 import subprocess
@@ -16,6 +19,8 @@ import zipfile
 from pathlib import Path
 
 import pytest
+import setuptools
+from packaging.requirements import Requirement
 
 ROOT = Path(__file__).resolve().parents[1]
 # what a build reads: the project file, its readme, the packages and the folders mapped into them
@@ -68,6 +73,85 @@ def _pip_into(venv: Path, env: dict, *args) -> None:
     """This interpreter's pip installs into the fresh environment (which has none of its own)."""
     _run([sys.executable, "-m", "pip", "--python", venv / "bin" / "python", "install", "-q", "--no-deps",
           "--no-index", *args], cwd=venv.parent, env=env)
+
+
+def _project() -> dict:
+    tomllib = pytest.importorskip("tomllib")  # Python 3.11+
+    return tomllib.loads((ROOT / "pyproject.toml").read_text())
+
+
+def _third_party_imports() -> dict[str, str]:
+    """Top-level module -> a file importing it, for every absolute import in the packages that is neither the
+    standard library nor the project's own."""
+    own = {"omp_bench", "baselines"}
+    found: dict[str, str] = {}
+    for path in sorted([*(ROOT / "omp_bench").rglob("*.py"), *(ROOT / "baselines").rglob("*.py")]):
+        for node in ast.walk(ast.parse(path.read_text(), str(path))):
+            if isinstance(node, ast.Import):
+                modules = [a.name for a in node.names]
+            elif isinstance(node, ast.ImportFrom) and node.level == 0 and node.module:
+                modules = [node.module]
+            else:
+                continue
+            for m in modules:
+                top = m.split(".")[0]
+                if top not in own and top not in sys.stdlib_module_names:
+                    found.setdefault(top, str(path.relative_to(ROOT)))
+    return found
+
+
+def _norm(name: str) -> str:
+    return name.lower().replace("_", "-").replace(".", "-")
+
+
+def _closure(requirements: list[str]) -> set[str]:
+    """The installed distributions these requirements pull in, transitively (markers of extras left out)."""
+    seen: set[str] = set()
+    todo = [Requirement(r) for r in requirements]
+    while todo:
+        req = todo.pop()
+        name = _norm(req.name)
+        if name in seen or (req.marker and not req.marker.evaluate({"extra": ""})):
+            continue
+        seen.add(name)
+        try:
+            todo += [Requirement(r) for r in importlib.metadata.requires(req.name) or []]
+        except importlib.metadata.PackageNotFoundError:
+            pass  # declared but not installed here: it still counts as declared
+    return seen
+
+
+def test_every_code_package_and_data_folder_is_in_the_wheel_configuration():
+    """pyproject lists packages by hand (discovery cannot see the mapped folders): a new subpackage missing from
+    the list would be missing from the wheel."""
+    from omp_bench.core import resources
+
+    tool = _project()["tool"]["setuptools"]
+    listed = set(tool["packages"])
+    assert set(setuptools.find_packages(str(ROOT), include=["omp_bench*", "baselines*"])) <= listed
+    mapped = tool["package-dir"]
+    assert mapped == {"omp_bench.suites": "suites", "omp_bench.paper": "results/paper"}
+    for sub in resources.KIND_FOLDERS.values():
+        if sub:
+            assert f"omp_bench.suites.{sub}" in listed and (ROOT / "suites" / sub).is_dir()
+    for package in listed:  # every listed package is a real folder; a data folder has its files named
+        folder = next((ROOT / mapped[m] / package[len(m) + 1:].replace(".", "/") for m in mapped
+                       if package == m or package.startswith(m + ".")), ROOT / package.replace(".", "/"))
+        assert folder.is_dir(), package
+        if not (folder / "__init__.py").exists():
+            assert tool["package-data"][package], package
+
+
+def test_every_third_party_import_is_a_declared_dependency_or_one_of_theirs():
+    """A wheel installed with pip gets only what pyproject declares (the other tests borrow this environment's
+    packages, so they would not notice a missing one)."""
+    project = _project()["project"]
+    declared = [*project["dependencies"], *(r for extra in project["optional-dependencies"].values() for r in extra)]
+    reachable = _closure(declared)
+    distributions = importlib.metadata.packages_distributions()
+    missing = {module: where for module, where in _third_party_imports().items()
+               if not {_norm(d) for d in distributions.get(module, [module])} & reachable}
+    assert not missing, f"imported but not declared in pyproject (module: a file importing it): {missing}"
 
 
 @pytest.mark.slow
