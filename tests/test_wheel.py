@@ -12,9 +12,9 @@ import ast
 import importlib.metadata
 import os
 import shutil
+import site
 import subprocess
 import sys
-import sysconfig
 import zipfile
 from pathlib import Path
 
@@ -63,10 +63,12 @@ def _fresh_env(tmp_path: Path) -> tuple[Path, dict]:
 
 
 def _borrow_dependencies(venv: Path, env: dict) -> None:
-    site = _run([venv / "bin" / "python", "-c", "import sysconfig; print(sysconfig.get_paths()['purelib'])"],
-                venv, env).strip()
-    borrowed = {sysconfig.get_paths()["purelib"], sysconfig.get_paths()["platlib"]}
-    (Path(site) / "borrowed-dependencies.pth").write_text("".join(f"{p}\n" for p in sorted(borrowed)))
+    target = _run([venv / "bin" / "python", "-c", "import sysconfig; print(sysconfig.get_paths()['purelib'])"],
+                  venv, env).strip()
+    # this interpreter's site folders: its venv's and, for a venv made with --system-site-packages, the base's
+    borrowed = {p for p in [*site.getsitepackages(), site.getusersitepackages() if site.ENABLE_USER_SITE else ""]
+                if p and Path(p).is_dir()}
+    (Path(target) / "borrowed-dependencies.pth").write_text("".join(f"{p}\n" for p in sorted(borrowed)))
 
 
 def _pip_into(venv: Path, env: dict, *args) -> None:
