@@ -6,7 +6,7 @@ TORCH_SPEC ?= torch==2.13.0
 BIN := $(VENV)/bin
 export MUJOCO_GL ?= egl
 
-.PHONY: install sysdeps demo test test-fast bench clean
+.PHONY: install sysdeps demo test test-fast test-cluster bench clean
 
 install: $(VENV)/.installed
 
@@ -47,6 +47,13 @@ test: install
 
 test-fast: install
 	$(BIN)/python -m pytest -q -m "not slow"
+
+# The sweep against a real one-node Slurm (Debian's packages, installed when missing; needs root) and a real Ray
+# cluster: .ci/slurm-one-node starts munged, slurmctld and slurmd in a temporary folder, runs the tests, and takes
+# every daemon down again, also when a test fails. A few minutes on 2 cores.
+test-cluster: install
+	.ci/slurm-one-node run -- sh -c 'OMP_BENCH_CLUSTER_TESTS=1 exec $(BIN)/python -m pytest -q -p no:cacheprovider \
+	  --basetemp="$$SLURM_ONE_NODE_DIR/pytest" tests/cluster'
 
 clean:
 	rm -rf results/runs results/tables results/bench

@@ -593,6 +593,10 @@ def run_sweep(suite: Optional[str] = typer.Option(None, help="Task suite (omp-be
               time_min: Optional[int] = typer.Option(None, "--time", help="Slurm time limit per run, minutes "
                                                      "(a run past it is requeued and resumes)."),
               gpus: Optional[int] = typer.Option(None, help="GPUs per run (slurm, ray)."),
+              cpus: Optional[int] = typer.Option(None, help="CPUs per run (slurm: default 2, ray: default 1)."),
+              slurm_option: Optional[List[str]] = typer.Option(None, "--slurm-option", help="Any other sbatch "
+                                                               "option, KEY=VALUE without the dashes (repeatable): "
+                                                               "account=mylab, qos=high, constraint=a100."),
               cluster: Optional[str] = typer.Option(None, help="submitit cluster: slurm (default), local or debug "
                                                     "(try the Slurm path without Slurm)."),
               ray_address: Optional[str] = typer.Option(None, help="Ray cluster address (default: start Ray "
@@ -629,7 +633,7 @@ def run_sweep(suite: Optional[str] = typer.Option(None, help="Task suite (omp-be
         raise UserError(f"--no-wait applies to --executor slurm only, not {executor!r}")
     exe = executors.make(executor, workers=workers, folder=results / spec.experiment_name() / ".submitit",
                          tensorboard=tensorboard, partition=partition, time_min=time_min, gpus=gpus,
-                         cluster=cluster, address=ray_address)
+                         cpus=cpus, cluster=cluster, address=ray_address, slurm_options=slurm_option)
     console.print(f"{line}; executor {executor}", highlight=False)
     summary = sweep.execute(runs, spec, exe, console, wait=not no_wait)
     if no_wait:

@@ -40,6 +40,7 @@ EXPORT_WEIGHTS = "model.safetensors"
 ERROR_LOG = "error.log"
 TENSORBOARD = "tensorboard"
 LOCK = ".worker.lock"
+SCHEDULER = "scheduler.json"  # the cluster job that runs the folder (Slurm job id, its log), written at submission
 LEDGER = "sweep.json"
 SEED_PREFIX = "seed"
 
@@ -210,6 +211,14 @@ def write_status(run_dir: Path, **fields: Any) -> None:
 def evaluations(run_dir: Path) -> list[dict]:
     """eval.jsonl's records (a truncated last line, from a killed writer, is skipped)."""
     return store.read_jsonl(eval_log(run_dir))
+
+
+def read_scheduler(run_dir: Path) -> dict:
+    return store.read_json_or_empty(Path(run_dir) / SCHEDULER)
+
+
+def write_scheduler(run_dir: Path, **fields: Any) -> None:
+    store.atomic_write_json(Path(run_dir) / SCHEDULER, fields)
 
 
 # -- the lock -------------------------------------------------------------------------------------------------

@@ -107,12 +107,21 @@ def generate(settings: DemoSettings, out: Path, progress=None) -> dict:
     return info
 
 
+# Set in cluster jobs (Slurm, Ray): their sweep made every dataset before submitting, so a job only reads one.
+# Hundreds of jobs racing to generate the same demos behind a file lock on a shared filesystem, where locks
+# are unreliable, is what this avoids.
+READ_ONLY_ENV = "OMP_BENCH_DEMOS_READ_ONLY"
+
+
 def ensure(settings: DemoSettings, progress=None) -> Path:
     """The cached dataset for these settings, generated once. Concurrent callers wait on a lock; the dataset is
     written into a temporary folder and renamed into place, so a reader never sees a half-written one."""
     final = settings.path()
     if final.exists():
         return final
+    if os.environ.get(READ_ONLY_ENV) == "1":
+        raise UserError(f"demo dataset {final} is missing; a cluster job only reads the demos its sweep made "
+                        f"before submitting (rerun the sweep command: it makes them first)")
     with file_lock(final.with_suffix(".lock")):
         if final.exists():
             return final

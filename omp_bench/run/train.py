@@ -113,6 +113,7 @@ def run(cfg: RunConfig, run_dir: Path, show_progress: bool = True, on_event=None
                 save_checkpoint(latest, policy, ema, optimizer, scheduler, gen, epoch, step,
                                 last_eval, best)
                 say(kind="eval", epoch=epoch, success=rec["success_rate"])
+                progress.evaluated(epoch, rec)
             elif epoch % ckpt_every == 0 and epoch > 0:
                 save_checkpoint(latest, policy, ema, optimizer, scheduler, gen, epoch, step,
                                 last_eval, best)
@@ -148,11 +149,23 @@ def _to(batch: dict, device) -> dict:
 
 
 class _progress:
-    """A rich progress bar with the loss and the last success rate (silent when disabled)."""
+    """Training progress: a rich bar with the loss and the last success rate on a terminal; in a log file (a sweep
+    worker, a Slurm job, CI) a plain line per evaluation and every few epochs instead, since a bar redrawn in a
+    file reads as nothing until the end. Silent when disabled."""
+
+    LINES = 10  # about this many epoch lines per run in a log, besides one per evaluation
 
     def __init__(self, enabled: bool, epochs: int, start: int, cfg):
+        import sys
+
         self.bar = None
-        if not enabled:
+        self.lines = enabled and not sys.stdout.isatty()
+        self.name = f"{cfg.method} {cfg.task} seed {cfg.seed}"
+        self.epochs, self.epoch = epochs, start
+        self.every = max(1, epochs // self.LINES)
+        if not enabled or self.lines:
+            if self.lines:
+                self._say(f"{'resuming at' if start else 'starting'} epoch {start}/{epochs}")
             return
         from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeRemainingColumn
 
@@ -161,10 +174,21 @@ class _progress:
         self.bar.start()
         self.task = self.bar.add_task("train", total=epochs, completed=start, info="")
 
+    def _say(self, text: str) -> None:
+        print(f"{time.strftime('%H:%M:%S')} {self.name}: {text}", flush=True)
+
     def advance(self, loss, success, step_s):
+        self.epoch += 1
         if self.bar:
             s = "-" if success is None else f"{success:.0%}"
             self.bar.update(self.task, advance=1, info=f"loss {loss:.4f} | success {s} | {step_s:.2f}s/step")
+        elif self.lines and (self.epoch % self.every == 0 or self.epoch == self.epochs):
+            self._say(f"epoch {self.epoch}/{self.epochs} loss {loss:.4f} {step_s:.2f}s/step")
+
+    def evaluated(self, epoch: int, rec: dict) -> None:
+        if self.lines:
+            self._say(f"eval at epoch {epoch}/{self.epochs}: success {rec['success_rate']:.0%} over "
+                      f"{rec['episodes']} episodes ({rec['eval_seconds']:.0f} s)")
 
     def close(self):
         if self.bar:

@@ -79,6 +79,18 @@ def require_tensorboard() -> None:
         raise UserError("--tensorboard needs the tensorboard package: pip install 'omp-bench[tensorboard]'")
 
 
+def scheduler_fields() -> dict:
+    """What the scheduler gave this worker, for status.json: the GPUs it may use, and under Slurm the job (array
+    task) and how often it was requeued (SLURM_RESTART_COUNT is unset on the first start)."""
+    env = os.environ
+    fields = {"gpus": env.get("CUDA_VISIBLE_DEVICES")}
+    if "SLURM_JOB_ID" in env:
+        array = env.get("SLURM_ARRAY_JOB_ID")
+        fields["slurm_job"] = f"{array}_{env['SLURM_ARRAY_TASK_ID']}" if array else env["SLURM_JOB_ID"]
+        fields["restarts"] = int(env.get("SLURM_RESTART_COUNT") or 0)
+    return fields
+
+
 def run_job(run_dir: str | Path, tensorboard: bool = False) -> int:
     """Train the run in RUN_DIR in this process and record its outcome; returns the exit code."""
     os.environ.setdefault("MUJOCO_GL", "egl")
@@ -91,7 +103,8 @@ def run_job(run_dir: str | Path, tensorboard: bool = False) -> int:
     try:
         start_epoch = rundir.read_status(run_dir).get("epoch") or 0  # for the ETA: epochs done before this worker
         rundir.write_status(run_dir, state="running", pid=os.getpid(), host=socket.gethostname(),
-                           started=time.time(), start_epoch=start_epoch, error=None, finished=None)
+                            started=time.time(), start_epoch=start_epoch, error=None, finished=None,
+                            **scheduler_fields())
         import torch
 
         torch.set_num_threads(1)  # train.run then applies train.threads (1 unless a config asks for more)
@@ -99,7 +112,7 @@ def run_job(run_dir: str | Path, tensorboard: bool = False) -> int:
 
         cfg = rundir.read_config(run_dir)
         events = TensorBoardEvents(run_dir) if tensorboard else None
-        train.run(cfg, run_dir, show_progress=False, on_event=events)
+        train.run(cfg, run_dir, show_progress=True, on_event=events)  # plain lines in a log: no terminal here
         return EXIT_DONE
     except (Stopped, KeyboardInterrupt) as exc:
         rundir.write_status(run_dir, state="stopped", error=f"stopped by {exc or 'SIGINT'}", finished=time.time())
@@ -111,6 +124,7 @@ def run_job(run_dir: str | Path, tensorboard: bool = False) -> int:
         rundir.error_log(run_dir).write_text(traceback.format_exc())
         message = str(exc).splitlines()[0][:300] if str(exc) else ""
         rundir.write_status(run_dir, state="failed", error=f"{type(exc).__name__}: {message}", finished=time.time())
+        print(f"{traceback.format_exc()}run failed: {type(exc).__name__}: {message}", flush=True)  # the job's log
         return EXIT_FAILED
     finally:
         if events is not None:

@@ -21,6 +21,7 @@ import time
 from collections import deque
 from pathlib import Path
 
+from omp_bench.core import rundir
 from omp_bench.core.errors import UserError, unknown
 
 NAMES = ("local", "slurm", "ray")
@@ -143,27 +144,74 @@ class LocalExecutor(Executor):
 
 
 # -- Slurm (submitit) -----------------------------------------------------------------------------------------
+# Slurm states of a job that is still in the queue (a requeued job passes through several of these)
+QUEUED_STATES = {"PENDING", "RUNNING", "REQUEUED", "REQUEUE_FED", "REQUEUE_HOLD", "RESIZING", "SUSPENDED",
+                 "COMPLETING", "CONFIGURING", "SIGNALING", "STAGE_OUT", "STOPPED", "PREEMPTED"}
+
+
+def slurm_signal_delay_s(time_min: int) -> int:
+    """Seconds before the time limit at which submitit's USR2 asks the job to checkpoint and requeue itself.
+    Slurm checks limits every 30 s and sends the signal at the first check within delay + 30 s of the end, so a
+    delay near the limit would signal a job as it starts; short test limits (2 min) get 30 s, long ones 90 s."""
+    return int(max(30, min(90, time_min * 60 // 4)))
+
+
+def parse_slurm_options(options: list[str] | None) -> dict[str, str]:
+    """--slurm-option account=lab --slurm-option qos=high -> {"account": "lab", "qos": "high"}: any sbatch
+    option (without its dashes), passed through unchanged, so a cluster's own options need no code change."""
+    out: dict[str, str] = {}
+    for item in options or []:
+        key, sep, value = item.partition("=")
+        key = key.strip().lstrip("-")
+        if not sep or not key or not value.strip():
+            raise UserError(f"--slurm-option {item!r} is not KEY=VALUE (an sbatch option without its dashes, "
+                            f"e.g. account=mylab, qos=high, constraint=a100)")
+        out[key.replace("-", "_")] = value.strip()
+    return out
+
+
+def require_slurm_client() -> None:
+    import shutil
+
+    missing = [tool for tool in ("sbatch", "squeue", "scontrol") if shutil.which(tool) is None]
+    if missing:
+        raise UserError(f"--executor slurm needs the Slurm client ({', '.join(missing)} not on PATH); run on a "
+                        f"login node, or use --cluster local to try the Slurm path without Slurm")
+
+
 class SubmititExecutor(Executor):
     """One Slurm job array (submitit) over the runs; `workers` caps how many run at once (array parallelism).
 
     A job that hits its time limit or is preempted is requeued by submitit and resumes from its checkpoint.
+    Each run folder gets a scheduler.json with its job id and log paths, which `omp-bench status` reads.
     cluster "local" runs the jobs as local processes through submitit (for trying it out without Slurm).
     """
 
-    poll_interval = 10.0
+    poll_interval = 5.0
+    prepares_datasets = True  # the jobs only read the demos the sweep made before submitting
 
     def __init__(self, folder: Path, workers: int | None = None, partition: str | None = None,
                  time_min: int = 24 * 60, gpus: int = 1, cpus: int = 2, mem_gb: int | None = None,
-                 cluster: str | None = None, tensorboard: bool = False, name: str = "omp-bench"):
+                 cluster: str | None = None, tensorboard: bool = False, name: str = "omp-bench",
+                 options: dict[str, str] | None = None, max_requeues: int = 20):
         submitit = _import("submitit", "slurm")
-        self.executor = submitit.AutoExecutor(folder=str(folder), cluster=cluster)
+        if cluster in (None, "slurm"):
+            require_slurm_client()  # else submitit would quietly fall back to running everything locally
+            cluster = "slurm"
+        # each time limit costs one requeue: allow many, a long run in a short partition needs them
+        self.executor = submitit.AutoExecutor(folder=str(folder), cluster=cluster,
+                                              slurm_max_num_timeout=int(max_requeues))
         params = {"timeout_min": int(time_min), "gpus_per_node": int(gpus), "cpus_per_task": int(cpus),
-                  "name": name, "slurm_array_parallelism": int(workers or 256)}
+                  "name": name, "stderr_to_stdout": True,  # one log per job: progress lines and errors together
+                  "slurm_array_parallelism": int(workers or 256),
+                  "slurm_signal_delay_s": slurm_signal_delay_s(time_min)}
         if partition:
             params["slurm_partition"] = partition
         if mem_gb:
             params["mem_gb"] = int(mem_gb)
-        self.executor.update_parameters(**params)
+        if options:
+            params["slurm_additional_parameters"] = dict(options)
+        self.executor.update_parameters(**params)  # the slurm_ ones apply on Slurm only
         if self.executor.cluster != "slurm":
             self.poll_interval = 0.5
         self.tensorboard = tensorboard
@@ -175,8 +223,19 @@ class SubmititExecutor(Executor):
         run_dirs = [Path(d) for d in run_dirs]
         if not run_dirs:
             return
-        jobs = self.executor.map_array(RunJob(), [str(d) for d in run_dirs], [self.tensorboard] * len(run_dirs))
+        try:
+            jobs = self.executor.map_array(RunJob(), [str(d) for d in run_dirs],
+                                           [self.tensorboard] * len(run_dirs))
+        except Exception as exc:  # sbatch refused (no reachable controller, a bad partition or option)
+            lines = [ln for ln in str(exc).splitlines() if ln.strip()]
+            reason = next((ln for ln in reversed(lines) if "error" in ln.lower() or "fatal" in ln.lower()),
+                          lines[-1] if lines else type(exc).__name__)
+            raise UserError(f"sbatch refused the job array of {len(run_dirs)} runs: {reason.strip()[:300]} "
+                            f"(log: {self.executor.folder})") from None
         self.jobs.update(zip(run_dirs, jobs))
+        for run_dir, job in zip(run_dirs, jobs):
+            rundir.write_scheduler(run_dir, executor="slurm", job_id=job.job_id, submitted=time.time(),
+                                   stdout=str(job.paths.stdout.resolve()))
 
     @property
     def job_ids(self) -> list[str]:
@@ -185,7 +244,9 @@ class SubmititExecutor(Executor):
     def poll(self) -> list[tuple[Path, int | None]]:
         ended = []
         for run_dir, job in list(self.jobs.items()):
-            if job.done():
+            # a result file alone is not the end: a job that requeued itself may have left one (submitit's
+            # in-job `scontrol requeue` can be killed by the requeue's own SIGTERM) and then runs again
+            if job.done() and (self.executor.cluster != "slurm" or job.state not in QUEUED_STATES):
                 try:
                     code = job.result()
                 except Exception:  # the job itself died (node failure, out of memory): the worker could not say
@@ -203,6 +264,26 @@ class SubmititExecutor(Executor):
         self.jobs.clear()
 
 
+def slurm_queue(job_ids: list[str]) -> dict[str, tuple[str, str]]:
+    """job id -> (state, reason) of the jobs still in Slurm's queue ({} without a Slurm client or jobs)."""
+    import shutil
+
+    if not job_ids or shutil.which("squeue") is None:
+        return {}
+    arrays = sorted({j.split("_")[0] for j in job_ids})
+    try:
+        out = subprocess.run(["squeue", "-h", "-r", "-o", "%i|%T|%r", "-j", ",".join(arrays)], capture_output=True,
+                             text=True, timeout=30).stdout
+    except (OSError, subprocess.SubprocessError):
+        return {}
+    queue = {}
+    for line in out.splitlines():
+        parts = line.strip().split("|")
+        if len(parts) == 3:
+            queue[parts[0]] = (parts[1], "" if parts[2] in ("None", "(null)") else parts[2])
+    return queue
+
+
 # -- Ray ------------------------------------------------------------------------------------------------------
 def _ray_task(run_dir: str, tensorboard: bool) -> int:
     """Inside a Ray worker: run omp_bench.worker as a child process (Ray's workers are long-lived and shared, a
@@ -211,6 +292,7 @@ def _ray_task(run_dir: str, tensorboard: bool) -> int:
 
     gpu_ids = [str(g) for g in ray.get_gpu_ids()]
     env = worker_env(",".join(gpu_ids) if gpu_ids else None)
+    env["OMP_BENCH_DEMOS_READ_ONLY"] = "1"  # the sweep made the demos before it submitted (data.demos)
     with open(Path(run_dir) / "worker.log", "ab") as log:
         proc = subprocess.Popen(worker_command(Path(run_dir), tensorboard), env=env, stdout=log,
                                 stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL, start_new_session=True,
@@ -226,14 +308,33 @@ def _ray_task(run_dir: str, tensorboard: bool) -> int:
         raise
 
 
+def _check_reachable(address: str) -> None:
+    """A HOST:PORT with nothing listening is a one-line error now; ray.init would retry for minutes."""
+    import socket
+
+    host, sep, port = address.rpartition(":")
+    if not sep or not port.isdigit() or "://" in address:
+        return  # "auto", ray://..., and other forms are Ray's to resolve
+    try:
+        socket.create_connection((host, int(port)), timeout=5).close()
+    except OSError as exc:
+        raise UserError(f"--ray-address {address}: no Ray cluster reachable there ({exc.strerror or exc}); "
+                        f"start one with `ray start --head --port {port}` or give its HOST:PORT") from None
+
+
+RUN_ENV = ("OMP_BENCH_CACHE", "MUJOCO_GL", "PYTHONPATH")  # the environment a run on a Ray cluster needs from us
+
+
 class RayExecutor(Executor):
     """Ray tasks (one CPU and `gpus` GPUs each), on a cluster at `address` or on a local Ray started here.
     At most `workers` tasks are in flight at once."""
 
     poll_interval = 1.0
 
+    prepares_datasets = True  # the tasks only read the demos the sweep made before submitting
+
     def __init__(self, address: str | None = None, workers: int | None = None, gpus: float | None = None,
-                 temp_dir: str | None = None, tensorboard: bool = False):
+                 cpus: float = 1, temp_dir: str | None = None, tensorboard: bool = False):
         ray = _import("ray", "ray")
         self.ray = ray
         self.started_here = not ray.is_initialized()
@@ -241,15 +342,24 @@ class RayExecutor(Executor):
             kwargs = {"include_dashboard": False, "log_to_driver": False, "configure_logging": False}
             if address:
                 kwargs["address"] = address
+                # a cluster's workers inherit `ray start`'s environment, not ours: send what a run reads
+                kwargs["runtime_env"] = {"env_vars": {k: os.environ[k] for k in RUN_ENV if k in os.environ}}
             else:
                 kwargs["num_cpus"] = workers or os.cpu_count()
                 if temp_dir:
                     kwargs["_temp_dir"] = str(temp_dir)
-            ray.init(**kwargs)
+            if address:
+                _check_reachable(address)
+            try:
+                ray.init(**kwargs)
+            except ConnectionError as exc:  # no cluster at that address (or it is not a Ray head)
+                raise UserError(f"--ray-address {address}: no Ray cluster reachable there "
+                                f"({str(exc).splitlines()[0][:160]}); start one with `ray start --head`") from None
         if gpus is None:
             gpus = 1 if ray.cluster_resources().get("GPU", 0) >= 1 else 0
-        self.workers = workers or max(1, int(ray.cluster_resources().get("CPU", 1)))
-        self.remote = ray.remote(num_cpus=1, num_gpus=gpus, max_retries=0)(_ray_task)
+        self.workers = workers or max(1, int(ray.cluster_resources().get("CPU", 1) // cpus))
+        self.resources = {"num_cpus": cpus, "num_gpus": gpus}  # what each run asks the cluster for
+        self.remote = ray.remote(**self.resources, max_retries=0)(_ray_task)
         self.tensorboard = tensorboard
         self.queue: deque[Path] = deque()
         self.refs: dict[object, Path] = {}
@@ -306,17 +416,24 @@ def _import(module: str, extra: str):
 
 def make(name: str, *, workers: int | None = None, folder: Path | None = None, tensorboard: bool = False,
          partition: str | None = None, time_min: int | None = None, gpus: int | None = None,
-         cluster: str | None = None, address: str | None = None, temp_dir: str | None = None) -> Executor:
+         cpus: int | None = None, cluster: str | None = None, address: str | None = None,
+         temp_dir: str | None = None, slurm_options: list[str] | None = None) -> Executor:
     """The executor for a `--executor` name, with the options that apply to it."""
     if workers is not None and workers < 1:
         raise UserError(f"--workers must be at least 1, not {workers}")
+    for flag, value in (("--time", time_min), ("--cpus", cpus)):
+        if value is not None and value < 1:
+            raise UserError(f"{flag} must be at least 1, not {value}")
+    if gpus is not None and gpus < 0:
+        raise UserError(f"--gpus must be 0 or more, not {gpus}")
     if name == "local":
         return LocalExecutor(workers, tensorboard=tensorboard)
     if name == "slurm":
         if folder is None:
             raise ValueError("the slurm executor needs a folder for submitit's logs")
         return SubmititExecutor(folder, workers, partition=partition, time_min=time_min or 24 * 60,
-                                gpus=1 if gpus is None else gpus, cluster=cluster, tensorboard=tensorboard)
+                                gpus=1 if gpus is None else gpus, cpus=cpus or 2, cluster=cluster,
+                                tensorboard=tensorboard, options=parse_slurm_options(slurm_options))
     if name == "ray":
-        return RayExecutor(address, workers, gpus, temp_dir=temp_dir, tensorboard=tensorboard)
+        return RayExecutor(address, workers, gpus, cpus=cpus or 1, temp_dir=temp_dir, tensorboard=tensorboard)
     raise unknown("executor", name, NAMES)

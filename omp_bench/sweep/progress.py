@@ -16,10 +16,12 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from rich.console import Console, Group
+from rich.markup import escape
 from rich.live import Live
 from rich.table import Table
 
 from omp_bench.core import rundir
+from omp_bench.sweep.executors import slurm_queue
 
 STATES = ("queued", "running", "done", "failed", "stopped", "conflict")
 STYLE = {"queued": "dim", "running": "cyan", "done": "green", "failed": "red", "stopped": "yellow",
@@ -38,6 +40,9 @@ class RunState:
     error: str | None = None
     updated: float | None = None  # when status.json last changed
     rate: float | None = None  # epochs per second since the worker started (running runs)
+    job: str | None = None  # the Slurm job (array task) that runs it, from RUN/scheduler.json
+    log: str | None = None  # that job's output file
+    queue: str | None = None  # the job's state in Slurm's queue, with the reason it waits ("PENDING (Priority)")
 
 
 def _pid_alive(pid: int) -> bool:
@@ -55,6 +60,13 @@ def read_state(run_dir: Path, rel: str, epochs: int | None = None, conflict: str
     """One run's state from its folder (`epochs` from the plan fills in a run that has not started)."""
     if conflict:
         return RunState(rel, "conflict", epochs=epochs, error=conflict)
+    rs = _read_status(run_dir, rel, epochs, now)
+    scheduler = rundir.read_scheduler(run_dir)
+    rs.job, rs.log = scheduler.get("job_id"), scheduler.get("stdout")
+    return rs
+
+
+def _read_status(run_dir: Path, rel: str, epochs: int | None, now: float | None) -> RunState:
     path = rundir.status_file(run_dir)
     status = rundir.read_status(run_dir)
     if not status:
@@ -117,8 +129,10 @@ def render(by_experiment: dict[str, list[RunState]], show_all: bool = False, now
     summary.add_column("ETA", justify="right", no_wrap=True)
     several = len(by_experiment) > 1
     detail = Table(title="all runs" if show_all else "running, failed and stopped runs")
-    for col in (["experiment"] if several else []) + ["run", "state", "epoch", "last", "best", "updated", "error"]:
-        detail.add_column(col, no_wrap=col != "error", overflow="fold")
+    jobs = any(s.job for states in by_experiment.values() for s in states)
+    for col in ((["experiment"] if several else []) + ["run", "state", "epoch", "last", "best", "updated"]
+                + (["slurm job"] if jobs else []) + ["error"]):
+        detail.add_column(col, no_wrap=col not in ("error", "slurm job"), overflow="fold")
     shown = hidden = 0
     for exp, states in by_experiment.items():
         c = counts(states)
@@ -134,10 +148,17 @@ def render(by_experiment: dict[str, list[RunState]], show_all: bool = False, now
             shown += 1
             epoch = "-" if s.epoch is None else f"{s.epoch}/{s.epochs if s.epochs is not None else '?'}"
             age = _duration(now - s.updated) + " ago" if s.updated else "-"
+            job = [f"{s.job} {s.queue or 'ended'}" if s.job else "-"] if jobs else []
+            error = s.error or ""
+            if s.state == "failed" and s.log:
+                error += f" (log: {s.log})"
             detail.add_row(*([exp] if several else []), s.rel, f"[{STYLE[s.state]}]{s.state}[/]", epoch,
-                           _pct(s.last_success), _pct(s.best_success), age, s.error or "")
+                           _pct(s.last_success), _pct(s.best_success), age, *job, escape(error))
     if hidden:
         detail.caption = f"{hidden} more not shown (omp-bench status --all lists every run)"
+    queued = [s.queue.split()[0] for states in by_experiment.values() for s in states if s.queue]
+    if queued:
+        summary.caption = "Slurm queue: " + ", ".join(f"{queued.count(q)} {q.lower()}" for q in sorted(set(queued)))
     return Group(summary, detail) if shown else Group(summary)
 
 
@@ -164,13 +185,25 @@ def collect(results: Path, experiment: str | None = None) -> dict[str, list[RunS
                 states[key.rel] = read_state(run_dir, key.rel, now=now)
         if states:
             out[exp] = [states[k] for k in sorted(states)]
+    _add_queue([s for states in out.values() for s in states])
     return out
+
+
+def _add_queue(states: list[RunState]) -> None:
+    """Each run's job state in Slurm's queue (one squeue call for them all); a job no longer queued stays None."""
+    queue = slurm_queue([s.job for s in states if s.job])
+    for s in states:
+        if s.job in queue:
+            state, reason = queue[s.job]
+            s.queue = f"{state} ({reason})" if reason else state
 
 
 class LiveProgress:
     """The live table while a sweep executes: re-reads the status of the runs that are running or just ended
     (the others cannot change), a few times a second at most. Without a terminal (a log file, CI) it prints one
-    line per ended run instead of redrawing."""
+    line per ended run instead of redrawing, and a line on where the sweep stands every HEARTBEAT_S seconds."""
+
+    HEARTBEAT_S = 60.0
 
     def __init__(self, experiment: str, runs: dict[Path, tuple[str, int | None]], todo: set[Path],
                  console: Console | None = None, conflicts: dict[Path, str] | None = None):
@@ -184,6 +217,7 @@ class LiveProgress:
             self.states[d].state, self.states[d].error = "queued", None
         self.live = None
         self.ended = 0
+        self.last_line = time.time()
 
     def __enter__(self) -> "LiveProgress":
         if self.console.is_terminal:
@@ -212,8 +246,23 @@ class LiveProgress:
                 s = self.states[d]
                 extra = f" ({s.error})" if s.error else f" (best {_pct(s.best_success)})"
                 self.console.print(f"[{self.ended}/{self.todo}] {s.state} {s.rel}{extra}", highlight=False)
+                self.last_line = time.time()
         if self.live is not None:
             self.live.update(self._renderable())
+        elif time.time() - self.last_line >= self.HEARTBEAT_S:
+            self.console.print(self.heartbeat(), highlight=False)
+            self.last_line = time.time()
+
+    def heartbeat(self) -> str:
+        """One plain line on where the sweep stands, for a log that has no live table."""
+        states = list(self.states.values())
+        c = counts(states)
+        running = [s for s in states if s.state == "running"]
+        shown = ", ".join(f"{s.rel} {s.epoch or 0}/{s.epochs if s.epochs is not None else '?'}"
+                          for s in running[:3]) + (" ..." if len(running) > 3 else "")
+        return (f"{time.strftime('%H:%M:%S')} {self.ended}/{self.todo} ended ({c['done']} done, {c['failed']} "
+                f"failed); {len(running)} running{': ' + shown if shown else ''}; ETA "
+                f"{_duration(eta_seconds(states))}")
 
     def snapshot(self) -> list[RunState]:
         return list(self.states.values())

@@ -309,6 +309,27 @@ def _finish(run: Run, code: int | None, stopping: bool = False) -> str:
     return state
 
 
+def prepare_datasets(runs: list[Run], console=None) -> list[Path]:
+    """Every dataset the runs need, made (in parallel, here) or checked once before a cluster sweep submits: its
+    jobs then only read them, instead of racing to generate the same demos behind a shared-filesystem lock."""
+    import os
+
+    from omp_bench.data import demos
+    from omp_bench.data.zarr_io import read_dataset
+
+    given = sorted({str(r.cfg.data.dataset) for r in runs if r.cfg.data.dataset})
+    for path in given:
+        read_dataset(Path(path).expanduser())  # a one-line error now, not one per job later
+    settings = list({s.key(): s for s in (demos.DemoSettings.from_run(r.cfg) for r in runs
+                                           if not r.cfg.data.dataset)}.values())
+    missing = [s for s in settings if not s.path().exists()]
+    if console is not None:
+        console.print(f"datasets: {len(settings) + len(given)} needed, {len(missing)} to make before submitting",
+                      highlight=False)
+    return demos.ensure_many(settings, workers=min(len(missing) or 1, os.cpu_count() or 1),
+                             show_progress=console is not None and console.is_terminal)
+
+
 def execute(runs: list[Run], spec: SweepSpec, executor, console=None, wait: bool = True) -> Summary:
     """Run what is left of the plan on `executor`, showing live progress; returns what happened.
     On KeyboardInterrupt the started runs are stopped (they record `stopped` and resume on the next call)."""
@@ -335,6 +356,8 @@ def execute(runs: list[Run], spec: SweepSpec, executor, console=None, wait: bool
     progress = LiveProgress(experiment, {r.dir: (r.rel, r.epochs) for r in runs}, {r.dir for r in todo}, console,
                             {r.dir: summary.conflicts[r.rel] for r in runs if r.rel in summary.conflicts})
     started: set[Path] = set()
+    if todo and getattr(executor, "prepares_datasets", False):
+        prepare_datasets(todo, console)
     try:
         executor.submit([r.dir for r in todo])
         if not wait:

@@ -1,0 +1,102 @@
+"""`omp-bench run --executor ray --ray-address ...` against a real Ray cluster started with `ray start --head`
+(on 127.0.0.1, 2 CPUs and one declared GPU: there is no GPU here, so the GPU is tested as the resource request
+and the CUDA_VISIBLE_DEVICES Ray hands the run)."""
+import os
+import signal
+import socket
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import pytest
+
+from conftest import eval_epochs, omp_bench, status_of, wait_until
+
+TASK = "metaworld-drawer-close"
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def _processes_mentioning(text: str) -> list[int]:
+    pids = []
+    for p in Path("/proc").iterdir():
+        if p.name.isdigit():
+            try:
+                if text.encode() in (p / "cmdline").read_bytes():
+                    pids.append(int(p.name))
+            except OSError:
+                pass
+    return pids
+
+
+@pytest.fixture(scope="module")
+def ray_head():
+    """A Ray head on this machine, in the foreground (--block) in a session of its own, so that it and every
+    process it started can be stopped by PID at the end (`ray stop` would stop every Ray on the machine)."""
+    ray_cli = Path(sys.executable).with_name("ray")
+    if not ray_cli.exists():
+        pytest.skip("no ray command next to this Python")
+    temp = tempfile.mkdtemp(prefix="rh", dir="/tmp")  # Ray's socket paths must be short
+    port = _free_port()
+    head = subprocess.Popen([str(ray_cli), "start", "--head", "--block", "--node-ip-address=127.0.0.1",
+                             f"--port={port}", "--num-cpus=2", "--num-gpus=1", "--include-dashboard=false",
+                             "--object-store-memory=100000000", f"--temp-dir={temp}", "--disable-usage-stats"],
+                            stdout=open(Path(temp) / "head.log", "w"), stderr=subprocess.STDOUT,
+                            start_new_session=True)
+    address = f"127.0.0.1:{port}"
+    try:
+        def up():
+            probe = subprocess.run([sys.executable, "-c", f"import ray; ray.init(address='{address}', "
+                                    "log_to_driver=False); print(ray.cluster_resources()['CPU'])"],
+                                   capture_output=True, text=True, timeout=60)
+            return probe.returncode == 0 and probe.stdout.strip().endswith("2.0")
+        wait_until(up, 90, "the Ray head", every=2)
+        yield address
+    finally:
+        os.killpg(head.pid, signal.SIGTERM)
+        try:
+            head.wait(timeout=30)
+        except subprocess.TimeoutExpired:
+            os.killpg(head.pid, signal.SIGKILL)
+        time.sleep(1)
+        for pid in _processes_mentioning(temp):  # anything of this head's session still alive
+            try:
+                os.kill(pid, signal.SIGKILL)
+            except ProcessLookupError:
+                pass
+        subprocess.run(["rm", "-rf", temp])
+
+
+def test_ray_cluster_by_address_worker_killed_then_resumed_with_a_gpu_request(tmp_path, ray_head):
+    results = tmp_path / "runs"
+    epochs, every = 30, 10
+    args = ["run", "--tasks", TASK, "--methods", "mp1", "--seeds", 0, "--profile", "smoke", "--set",
+            "eval.episodes=1", "--set", f"train.epochs={epochs}", "--set", f"train.eval_every={every}", "--set",
+            "train.checkpoint_every=2", "--results", results, "--experiment", "ray", "--executor", "ray",
+            "--ray-address", ray_head, "--gpus", 1]
+    run = results / "ray" / "mp1" / TASK / "seed0"
+    sweep = subprocess.Popen([sys.executable, "-m", "omp_bench.cli", *map(str, args)], stdout=subprocess.PIPE,
+                             stderr=subprocess.STDOUT, text=True)
+    try:
+        wait_until(lambda: status_of(run).get("state") == "running" and (status_of(run).get("epoch") or 0) >= 5,
+                   240, "the run to pass epoch 5")
+        os.kill(int(status_of(run)["pid"]), signal.SIGKILL)  # the worker itself, by its own PID
+        out, _ = sweep.communicate(timeout=120)
+    finally:
+        if sweep.poll() is None:
+            sweep.kill()
+    assert sweep.returncode == 1, out
+    assert status_of(run)["state"] == "failed" and "SIGKILL" in status_of(run)["error"], status_of(run)
+    assert status_of(run)["gpus"] == "0"  # Ray granted the one GPU the run asked for
+
+    again = omp_bench(*args).stdout
+    assert "1 to resume" in again and "1 done, 0 failed" in again, again
+    assert status_of(run)["state"] == "done"
+    assert eval_epochs(run) == list(range(0, epochs + 1, every))  # each evaluation exactly once
+    assert "resuming at epoch" in (run / "worker.log").read_text()
