@@ -144,9 +144,6 @@ class LocalExecutor(Executor):
 
 
 # -- Slurm (submitit) -----------------------------------------------------------------------------------------
-# Slurm states of a job that is still in the queue (a requeued job passes through several of these)
-QUEUED_STATES = {"PENDING", "RUNNING", "REQUEUED", "REQUEUE_FED", "REQUEUE_HOLD", "RESIZING", "SUSPENDED",
-                 "COMPLETING", "CONFIGURING", "SIGNALING", "STAGE_OUT", "STOPPED", "PREEMPTED"}
 
 
 def slurm_signal_delay_s(time_min: int) -> int:
@@ -243,16 +240,20 @@ class SubmititExecutor(Executor):
 
     def poll(self) -> list[tuple[Path, int | None]]:
         ended = []
-        for run_dir, job in list(self.jobs.items()):
-            # a result file alone is not the end: a job that requeued itself may have left one (submitit's
-            # in-job `scontrol requeue` can be killed by the requeue's own SIGTERM) and then runs again
-            if job.done() and (self.executor.cluster != "slurm" or job.state not in QUEUED_STATES):
-                try:
-                    code = job.result()
-                except Exception:  # the job itself died (node failure, out of memory): the worker could not say
-                    code = None
-                ended.append((run_dir, code))
-                del self.jobs[run_dir]
+        finished = [(run_dir, job) for run_dir, job in self.jobs.items() if job.done()]
+        if finished and self.executor.cluster == "slurm":
+            # a result file alone is not the end: a job that requeued itself may have left one (submitit's in-job
+            # `scontrol requeue` can be killed by the requeue's own SIGTERM) and then runs again. Ask squeue, not
+            # submitit's cached sacct state, which can stay stale for a requeued job.
+            queue = slurm_queue([job.job_id for _, job in finished])
+            finished = [(d, job) for d, job in finished if not _still_queued(job.job_id, queue)]
+        for run_dir, job in finished:
+            try:
+                code = job.result()
+            except Exception:  # the job itself died (node failure, out of memory): the worker could not say
+                code = None
+            ended.append((run_dir, code))
+            del self.jobs[run_dir]
         return ended
 
     def active(self) -> set[Path]:
@@ -262,6 +263,11 @@ class SubmititExecutor(Executor):
         for job in self.jobs.values():
             job.cancel(check=False)
         self.jobs.clear()
+
+
+def _still_queued(job_id: str, queue: dict) -> bool:
+    # a one-task array that was requeued may be listed by its array id alone
+    return job_id in queue or job_id.split("_")[0] in queue
 
 
 def slurm_queue(job_ids: list[str]) -> dict[str, tuple[str, str]]:
