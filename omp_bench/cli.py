@@ -693,18 +693,32 @@ def _wide() -> Console:
 @app.command("eval")
 def eval_cmd(run: Path = typer.Option(..., "--run", help="Run folder."),
              episodes: int = typer.Option(100, help="Fresh seeded episodes."),
-             checkpoint: str = typer.Option("best", help="best (the best training evaluation) or last."),
+             checkpoint: str = typer.Option("best", help="best (the best training evaluation), last, or top5 (each "
+                                            "of the top-5 checkpoints kept by train.keep_top_k)."),
+             video: int = typer.Option(0, "--video", help="Write the first K episodes as MP4 beside the JSON."),
              device: Optional[str] = typer.Option(None, help="cuda, cpu ... (default: the run's device setting).")):
     """Re-evaluate a run's fixed checkpoint on fresh seeds; writes RUN/reeval-<checkpoint>.json."""
     from omp_bench.run import reeval
 
     with console.status(f"re-evaluating {run} ({checkpoint}) ...") as st:
         result = reeval.reevaluate(run, episodes, checkpoint, device,
-                                   progress=lambda k, n: st.update(f"re-evaluating {run}: {k}/{n} episodes"))
-    console.print(f"{checkpoint} checkpoint (epoch {result['checkpoint_epoch']}): success "
-                  f"{result['success_rate']:.1%} over {result['episodes']} fresh episodes (seeds "
-                  f"{result['seeds'][0]}..{result['seeds'][-1]}) on {result['environment']['device_name']}; "
-                  f"wrote {rundir.reeval_file(run, checkpoint)}", highlight=False)
+                                   progress=lambda k, n: st.update(f"re-evaluating {run}: {k}/{n} episodes"),
+                                   videos=video)
+    seeds = f"{result['seeds'][0]}..{result['seeds'][-1]}"
+    where = f"on {result['environment']['device_name']}; wrote {rundir.reeval_file(run, checkpoint)}"
+    if checkpoint == reeval.TOP:
+        for r in result["checkpoints"]:
+            console.print(f"  epoch {r['checkpoint_epoch']}: logged {r['checkpoint_success_rate']:.1%}, "
+                          f"fresh {r['success_rate']:.1%}", highlight=False)
+        console.print(f"top-5 checkpoints re-evaluated: mean success {result['success_rate']:.1%} over "
+                      f"{result['episodes']} fresh episodes each (seeds {seeds}) beside the logged top-5 "
+                      f"{result['logged_top5']:.1%} {where}", highlight=False)
+    else:
+        console.print(f"{checkpoint} checkpoint (epoch {result['checkpoint_epoch']}): success "
+                      f"{result['success_rate']:.1%} over {result['episodes']} fresh episodes (seeds {seeds}) "
+                      f"{where}", highlight=False)
+    if video:
+        console.print(f"videos: {run}/reeval-{checkpoint}*-seed*.mp4 ({video} per checkpoint)", highlight=False)
 
 
 def main() -> None:

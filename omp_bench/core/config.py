@@ -114,6 +114,7 @@ class TrainConfig:
     threads: Count = 1  # torch threads in the training process
     device: Device = "auto"  # auto: cuda when available, else cpu
     log_every: Count = 50  # steps between train.jsonl lines
+    keep_top_k: NonNegativeInt = 5  # EMA checkpoints of the k best evaluations kept (checkpoints/top/); 0: none
 
 
 @dataclass
@@ -121,6 +122,7 @@ class EvalConfig:
     episodes: Count = 20
     # episode i of an evaluation uses seed seed_base + 1000 * run_seed + i: disjoint from demo seeds
     seed_base: NonNegativeInt = 1_000_000
+    video_episodes: NonNegativeInt = 0  # the first k episodes of every evaluation as MP4 (RUN/videos/)
 
 
 @dataclass
@@ -168,8 +170,15 @@ class RunConfig:
         return self.train.epochs_adroit if self.family == "adroit" else self.train.epochs
 
 
+# Settings that change what a run keeps, never what it measures: outside the hash, so a run folder resumes with
+# another value (and folders written before the setting existed keep their identity).
+NOT_HASHED = {"train": ("keep_top_k",), "eval": ("video_episodes",)}
+
+
 def hash_of(config_dict: dict) -> str:
     """RunConfig.config_hash of a config's to_dict() (a sweep hashes hundreds of dicts without rebuilding them)."""
+    config_dict = {k: ({kk: vv for kk, vv in v.items() if kk not in NOT_HASHED[k]} if k in NOT_HASHED
+                       and isinstance(v, dict) else v) for k, v in config_dict.items()}
     blob = json.dumps(config_dict, sort_keys=True, default=str).encode()
     return hashlib.sha256(blob).hexdigest()[:16]
 

@@ -8,8 +8,11 @@
         eval.jsonl           one line per evaluation (epoch, success_rate, seeds, per_episode, ...)
         train.jsonl          one line per `train.log_every` steps (loss, lr, seconds_per_step, ...)
         checkpoints/         latest.pt (everything needed to resume), best.pt (the best EMA policy)
+        checkpoints/top/     epoch<e>.pt: the EMA policies of the train.keep_top_k best evaluations
+        videos/              epoch<e>-seed<s>.mp4: rollouts of training evaluations (eval.video_episodes)
         export/              model.safetensors + config.yaml: the final EMA policy, loadable without the run
-        reeval-<ckpt>.json   a fixed checkpoint re-evaluated on fresh seeds (`omp-bench eval`)
+        reeval-<ckpt>.json   a fixed checkpoint re-evaluated on fresh seeds (`omp-bench eval`); top5: each of the
+                             top-5 checkpoints, and reeval-<ckpt>-seed<s>.mp4 beside it with --video
         error.log            the traceback of a failed run
         tensorboard/         scalars, when the worker ran with --tensorboard
         .worker.lock         held by the worker that is writing the folder
@@ -35,6 +38,8 @@ EVAL_LOG = "eval.jsonl"
 TRAIN_LOG = "train.jsonl"
 CHECKPOINTS = "checkpoints"
 CHECKPOINT_FILES = {"best": "best.pt", "last": "latest.pt"}  # the names `omp-bench eval --checkpoint` takes
+TOP = "top"  # checkpoints/top/: the top-k evaluations' EMA policies
+VIDEOS = "videos"
 EXPORT = "export"
 EXPORT_WEIGHTS = "model.safetensors"
 ERROR_LOG = "error.log"
@@ -122,6 +127,29 @@ def export_dir(run_dir: Path) -> Path:
 
 def reeval_file(run_dir: Path, checkpoint: str) -> Path:
     return Path(run_dir) / f"reeval-{checkpoint}.json"
+
+
+def reeval_video_file(run_dir: Path, checkpoint: str, seed: int) -> Path:
+    return Path(run_dir) / f"reeval-{checkpoint}-seed{seed}.mp4"
+
+
+def eval_video_file(run_dir: Path, epoch: int, seed: int) -> Path:
+    return Path(run_dir) / VIDEOS / f"epoch{epoch:06d}-seed{seed}.mp4"
+
+
+def top_checkpoint_file(run_dir: Path, epoch: int) -> Path:
+    return Path(run_dir) / CHECKPOINTS / TOP / f"epoch{epoch:06d}.pt"
+
+
+def top_checkpoints(run_dir: Path) -> dict[int, Path]:
+    """epoch -> checkpoints/top/epoch<e>.pt, for every top-k checkpoint on disk."""
+    folder = Path(run_dir) / CHECKPOINTS / TOP
+    found = {}
+    for p in folder.glob("epoch*.pt") if folder.exists() else ():
+        m = re.fullmatch(r"epoch(\d+)\.pt", p.name)
+        if m:
+            found[int(m.group(1))] = p
+    return dict(sorted(found.items()))
 
 
 def error_log(run_dir: Path) -> Path:

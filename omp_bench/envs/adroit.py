@@ -144,6 +144,10 @@ class AdroitEnv:
             obs.update(img=rgb, depth=depth, full_state=self._obs.astype(np.float32))
         return obs
 
+    def color_frame(self) -> np.ndarray:
+        """The observation camera's colour image now (rollout videos)."""
+        return self.camera.render_color(self._env.data)
+
     def reference_points(self, depth: np.ndarray) -> np.ndarray:
         """(H*W, 3) points of a depth image in the references' cloud frame."""
         points = camera_points(depth, self.camera.fovy, principal="dp3")

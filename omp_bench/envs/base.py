@@ -26,4 +26,6 @@ class PointCloudEnv(Protocol):
 
     def expert_action(self) -> np.ndarray: ...
 
+    def color_frame(self) -> np.ndarray: ...  # (H, W, 3) uint8 from the observation camera, for videos
+
     def close(self) -> None: ...

@@ -104,6 +104,10 @@ class MetaWorldEnv:
             obs.update(img=rgb, depth=depth, full_state=self._state.astype(np.float32))
         return obs
 
+    def color_frame(self) -> np.ndarray:
+        """The observation camera's colour image now (rollout videos)."""
+        return self.camera.render_color(self._env.data)
+
     def reference_points(self, depth: np.ndarray) -> np.ndarray:
         return camera_points(depth, self.camera.fovy, principal="dp3") @ REFERENCE_ROTATION.T
 

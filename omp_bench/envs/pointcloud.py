@@ -88,16 +88,18 @@ class DepthCamera:
         r.update_scene(data, camera=self.cam_id)
         depth = r.render().astype(np.float32)
         r.disable_depth_rendering()
-        image = None
-        if rgb:
-            r.update_scene(data, camera=self.cam_id)
-            # Software EGL renders shadows and reflections slowly (60 ms a frame at 128 px, 22 ms without);
-            # colour is stored for inspection only, the encoder reads xyz.
-            for flag in (mujoco.mjtRndFlag.mjRND_SHADOW, mujoco.mjtRndFlag.mjRND_REFLECTION,
-                         mujoco.mjtRndFlag.mjRND_SKYBOX):
-                r.scene.flags[flag] = False
-            image = r.render().copy()
-        return depth, image
+        return depth, (self.render_color(data) if rgb else None)
+
+    def render_color(self, data: mujoco.MjData) -> np.ndarray:
+        """(H, W, 3) uint8 colour image of the camera (for clouds with colour and for rollout videos)."""
+        r = self.renderer
+        r.update_scene(data, camera=self.cam_id)
+        # Software EGL renders shadows and reflections slowly (60 ms a frame at 128 px, 22 ms without);
+        # colour is stored for inspection only, the encoder reads xyz.
+        for flag in (mujoco.mjtRndFlag.mjRND_SHADOW, mujoco.mjtRndFlag.mjRND_REFLECTION,
+                     mujoco.mjtRndFlag.mjRND_SKYBOX):
+            r.scene.flags[flag] = False
+        return r.render().copy()
 
     @property
     def fovy(self) -> float:

@@ -26,20 +26,27 @@ def _window_tensor(window: deque, device) -> dict:
                                                                                           "agent_pos")}
 
 
-def run_episode(env, policy, seed: int, device) -> dict:
+def run_episode(env, policy, seed: int, device, recorder=None) -> dict:
+    """One seeded episode; a `video.EpisodeRecorder` also gets the colour frame of every step."""
     obs = env.reset(seed)
     policy.reset()
     window = deque([obs] * policy.n_obs_steps, maxlen=policy.n_obs_steps)
     generator = torch.Generator(device=device).manual_seed(int(seed))
     flags: list[bool] = []
+    if recorder:
+        recorder.frame(env.color_frame(), 0, 0, False, False)
+    chunk = 0
     while len(flags) < env.episode_length:
         actions = policy.predict_action(_window_tensor(window, device), generator=generator)["action"][0]
-        for action in actions.cpu().numpy():
+        chunk += 1
+        for i, action in enumerate(actions.cpu().numpy()):
             if len(flags) >= env.episode_length:
                 break
             step = env.step(action)
             window.append(step.obs)
             flags.append(step.success)
+            if recorder:
+                recorder.frame(env.color_frame(), len(flags), chunk, i == 0, step.success)
     return {"seed": int(seed), "success": float(env.episode_success(flags)), "success_steps": int(sum(flags))}
 
 
@@ -51,17 +58,26 @@ class Evaluator:
         self.device = device
         self.env = tasks.make_env(cfg.task, cfg.env, n_points=cfg.env.points)
 
-    def evaluate(self, policy, seeds: list[int]) -> dict:
+    def evaluate(self, policy, seeds: list[int], videos: int = 0, video_path=None, label: str = "") -> dict:
+        """Success over seeded episodes; the first `videos` episodes are also written as MP4 to
+        video_path(seed) (their frames are rendered in colour, which costs time: see run/video.py)."""
+        from omp_bench.run.video import EpisodeRecorder, write_mp4
+
         was_training = policy.training
         policy.eval()
         t0 = time.time()
-        episodes = [run_episode(self.env, policy, s, self.device) for s in seeds]
+        episodes, written = [], []
+        for i, s in enumerate(seeds):
+            recorder = EpisodeRecorder(self.env.episode_length, s, label) if i < videos else None
+            episodes.append(run_episode(self.env, policy, s, self.device, recorder))
+            if recorder:
+                written.append(str(write_mp4(recorder.frames, video_path(s))))
         policy.train(was_training)
         successes = [e["success"] for e in episodes]
         return {"episodes": len(episodes), "successes": float(sum(successes)),
                 "success_rate": float(np.mean(successes)) if episodes else 0.0,
                 "seeds": [e["seed"] for e in episodes], "per_episode": successes,
-                "eval_seconds": round(time.time() - t0, 2)}
+                "eval_seconds": round(time.time() - t0, 2), **({"videos": written} if written else {})}
 
     def close(self) -> None:
         self.env.close()

@@ -4,6 +4,10 @@ The paper's top-5 score picks the best of many 20-episode evaluations on the sam
 evaluates one checkpoint chosen in advance (`best`: the EMA model of the best training evaluation; `last`: the
 EMA model at the latest checkpoint) on episode seeds that no training evaluation of the run used, and writes
 reeval-<checkpoint>.json into the run folder: the seeds, every episode's success, the device and the versions.
+
+`top5` re-evaluates each of the run's top-5 checkpoints (kept by `train.keep_top_k`) on the same fresh seeds and
+reports their mean beside the logged top-5: the same quantity, without selecting on the very sample that is
+scored (`table --score top5-reeval`). `--video K` writes the first K episodes as MP4 beside the JSON.
 """
 from __future__ import annotations
 
@@ -14,7 +18,9 @@ from omp_bench.core import stack as envinfo
 from omp_bench.core import rundir, store
 from omp_bench.core.errors import UserError, unknown
 
-CHECKPOINTS = tuple(rundir.CHECKPOINT_FILES)
+TOP = "top5"  # the top-k checkpoints re-evaluated together (train.keep_top_k must be at least 5)
+TOP_K = 5
+CHECKPOINTS = tuple(rundir.CHECKPOINT_FILES) + (TOP,)
 # Training evaluations use seeds seed_base + 1000 * seed + i for i < eval.episodes; re-evaluation starts this far
 # above, so the two never meet (checked against the run's eval.jsonl all the same).
 SEED_OFFSET = 100_000_000
@@ -22,14 +28,19 @@ SEED_OFFSET = 100_000_000
 
 def load_checkpoint_policy(run_dir: Path, checkpoint: str, device: str):
     """The EMA policy of a run's checkpoint, rebuilt from the run's config; returns (cfg, policy, info)."""
+    run_dir = Path(run_dir)
+    path = rundir.checkpoint_file(run_dir, checkpoint)  # refuses a name other than best / last
+    return load_policy_file(run_dir, path, checkpoint, device)
+
+
+def load_policy_file(run_dir: Path, path: Path, checkpoint: str, device: str):
+    """load_checkpoint_policy for one checkpoint file of the run (best.pt, latest.pt or a top-k file)."""
     import torch
 
     from omp_bench.model.ema import EMA
     from omp_bench.model.policy import build_policy
     from omp_bench.run.train import load_checkpoint
 
-    run_dir = Path(run_dir)
-    path = rundir.checkpoint_file(run_dir, checkpoint)  # refuses a name other than best / last
     cfg = rundir.read_config(run_dir)
     if not path.exists():
         raise UserError(f"run folder {run_dir} has no {path.relative_to(run_dir)} (has the run evaluated yet?)")
@@ -60,37 +71,77 @@ def fresh_seeds(cfg, run_dir: Path, episodes: int) -> list[int]:
     return seeds
 
 
+def top_files(run_dir: Path) -> list[tuple[int, Path]]:
+    """(epoch, file) of the run's top-5 checkpoints, best first; UserError when it kept fewer than 5."""
+    from omp_bench.run import topk
+
+    files = rundir.top_checkpoints(run_dir)
+    chosen = [(e, files[e]) for _, e in topk.ranked(run_dir)[:TOP_K]]
+    if len(chosen) < TOP_K:
+        raise UserError(f"run folder {run_dir} keeps {len(chosen)} top checkpoints in "
+                        f"{rundir.CHECKPOINTS}/{rundir.TOP}/, {TOP} needs {TOP_K} (train.keep_top_k >= {TOP_K} "
+                        "and at least 5 evaluations)")
+    return chosen
+
+
+def _episodes(evaluator, policy, seeds: list[int], videos: int, video_path, label: str, progress, done: int,
+              total: int) -> list[float]:
+    """Every episode's success, in blocks of 10 so that a long re-evaluation can show its progress."""
+    per_episode: list[float] = []
+    for i in range(0, len(seeds), 10):
+        per_episode += evaluator.evaluate(policy, seeds[i:i + 10], max(0, videos - i), video_path,
+                                          label)["per_episode"]
+        if progress:
+            progress(done + len(per_episode), total)
+    return per_episode
+
+
 def reevaluate(run_dir: Path, episodes: int = 100, checkpoint: str = "best", device: str | None = None,
-               progress=None) -> dict:
-    """Evaluate a run's fixed checkpoint on `episodes` fresh seeded episodes; writes reeval-<checkpoint>.json."""
+               progress=None, videos: int = 0) -> dict:
+    """Evaluate a run's fixed checkpoint (or each of its top-5) on `episodes` fresh seeded episodes; writes
+    reeval-<checkpoint>.json, and the first `videos` episodes as reeval-<checkpoint>[-epoch<e>]-seed<s>.mp4."""
     import torch
 
+    from omp_bench.report import scoring
     from omp_bench.run.evaluate import Evaluator
 
     if checkpoint not in CHECKPOINTS:
         raise unknown("checkpoint", checkpoint, CHECKPOINTS)
     if episodes < 1:
         raise UserError(f"--episodes must be at least 1, not {episodes}")
+    if not 0 <= videos <= episodes:
+        raise UserError(f"--video must be between 0 and --episodes ({episodes}), not {videos}")
     run_dir = Path(run_dir)
     cfg = rundir.read_config(run_dir)  # refuses a folder without config.yaml
     torch.set_num_threads(cfg.train.threads)
     device = envinfo.resolve_device(device or cfg.train.device)
-    cfg, policy, info = load_checkpoint_policy(run_dir, checkpoint, device)
+    targets = top_files(run_dir) if checkpoint == TOP else [(None, rundir.checkpoint_file(run_dir, checkpoint))]
     seeds = fresh_seeds(cfg, run_dir, episodes)
     evaluator = Evaluator(cfg, device)
     t0 = time.time()
+    rows = []
     try:
-        per_episode = []
-        for i in range(0, len(seeds), 10):  # in blocks, so a long re-evaluation can show its progress
-            per_episode += evaluator.evaluate(policy, seeds[i:i + 10])["per_episode"]
-            if progress:
-                progress(len(per_episode), len(seeds))
+        for epoch, path in targets:
+            name = checkpoint if epoch is None else f"{checkpoint}-epoch{epoch}"
+            cfg, policy, info = load_policy_file(run_dir, path, checkpoint, device)
+            per_episode = _episodes(evaluator, policy, seeds, videos,
+                                    lambda s, n=name: rundir.reeval_video_file(run_dir, n, s),
+                                    f"{cfg.method} {name}", progress, len(rows) * len(seeds),
+                                    len(targets) * len(seeds))
+            rows.append({**info, "per_episode": per_episode, "successes": float(sum(per_episode)),
+                         "success_rate": float(sum(per_episode) / len(per_episode))})
     finally:
         evaluator.close()
-    result = {**info, "config_hash": cfg.config_hash(), "task": cfg.task, "method": cfg.method, "seed": cfg.seed,
-              "episodes": len(seeds), "seeds": seeds, "per_episode": per_episode,
-              "successes": float(sum(per_episode)), "success_rate": float(sum(per_episode) / len(per_episode)),
-              "seconds": round(time.time() - t0, 2), "seed_offset": SEED_OFFSET,
-              "environment": envinfo.stack(device)}
+    common = {"config_hash": cfg.config_hash(), "task": cfg.task, "method": cfg.method, "seed": cfg.seed,
+              "episodes": len(seeds), "seeds": seeds, "seconds": round(time.time() - t0, 2),
+              "seed_offset": SEED_OFFSET, "environment": envinfo.stack(device)}
+    if checkpoint == TOP:
+        successes = sum(r["successes"] for r in rows)
+        result = {"checkpoint": TOP, "checkpoints": rows, **common,
+                  "success_rate": float(sum(r["success_rate"] for r in rows) / len(rows)),
+                  "logged_top5": scoring.score(rundir.evaluations(run_dir), "top5"),
+                  "successes": successes, "episodes_total": len(rows) * len(seeds)}
+    else:
+        result = {**rows[0], **common}
     store.atomic_write_json(rundir.reeval_file(run_dir, checkpoint), result)
     return result

@@ -20,6 +20,7 @@ from omp_bench.core.config import RunConfig
 from omp_bench.data.demos import dataset_for_run
 from omp_bench.data.replay import SequenceDataset
 from omp_bench.core.errors import UserError
+from omp_bench.run import topk
 from omp_bench.run.evaluate import Evaluator, episode_seeds
 from omp_bench.run.step import optimisation, train_step
 from omp_bench.model.policy import build_policy
@@ -103,8 +104,11 @@ def run(cfg: RunConfig, run_dir: Path, show_progress: bool = True, on_event=None
                 ema_policy = ema.sync(policy)
                 seeds = episode_seeds(cfg, cfg.eval.episodes, offset=0)  # the same seeds at every evaluation: comparable across epochs
                 rec = {"epoch": epoch, "step": step, "time": round(time.time(), 1),
-                       **evaluator.evaluate(ema_policy, seeds)}
+                       **evaluator.evaluate(ema_policy, seeds, cfg.eval.video_episodes,
+                                            lambda s, e=epoch: rundir.eval_video_file(run_dir, e, s),
+                                            f"{cfg.method} epoch {epoch}")}
                 store.append_jsonl(eval_log, rec)
+                topk.offer(run_dir, cfg.train.keep_top_k, epoch, rec["success_rate"], ema_policy.state_dict())
                 last_eval, last_success = epoch, rec["success_rate"]
                 if rec["success_rate"] > best:
                     best = rec["success_rate"]
@@ -112,7 +116,7 @@ def run(cfg: RunConfig, run_dir: Path, show_progress: bool = True, on_event=None
                                              "success_rate": best}, best_file)
                 save_checkpoint(latest, policy, ema, optimizer, scheduler, gen, epoch, step,
                                 last_eval, best)
-                say(kind="eval", epoch=epoch, success=rec["success_rate"])
+                say(kind="eval", epoch=epoch, success=rec["success_rate"], videos=rec.get("videos", []))
                 progress.evaluated(epoch, rec)
             elif epoch % ckpt_every == 0 and epoch > 0:
                 save_checkpoint(latest, policy, ema, optimizer, scheduler, gen, epoch, step,

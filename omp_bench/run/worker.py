@@ -19,6 +19,7 @@ import traceback
 from pathlib import Path
 
 from omp_bench.core import rundir
+from omp_bench.run import video
 
 EXIT_DONE, EXIT_FAILED, EXIT_BUSY, EXIT_STOPPED = 0, 1, 75, 130
 
@@ -64,10 +65,21 @@ class TensorBoardEvents:
             self.writer.add_scalar("train/loss", kw["loss"], kw["epoch"])
         elif kind == "eval":
             self.writer.add_scalar("eval/success_rate", kw["success"], kw["epoch"])
+            for path in kw.get("videos", []):  # eval.video_episodes: the MP4s read back as (1, T, C, H, W)
+                self.writer.add_video(f"eval/{Path(path).stem.split('-', 1)[1]}", _video_tensor(path), kw["epoch"],
+                                      fps=video.FPS)
             self.writer.flush()
 
     def close(self) -> None:
         self.writer.close()
+
+
+def _video_tensor(path: str):
+    """An MP4 -> the (1, T, C, H, W) uint8 tensor SummaryWriter.add_video takes."""
+    import imageio.v3 as iio
+    import torch
+
+    return torch.from_numpy(iio.imread(path)).permute(0, 3, 1, 2)[None]
 
 
 def require_tensorboard() -> None:
