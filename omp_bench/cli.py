@@ -11,7 +11,7 @@ import typer
 from rich.console import Console
 from rich.table import Table
 
-from omp_bench.core import rundir
+from omp_bench.core import preflight, rundir
 from omp_bench.core.errors import UserError
 
 os.environ.setdefault("MUJOCO_GL", "egl")
@@ -46,7 +46,6 @@ def train(method: str = typer.Option(..., help="Method name (omp-bench list meth
           quiet: bool = typer.Option(False, help="No progress bar.")):
     """Train one run (resumes when its folder already has a checkpoint)."""
     from omp_bench.core import config
-    from omp_bench.run import train as train_mod
 
     overrides = config.parse_set(set_)
     if dataset is not None:
@@ -55,6 +54,9 @@ def train(method: str = typer.Option(..., help="Method name (omp-bench list meth
         overrides = config.deep_update(overrides, {"train": {"device": device}})
     cfg = config.resolve(method, task, seed, profile, overrides)
     run_dir = out or default_run_dir(cfg)
+    preflight.run_inputs(cfg, run_dir)  # refused here, before torch and the simulator load: nothing is written
+    from omp_bench.run import train as train_mod
+
     console.print(f"run folder [bold]{run_dir}[/]  config {cfg.config_hash()}  epochs {cfg.epochs}")
     status = train_mod.run(cfg, run_dir, show_progress=not quiet)
     evals = rundir.evaluations(run_dir)
@@ -78,7 +80,7 @@ def demos(task: Optional[str] = typer.Option(None, help="One task, e.g. metaworl
           suite: Optional[str] = typer.Option(None, help="Every task of a suite, e.g. paper."),
           profile: str = typer.Option("paper", help="Profile whose demo settings are used (as `train` would)."),
           episodes: Optional[int] = typer.Option(None, help="Accepted episodes per task (default: the profile's)."),
-          workers: int = typer.Option(2, help="Tasks generated in parallel processes."),
+          workers: int = typer.Option(2, min=1, help="Tasks generated in parallel processes."),
           set_: Optional[List[str]] = typer.Option(None, "--set", help="Override a setting: section.key=value."),
           out: Optional[Path] = typer.Option(None, help="With --task: write here instead of the cache.")):
     """Generate (or find cached) expert demonstrations in the reference zarr layout."""
@@ -90,6 +92,10 @@ def demos(task: Optional[str] = typer.Option(None, help="One task, e.g. metaworl
 
     if (task is None) == (suite is None):
         raise UserError("give exactly one of --task (e.g. metaworld-reach) or --suite (e.g. paper)")
+    if out is not None:
+        if suite:
+            raise UserError("--out goes with --task only")
+        preflight.folder_path(out, "--out")
     names = [task] if task else suites.load_suite(suite).tasks
     overrides = config.parse_set(set_)
     if episodes is not None:
@@ -97,8 +103,6 @@ def demos(task: Optional[str] = typer.Option(None, help="One task, e.g. metaworl
     settings = [demos_mod.DemoSettings.from_run(config.resolve("omp-dde", t, 0, profile, overrides)) for t in names]
     t0 = time.time()
     if out is not None:
-        if suite:
-            raise UserError("--out goes with --task only")
         info = demos_mod.generate(settings[0], out)
         console.print(f"dataset: [bold]{out}[/] (seeds {info['episode_seeds']})")
         return
@@ -158,7 +162,7 @@ def profile_memory(methods_: str = typer.Option("omp-jvp,omp-dde,mp1", "--method
                    task: str = typer.Option("adroit-hammer", help="Task whose action/state sizes are used."),
                    horizons: str = typer.Option("4,16", help="Prediction horizons."),
                    points: str = typer.Option("512,1024", help="Points per cloud."),
-                   batch: int = typer.Option(128, help="Batch size."),
+                   batch: int = typer.Option(128, min=1, help="Batch size."),
                    profile: str = typer.Option("paper", help="Profile whose network is measured."),
                    jvp_modes: str = typer.Option("forward,mp1", help="JVP forms for JVP methods: forward, mp1."),
                    device: str = typer.Option("auto", help="cuda, cpu, ..."),
@@ -166,22 +170,25 @@ def profile_memory(methods_: str = typer.Option("omp-jvp,omp-dde,mp1", "--method
     """Training memory of one step per configuration, each in a fresh subprocess."""
     from omp_bench.core import stack as envinfo
     from omp_bench.methods import registry as methods
-    from omp_bench.bench import profiling
     from omp_bench.envs import tasks
 
     tasks.get(task)
-    dev = envinfo.resolve_device(device)
+    preflight.file_path(out, "--out")
     modes = [m.strip() for m in jvp_modes.split(",") if m.strip()]
     for m in modes:
         if m not in ("forward", "mp1"):
             raise UserError(f"unknown jvp mode {m!r}; allowed: forward, mp1")
+    chosen, sizes = _methods_arg(methods_), (_ints(horizons), _ints(points))
+    dev = envinfo.resolve_device(device)
+    from omp_bench.bench import profiling
+
     rows = []
-    for method in _methods_arg(methods_):
+    for method in chosen:
         is_jvp = methods.get(method).objective_settings({}).get("derivative") == "jvp"
         for mode in (modes if is_jvp else [None]):
             over = {"objective": {"jvp_mode": mode}} if mode else None
-            for h in _ints(horizons):
-                for p in _ints(points):
+            for h in sizes[0]:
+                for p in sizes[1]:
                     with console.status(f"{method} {mode or ''} horizon {h} points {p} ..."):
                         r = profiling.memory_in_subprocess(method, task, h, p, batch, profile, dev, over)
                     if mode:
@@ -209,8 +216,8 @@ def profile_memory(methods_: str = typer.Option("omp-jvp,omp-dde,mp1", "--method
 def profile_latency(methods_: str = typer.Option("all", "--methods", help="Methods, or 'all'."),
                     task: str = typer.Option("metaworld-reach", help="Task whose sizes are used."),
                     profile: str = typer.Option("paper", help="Profile whose network is measured."),
-                    calls: int = typer.Option(50, help="Timed calls per method (after warm-up)."),
-                    warmup: int = typer.Option(10, help="Warm-up calls."),
+                    calls: int = typer.Option(50, min=1, help="Timed calls per method (after warm-up)."),
+                    warmup: int = typer.Option(10, min=0, help="Warm-up calls."),
                     compile_: bool = typer.Option(False, "--compile", help="torch.compile the UNet."),
                     device: str = typer.Option("auto", help="cuda, cpu, ..."),
                     out: Path = typer.Option(Path("results/bench/latency.json"), help="JSON output.")):
@@ -223,6 +230,7 @@ def profile_latency(methods_: str = typer.Option("all", "--methods", help="Metho
     from omp_bench.core.store import atomic_write_text
 
     tasks.get(task)
+    preflight.file_path(out, "--out")
     dev = envinfo.resolve_device(device)
     rows = []
     for method in _methods_arg(methods_):
@@ -242,18 +250,25 @@ def profile_latency(methods_: str = typer.Option("all", "--methods", help="Metho
 @app.command("profile-train-step")
 def profile_train_step(method: str = typer.Option("omp-dde", help="Method."),
                        profiles: str = typer.Option("paper,quick", help="Profiles whose networks are timed."),
-                       batch: int = typer.Option(128, help="Batch size."),
-                       points: int = typer.Option(512, help="Points per cloud."),
-                       steps: int = typer.Option(3, help="Timed steps per configuration."),
+                       batch: int = typer.Option(128, min=1, help="Batch size."),
+                       points: int = typer.Option(512, min=1, help="Points per cloud."),
+                       steps: int = typer.Option(3, min=1, help="Timed steps per configuration."),
                        out: Path = typer.Option(Path("results/bench/train_step.md"), help="Markdown output.")):
     """Training-step time with nn.Conv1d against the unfold form, side by side in one process."""
     from dataclasses import asdict
 
     from omp_bench.bench import profiling
+    from omp_bench.core.config import load_profile
     from omp_bench.core.store import atomic_write_text
+    from omp_bench.methods import registry as methods_registry
 
+    methods_registry.get(method)
+    preflight.file_path(out, "--out")
+    chosen = [p.strip() for p in profiles.split(",") if p.strip()]
+    for prof in chosen:
+        load_profile(prof)
     rows = []
-    for prof in [p.strip() for p in profiles.split(",") if p.strip()]:
+    for prof in chosen:
         for impl in ("torch", "unfold"):
             with console.status(f"{prof} {impl} ..."):
                 rows.append(asdict(profiling.measure_train_step(method, "metaworld-reach", prof, impl, batch,
@@ -324,6 +339,11 @@ def table(results: Path = typer.Option(Path("results/runs"), help="Results folde
         raise UserError("choose at most one of --ablation, --epsilon, --horizon, --memory, --per-task")
     if fmt not in ("markdown", "latex", "csv"):
         raise UserError(f"unknown format {fmt!r}; allowed: markdown, latex, csv")
+    from omp_bench.report.scoring import scorer
+
+    scorer(score)  # an unknown score is refused before any log is read
+    if out is not None:
+        preflight.file_path(out, "--out")
     if stats and (memory or per_task):
         raise UserError("--stats goes with the method tables, not with --memory or --per-task")
     if reps < 100:
@@ -364,6 +384,10 @@ def plot(kind: str = typer.Argument(..., help="curves, speed-success, velocity, 
     statistics: aggregate intervals, performance profiles, probability of improvement."""
     from omp_bench.report import figures, stats_plots
 
+    plots = ["curves", "speed-success", "velocity", *stats_plots.KINDS]
+    if kind not in plots:
+        raise UserError(f"unknown plot {kind!r}; allowed: {', '.join(plots)}")
+    preflight.folder_path(out, "--out")
     if kind in stats_plots.KINDS:
         if reps < 100:
             raise UserError(f"--reps must be at least 100 for a 95% interval, got {reps}")
@@ -384,9 +408,6 @@ def plot(kind: str = typer.Argument(..., help="curves, speed-success, velocity, 
             with console.status(f"demos for {t} ..."):
                 datasets[t] = ensure(DemoSettings.from_run(cfg))
         paths = figures.velocity_distribution(datasets, out)
-    else:
-        raise UserError(f"unknown plot {kind!r}; allowed: curves, speed-success, velocity, "
-                        f"{', '.join(stats_plots.KINDS)}")
     for p in paths:
         console.print(f"wrote {p}")
 
@@ -436,12 +457,13 @@ def list_grids():
 def show(task: str = typer.Option(..., help="Task name, e.g. adroit-door (omp-bench list tasks)."),
          out: Path = typer.Option(Path("pc.png"), help="Image file to write (png, pdf, svg, jpg)."),
          seed: int = typer.Option(0, help="Episode seed."),
-         points: int = typer.Option(1024, help="Points in the cloud."),
-         steps: int = typer.Option(0, help="Expert steps taken before the picture."),
-         image_size: Optional[int] = typer.Option(None, help="Camera resolution (default: the family's).")):
+         points: int = typer.Option(1024, min=1, help="Points in the cloud."),
+         steps: int = typer.Option(0, min=0, help="Expert steps taken before the picture."),
+         image_size: Optional[int] = typer.Option(None, min=1, help="Camera resolution (default: the family's).")):
     """Draw one observation: the camera image beside three views of its point cloud."""
     from omp_bench.tools.show import show as show_fn
 
+    preflight.file_path(out, "--out")
     with console.status(f"rendering {task} ..."):
         path = show_fn(task, out, seed=seed, points=points, steps=steps, image_size=image_size)
     console.print(f"wrote {path}")
@@ -453,6 +475,8 @@ def experts_install(from_: Optional[Path] = typer.Option(None, "--from", help="C
     """Install the DAPG Adroit experts into the cache, checking their pinned SHA-256 before anything is written."""
     from omp_bench.envs import experts
 
+    if from_ is not None and not from_.is_dir():
+        raise UserError(f"--from {from_} is not a folder (it should hold <task>-v0.pickle files)")
     where = str(from_) if from_ else f"{experts.REPOSITORY}@{experts.COMMIT[:7]}"
     with console.status(f"installing the DAPG experts from {where} ..."):
         paths = experts.install(from_)
@@ -461,7 +485,7 @@ def experts_install(from_: Optional[Path] = typer.Option(None, "--from", help="C
 
 
 @experts_app.command("report")
-def experts_report(episodes: int = typer.Option(5, help="Seeded episodes per task (seeds 0..N-1)."),
+def experts_report(episodes: int = typer.Option(5, min=1, help="Seeded episodes per task (seeds 0..N-1)."),
                    tasks_: Optional[str] = typer.Option(None, "--tasks", help="Comma-separated tasks (default: "
                                                         "all 50 Meta-World + 3 Adroit)."),
                    doc: Path = typer.Option(Path("docs/experts.md"), help="Markdown file to write the table into."),
@@ -473,8 +497,8 @@ def experts_report(episodes: int = typer.Option(5, help="Seeded episodes per tas
     from omp_bench.tools import expert_report
     from omp_bench.envs import tasks
 
-    if episodes < 1:
-        raise UserError(f"--episodes must be >= 1, got {episodes}")
+    if write:
+        preflight.file_path(doc, "--doc")
     names = [t.strip() for t in tasks_.split(",") if t.strip()] if tasks_ else expert_report.all_task_names()
     for t in names:
         tasks.get(t)
@@ -527,6 +551,7 @@ def prelim_starvation(out: Path = typer.Option(PRELIM_OUT, help="Folder for star
                                       directions=directions, steps=steps, optimizer=optimizer, lr=lr,
                                       lambda_da=lambda_da, init_norm=init_norm, threshold_deg=threshold,
                                       window=window, seed=seed)
+    preflight.folder_path(out, "--out")
     files = starvation.write(starvation.run(s), out)
     print(files[0].read_text())
     console.print("wrote " + ", ".join(map(str, files)))
@@ -558,6 +583,7 @@ def prelim_spectral(out: Path = typer.Option(PRELIM_OUT, help="Folder for the ta
                                   derivative=derivative, batch=batch, lr=lr, hidden=hidden, layers=layers,
                                   horizon=horizon, flow_steps=flow_steps, lambda_da=lambda_da, seed=seed)
     s.validate()
+    preflight.folder_path(out, "--out")
 
     def progress(method, step, r):
         console.print(f"{method:9s} {step:6d} steps  |H| " + " ".join(f"{r['H'][f]:.2f}" for f in s.freqs)
@@ -612,11 +638,21 @@ def run_sweep(suite: Optional[str] = typer.Option(None, help="Task suite (omp-be
     from omp_bench.sweep import sweeper as sweep
 
     t0 = time.perf_counter()
+    # every option at planning, so --dry-run reports a bad one too
+    executors.check(executor, workers, time_min=time_min, cpus=cpus, gpus=gpus, slurm_options=slurm_option)
+    if no_wait and executor != "slurm":
+        raise UserError(f"--no-wait applies to --executor slurm only, not {executor!r}")
+    if tensorboard:
+        from omp_bench.run.worker import require_tensorboard
+
+        require_tensorboard()
     spec = sweep.SweepSpec(methods=_methods_arg(methods_), seeds=_ints(seeds), suite=suite,
                            tasks=[t.strip() for t in tasks_.split(",") if t.strip()] if tasks_ else None,
                            profile=profile, grid=grid, overrides=config.parse_set(set_), results=results,
                            experiment=experiment)
     runs = sweep.plan(spec)
+    if executor == "local":  # elsewhere the runs' machines, not this one, must have the device
+        sweep.check_devices(runs)
     actions = {r.rel: sweep.action_of(r) for r in runs}
     n = {a: sum(1 for x, _ in actions.values() if x == a) for a in ("run", "resume", "skip", "conflict")}
     line = (f"{len(runs)} runs in {results / spec.experiment_name()}: {n['run']} to run, {n['resume']} to resume, "
@@ -625,12 +661,6 @@ def run_sweep(suite: Optional[str] = typer.Option(None, help="Task suite (omp-be
         _print_plan(runs, actions, spec)
         console.print(f"{line}  [dim](planned in {time.perf_counter() - t0:.2f} s)[/]", highlight=False)
         return
-    if tensorboard:
-        from omp_bench.run.worker import require_tensorboard
-
-        require_tensorboard()
-    if no_wait and executor != "slurm":
-        raise UserError(f"--no-wait applies to --executor slurm only, not {executor!r}")
     exe = executors.make(executor, workers=workers, folder=results / spec.experiment_name() / ".submitit",
                          tensorboard=tensorboard, partition=partition, time_min=time_min, gpus=gpus,
                          cpus=cpus, cluster=cluster, address=ray_address, slurm_options=slurm_option)
@@ -692,7 +722,7 @@ def _wide() -> Console:
 
 @app.command("eval")
 def eval_cmd(run: Path = typer.Option(..., "--run", help="Run folder."),
-             episodes: int = typer.Option(100, help="Fresh seeded episodes."),
+             episodes: int = typer.Option(100, min=1, help="Fresh seeded episodes."),
              checkpoint: str = typer.Option("best", help="best (the best training evaluation), last, or top5 (each "
                                             "of the top-5 checkpoints kept by train.keep_top_k)."),
              video: int = typer.Option(0, "--video", help="Write the first K episodes as MP4 beside the JSON."),

@@ -275,18 +275,8 @@ def resolve(method: str, task: str, seed: int, profile: str = "paper", overrides
     for layer in (spec.defaults, load_profile(profile), overrides or {}):
         check_keys(layer)
         values = deep_update(values, layer)
-    errors = []
-    try:
-        values["objective"] = spec.objective_settings(values.get("objective", {}))  # fills defaults
-    except UserError as exc:
-        errors.append(str(exc))
-        values["objective"] = {}
-    try:
-        cfg = build(RunConfig, values)
-    except UserError as exc:
-        errors.insert(0, str(exc))
-    if errors:
-        raise UserError("\n".join(errors))
+    cfg = build(RunConfig, values)  # first, and without torch: a bad section value is refused in a blink
+    cfg.objective = spec.objective_settings(cfg.objective)  # fills defaults; imports the objective (and torch)
     return cfg
 
 

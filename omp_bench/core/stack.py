@@ -34,8 +34,7 @@ def stack(device: str) -> dict:
 
 
 def resolve_device(requested: str) -> str:
-    import torch
+    """auto -> cuda when available, else cpu; a device this machine does not have is a UserError."""
+    from omp_bench.core.preflight import device
 
-    if requested == "auto":
-        return "cuda" if torch.cuda.is_available() else "cpu"
-    return requested
+    return device(requested)

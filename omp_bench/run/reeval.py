@@ -100,11 +100,6 @@ def reevaluate(run_dir: Path, episodes: int = 100, checkpoint: str = "best", dev
                progress=None, videos: int = 0) -> dict:
     """Evaluate a run's fixed checkpoint (or each of its top-5) on `episodes` fresh seeded episodes; writes
     reeval-<checkpoint>.json, and the first `videos` episodes as reeval-<checkpoint>[-epoch<e>]-seed<s>.mp4."""
-    import torch
-
-    from omp_bench.report import scoring
-    from omp_bench.run.evaluate import Evaluator
-
     if checkpoint not in CHECKPOINTS:
         raise unknown("checkpoint", checkpoint, CHECKPOINTS)
     if episodes < 1:
@@ -113,6 +108,11 @@ def reevaluate(run_dir: Path, episodes: int = 100, checkpoint: str = "best", dev
         raise UserError(f"--video must be between 0 and --episodes ({episodes}), not {videos}")
     run_dir = Path(run_dir)
     cfg = rundir.read_config(run_dir)  # refuses a folder without config.yaml
+    import torch  # after the checks above: a bad option is refused without loading torch and the simulator
+
+    from omp_bench.report import scoring
+    from omp_bench.run.evaluate import Evaluator
+
     torch.set_num_threads(cfg.train.threads)
     device = envinfo.resolve_device(device or cfg.train.device)
     targets = top_files(run_dir) if checkpoint == TOP else [(None, rundir.checkpoint_file(run_dir, checkpoint))]

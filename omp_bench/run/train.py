@@ -14,6 +14,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from omp_bench.core import preflight
 from omp_bench.core import stack as envinfo
 from omp_bench.core import rundir, store
 from omp_bench.core.config import RunConfig
@@ -22,7 +23,7 @@ from omp_bench.data.replay import SequenceDataset
 from omp_bench.core.errors import UserError
 from omp_bench.run import topk
 from omp_bench.run.evaluate import Evaluator, episode_seeds
-from omp_bench.run.step import optimisation, train_step
+from omp_bench.run.step import NonFiniteStep, optimisation, train_step
 from omp_bench.model.policy import build_policy
 
 
@@ -55,11 +56,31 @@ def seed_everything(seed: int) -> torch.Generator:
 
 
 def run(cfg: RunConfig, run_dir: Path, show_progress: bool = True, on_event=None) -> dict:
-    """Train one run to completion (resuming if its folder has a checkpoint). Returns the final status."""
-    torch.set_num_threads(cfg.train.threads)
+    """Train one run to completion (resuming if its folder has a checkpoint). Returns the final status; a run
+    that raises is recorded as `failed` with its error (a non-finite step: its step and loss terms) before the
+    exception goes on, and its last good checkpoint stays as it was."""
     run_dir = Path(run_dir)
+    device = preflight.run_inputs(cfg, run_dir)
     prepare_run_dir(cfg, run_dir)
-    device = envinfo.resolve_device(cfg.train.device)
+    try:
+        return _train(cfg, run_dir, device, show_progress, on_event)
+    except Exception as exc:
+        rundir.write_status(run_dir, state="failed", error=failure_message(exc, run_dir), finished=time.time())
+        raise
+
+
+def failure_message(exc: BaseException, run_dir: Path) -> str:
+    """`NonFiniteStep: non-finite loss at step 12: loss=nan ...; the last good checkpoint (epoch 1) is kept ...`"""
+    message = f"{type(exc).__name__}: {str(exc).splitlines()[0][:300] if str(exc) else ''}"
+    saved = rundir.read_status(run_dir).get("checkpoint_epoch")
+    if isinstance(exc, NonFiniteStep):
+        message += (f"; the last good checkpoint (epoch {saved}) is kept in {rundir.CHECKPOINTS}/"
+                    f"{rundir.CHECKPOINT_FILES['last']}" if saved is not None else "; no checkpoint had been saved")
+    return message
+
+
+def _train(cfg: RunConfig, run_dir: Path, device: str, show_progress: bool, on_event) -> dict:
+    torch.set_num_threads(cfg.train.threads)
     store.atomic_write_json(rundir.environment_file(run_dir), envinfo.stack(device))
     rundir.write_status(run_dir, state="running", config_hash=cfg.config_hash(), error=None)
     say = on_event or (lambda **kw: None)
@@ -77,6 +98,7 @@ def run(cfg: RunConfig, run_dir: Path, show_progress: bool = True, on_event=None
     latest, best_file = rundir.checkpoint_file(run_dir, "last"), rundir.checkpoint_file(run_dir, "best")
     eval_log, train_log = rundir.eval_log(run_dir), rundir.train_log(run_dir)
     epoch, step, last_eval, best = 0, 0, -1, -1.0
+    saved = None  # the epoch of the latest checkpoint
     if latest.exists():
         ck = load_checkpoint(latest)
         policy.load_state_dict(ck["policy"])
@@ -86,6 +108,7 @@ def run(cfg: RunConfig, run_dir: Path, show_progress: bool = True, on_event=None
         gen.set_state(ck["sampler_rng"])
         torch.set_rng_state(ck["torch_rng"])
         epoch, step, last_eval, best = ck["epoch"], ck["step"], ck["last_eval"], ck["best_success"]
+        saved = epoch
         # evaluation lines written after this checkpoint would be repeated: drop them
         kept = [r for r in store.read_jsonl(eval_log) if r["epoch"] <= last_eval]
         store.rewrite_jsonl(eval_log, kept)
@@ -116,12 +139,15 @@ def run(cfg: RunConfig, run_dir: Path, show_progress: bool = True, on_event=None
                                              "success_rate": best}, best_file)
                 save_checkpoint(latest, policy, ema, optimizer, scheduler, gen, epoch, step,
                                 last_eval, best)
+                saved = epoch
                 say(kind="eval", epoch=epoch, success=rec["success_rate"], videos=rec.get("videos", []))
                 progress.evaluated(epoch, rec)
             elif epoch % ckpt_every == 0 and epoch > 0:
                 save_checkpoint(latest, policy, ema, optimizer, scheduler, gen, epoch, step,
                                 last_eval, best)
-            rundir.write_status(run_dir, epoch=epoch, epochs=epochs, last_success=last_success, best_success=best)
+                saved = epoch
+            rundir.write_status(run_dir, epoch=epoch, epochs=epochs, last_success=last_success, best_success=best,
+                                checkpoint_epoch=saved)
             if epoch >= epochs:
                 break
             t0 = t_log = time.time()  # evaluation time is not counted in a step

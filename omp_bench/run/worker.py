@@ -134,9 +134,13 @@ def run_job(run_dir: str | Path, tensorboard: bool = False) -> int:
             rundir.write_status(run_dir, state="stopped", error=f"stopped by {_stop_signal[0]}", finished=time.time())
             return EXIT_STOPPED
         rundir.error_log(run_dir).write_text(traceback.format_exc())
-        message = str(exc).splitlines()[0][:300] if str(exc) else ""
-        rundir.write_status(run_dir, state="failed", error=f"{type(exc).__name__}: {message}", finished=time.time())
-        print(f"{traceback.format_exc()}run failed: {type(exc).__name__}: {message}", flush=True)  # the job's log
+        status = rundir.read_status(run_dir)
+        if status.get("state") == "failed" and status.get("error"):  # train.run recorded it (a NaN step, say)
+            error = status["error"]
+        else:
+            error = f"{type(exc).__name__}: {str(exc).splitlines()[0][:300] if str(exc) else ''}"
+        rundir.write_status(run_dir, state="failed", error=error, finished=time.time())
+        print(f"{traceback.format_exc()}run failed: {error}", flush=True)  # the job's log
         return EXIT_FAILED
     finally:
         if events is not None:

@@ -420,11 +420,17 @@ def _import(module: str, extra: str):
             from None
 
 
-def make(name: str, *, workers: int | None = None, folder: Path | None = None, tensorboard: bool = False,
-         partition: str | None = None, time_min: int | None = None, gpus: int | None = None,
-         cpus: int | None = None, cluster: str | None = None, address: str | None = None,
-         temp_dir: str | None = None, slurm_options: list[str] | None = None) -> Executor:
-    """The executor for a `--executor` name, with the options that apply to it."""
+BACKEND_PACKAGE = {"slurm": "submitit", "ray": "ray"}
+
+
+def check(name: str, workers: int | None = None, *, time_min: int | None = None, cpus: int | None = None,
+          gpus: int | None = None, slurm_options: list[str] | None = None) -> None:
+    """The executor name, its package and its options, checked at planning (so --dry-run reports them and nothing
+    is written for a sweep that could not start). Finds the package without importing it (Ray is slow)."""
+    import importlib.util
+
+    if name not in NAMES:
+        raise unknown("executor", name, NAMES)
     if workers is not None and workers < 1:
         raise UserError(f"--workers must be at least 1, not {workers}")
     for flag, value in (("--time", time_min), ("--cpus", cpus)):
@@ -432,6 +438,18 @@ def make(name: str, *, workers: int | None = None, folder: Path | None = None, t
             raise UserError(f"{flag} must be at least 1, not {value}")
     if gpus is not None and gpus < 0:
         raise UserError(f"--gpus must be 0 or more, not {gpus}")
+    parse_slurm_options(slurm_options)
+    module = BACKEND_PACKAGE.get(name)
+    if module is not None and importlib.util.find_spec(module) is None:
+        raise UserError(f"--executor {name} needs the {module} package: pip install 'omp-bench[{name}]'")
+
+
+def make(name: str, *, workers: int | None = None, folder: Path | None = None, tensorboard: bool = False,
+         partition: str | None = None, time_min: int | None = None, gpus: int | None = None,
+         cpus: int | None = None, cluster: str | None = None, address: str | None = None,
+         temp_dir: str | None = None, slurm_options: list[str] | None = None) -> Executor:
+    """The executor for a `--executor` name, with the options that apply to it."""
+    check(name, workers, time_min=time_min, cpus=cpus, gpus=gpus, slurm_options=slurm_options)
     if name == "local":
         return LocalExecutor(workers, tensorboard=tensorboard)
     if name == "slurm":
@@ -440,6 +458,4 @@ def make(name: str, *, workers: int | None = None, folder: Path | None = None, t
         return SubmititExecutor(folder, workers, partition=partition, time_min=time_min or 24 * 60,
                                 gpus=1 if gpus is None else gpus, cpus=cpus or 2, cluster=cluster,
                                 tensorboard=tensorboard, options=parse_slurm_options(slurm_options))
-    if name == "ray":
-        return RayExecutor(address, workers, gpus, cpus=cpus or 1, temp_dir=temp_dir, tensorboard=tensorboard)
-    raise unknown("executor", name, NAMES)
+    return RayExecutor(address, workers, gpus, cpus=cpus or 1, temp_dir=temp_dir, tensorboard=tensorboard)

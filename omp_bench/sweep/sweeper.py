@@ -26,7 +26,7 @@ from functools import cached_property
 from pathlib import Path
 
 from omp_bench.core import config
-from omp_bench.core import resources, rundir, store
+from omp_bench.core import preflight, resources, rundir, store
 from omp_bench.core.config import RunConfig
 from omp_bench.core.errors import UserError, unknown
 
@@ -136,6 +136,9 @@ def plan(spec: SweepSpec) -> list[Run]:
         raise UserError("give at least one method (--methods omp-dde,mp1; omp-bench list methods)")
     if not spec.seeds:
         raise UserError("give at least one seed (--seeds 0,10,20)")
+    negative = [s for s in spec.seeds if s < 0]
+    if negative:
+        raise UserError(f"seed {negative[0]}: seeds must be >= 0")
     for m in spec.methods:
         methods_mod.get(m)
     task_names = _tasks_of(spec)
@@ -154,7 +157,7 @@ def plan(spec: SweepSpec) -> list[Run]:
         clash = _flat_keys(spec.overrides) & set().union(*(_flat_keys(v) for v in variants.values()))
         if clash:
             raise UserError(f"--set {sorted(clash)[0]} clashes with grid {grid.name!r}, which sets it per variant")
-    root = Path(spec.results) / experiment
+    root = preflight.folder_path(Path(spec.results) / experiment, "--results")
     seeds = list(dict.fromkeys(int(s) for s in spec.seeds))  # a repeated seed or method is one run, not two
     runs = []
     for method in dict.fromkeys(spec.methods):
@@ -167,6 +170,13 @@ def plan(spec: SweepSpec) -> list[Run]:
                     h = config.hash_of({**as_dict, "task": task, "seed": seed})
                     runs.append(Run(method, vname, task, seed, template, run_dir, h))
     return runs
+
+
+def check_devices(runs: list[Run]) -> None:
+    """The device every run asks for exists on this machine (a CUDA device is refused at planning where there is
+    none); torch is imported only when a run asks for something other than cpu or auto."""
+    for device in sorted({r.template.train.device for r in runs} - {"cpu", "auto"}):
+        preflight.device(device, "train.device")
 
 
 def _tasks_of(spec: SweepSpec) -> list[str]:

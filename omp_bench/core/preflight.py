@@ -1,0 +1,80 @@
+"""Checks of a command's inputs before it writes anything: output paths of the right kind and the device asked for.
+
+A command calls these up front (a sweep at planning, so `--dry-run` reports them too), so that a bad option is a
+one-line UserError and leaves nothing on disk, never a traceback half-way through a run.
+"""
+from __future__ import annotations
+
+import re
+from pathlib import Path
+
+from omp_bench.core.errors import UserError
+
+CUDA = re.compile(r"^cuda(:(\d+))?$")
+
+
+def _blocking_file(path: Path) -> Path | None:
+    """The first ancestor of `path` that exists and is not a folder (nothing could be created below it)."""
+    for parent in reversed(Path(path).parents):
+        if parent.exists() and not parent.is_dir():
+            return parent
+    return None
+
+
+def folder_path(path: Path, what: str) -> Path:
+    """`path` can be (or already is) a folder: not an existing file, and no file above it."""
+    path = Path(path)
+    if path.exists() and not path.is_dir():
+        raise UserError(f"{what} {path} is a file; it must be a folder (or not exist yet)")
+    blocker = _blocking_file(path)
+    if blocker is not None:
+        raise UserError(f"{what} {path}: {blocker} is a file, so no folder can be made below it")
+    return path
+
+
+def file_path(path: Path, what: str) -> Path:
+    """`path` can be written as a file: not an existing folder, and no file above it."""
+    path = Path(path)
+    if path.is_dir():
+        raise UserError(f"{what} {path} is a folder; it must be a file name")
+    blocker = _blocking_file(path)
+    if blocker is not None:
+        raise UserError(f"{what} {path}: {blocker} is a file, so nothing can be written below it")
+    return path
+
+
+def device(requested: str, what: str = "device") -> str:
+    """The torch device for `requested` (auto: cuda when available, else cpu); a CUDA device that this machine
+    does not have is refused. Imports torch only when CUDA is involved."""
+    requested = str(requested)
+    if requested == "cpu":
+        return requested
+    match = CUDA.match(requested)
+    if requested not in ("auto", "mps") and match is None:
+        raise UserError(f"unknown {what} {requested!r}; allowed: auto, cpu, mps, cuda, cuda:N")
+    import torch
+
+    if requested == "auto":
+        return "cuda" if torch.cuda.is_available() else "cpu"
+    if requested == "mps":
+        if not (hasattr(torch.backends, "mps") and torch.backends.mps.is_available()):
+            raise UserError(f"{what} 'mps' is not available on this machine; use cpu")
+        return requested
+    if not torch.cuda.is_available():
+        raise UserError(f"{what} {requested!r} asked for, but CUDA is not available here (torch "
+                        f"{torch.__version__}); use --device cpu or auto")
+    index = int(match.group(2) or 0)
+    if index >= torch.cuda.device_count():
+        raise UserError(f"{what} {requested!r}: this machine has {torch.cuda.device_count()} CUDA device(s) "
+                        f"(cuda:0..cuda:{torch.cuda.device_count() - 1})")
+    return requested
+
+
+def run_inputs(cfg, run_dir: Path) -> str:
+    """What a run can refuse before its folder is made (so a refused run leaves nothing on disk): the folder path,
+    the device, the dataset. Returns the torch device."""
+    folder_path(run_dir, "run folder")
+    resolved = device(cfg.train.device, "train.device")
+    if cfg.data.dataset is not None and not Path(cfg.data.dataset).exists():
+        raise UserError(f"missing dataset: data.dataset={cfg.data.dataset}")
+    return resolved

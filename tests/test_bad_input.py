@@ -1,0 +1,124 @@
+"""Bad input never crashes: each case runs the real CLI in a subprocess, in a fresh folder, and must exit with code
+2, no traceback, a short message naming the bad value, and nothing written.
+
+Every case is refused before any simulator or training work (most before torch is imported), so the file is fast.
+"""
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+ROOT = Path(__file__).resolve().parents[1]
+MAX_LINES = 8  # our own errors are one line per bad value; click's usage errors take a few lines with their box
+
+TRAIN = ["train", "--method", "omp-dde", "--task", "metaworld-reach", "--profile", "smoke"]
+RUN = ["run", "--tasks", "metaworld-reach", "--methods", "mp1", "--profile", "smoke", "--dry-run"]
+DEMOS = ["demos", "--task", "metaworld-reach", "--profile", "smoke"]
+
+CASES = [
+    # train: typed, bounded settings (pydantic), checked at resolution
+    (TRAIN + ["--set", "train.batch_size=0"], "train.batch_size=0: must be >= 1"),
+    (TRAIN + ["--set", "train.lr=abc"], "train.lr='abc': must be a number"),
+    (TRAIN + ["--set", "train.epochs=-1"], "train.epochs=-1: must be >= 1"),
+    (TRAIN + ["--set", "horizon.horizon=2"], "horizon.horizon=2 must be >= n_obs_steps - 1 + n_action_steps"),
+    (TRAIN + ["--set", "data.points_stored=0"], "data.points_stored=0: must be >= 1"),
+    (TRAIN + ["--set", "train.train_points=4096"], "train.train_points=4096 must be <= data.points_stored"),
+    (TRAIN + ["--set", "objective.epsilon=-0.5"], "objective.epsilon=-0.5: must be > 0"),
+    (TRAIN + ["--set", "network.use_pc_color=maybe"], "network.use_pc_color='maybe': must be true or false"),
+    (TRAIN + ["--set", "train.nope=1"], "unknown config key 'train.nope'"),
+    (TRAIN + ["--set", "train.epochs"], "malformed --set"),
+    (TRAIN + ["--device", "gpu"], "train.device='gpu': allowed: auto, cpu, mps, cuda, cuda:N"),
+    (TRAIN + ["--device", "cuda:99"], "'cuda:99'"),  # no machine has it: CUDA missing, or too few devices
+    (TRAIN + ["--out", "afile/run"], "afile is a file"),
+    (TRAIN + ["--dataset", "missing.zarr"], "missing dataset"),
+    (["train", "--method", "nope", "--task", "metaworld-reach"], "unknown method 'nope'"),
+    (["train", "--method", "mp1", "--task", "metaworld-nope"], "unknown task 'metaworld-nope'"),
+    (["train", "--method", "mp1", "--task", "metaworld-reach", "--profile", "nope"], "unknown profile 'nope'"),
+    (["train", "--method", "mp1", "--task", "metaworld-reach", "--seed", "x"], "'--seed'"),
+    # run: every option at planning, so --dry-run reports it
+    (RUN + ["--executor", "kube"], "unknown executor 'kube'; allowed: local, ray, slurm"),
+    (RUN + ["--workers", "0"], "--workers must be at least 1, not 0"),
+    (RUN + ["--seeds", "-1"], "seed -1: seeds must be >= 0"),
+    (RUN + ["--seeds", "a,b"], "expected a comma-separated list of integers, got 'a,b'"),
+    (RUN + ["--grid", "nope"], "unknown grid 'nope'"),
+    (RUN + ["--results", "afile"], "afile is a file"),
+    (RUN + ["--set", "train.device=cuda:99"], "'cuda:99'"),
+    (RUN + ["--set", "objective.flow_ratio=2"], "objective.flow_ratio=2: must be <= 1"),
+    (RUN[:-1] + ["--no-wait"], "--no-wait applies to --executor slurm only"),
+    (["run", "--suite", "nope", "--methods", "mp1", "--dry-run"], "unknown suite 'nope'"),
+    (["run", "--tasks", "metaworld-reach", "--methods", "nope", "--dry-run"], "unknown method 'nope'"),
+    # demos
+    (DEMOS + ["--episodes", "0"], "data.demos=0: must be >= 1"),
+    (DEMOS + ["--out", "afile"], "--out afile is a file"),
+    (DEMOS + ["--workers", "0"], "'--workers'"),
+    (["demos", "--task", "metaworld-reach", "--suite", "paper"], "give exactly one of --task"),
+    (["demos", "--task", "adroit-nope"], "unknown task 'adroit-nope'"),
+    # eval
+    (["eval", "--run", "missing"], "not a run folder (no config.yaml): missing"),
+    (["eval", "--run", "missing", "--checkpoint", "middle"], "unknown checkpoint 'middle'"),
+    (["eval", "--run", "missing", "--episodes", "0"], "'--episodes'"),
+    # table
+    (["table", "--score", "top0"], "unknown score 'top0'"),
+    (["table", "--format", "html"], "unknown format 'html'"),
+    (["table", "--out", "adir"], "--out adir is a folder"),
+    (["table", "--ablation", "--epsilon"], "choose at most one of"),
+    # plot
+    (["plot", "bars"], "unknown plot 'bars'; allowed: curves, speed-success, velocity"),
+    (["plot", "curves", "--out", "afile"], "--out afile is a file"),
+    # profile-*
+    (["profile-latency", "--device", "cuda:99"], "'cuda:99'"),
+    (["profile-latency", "--calls", "0"], "'--calls'"),
+    (["profile-latency", "--methods", "nope"], "unknown method 'nope'"),
+    (["profile-memory", "--jvp-modes", "weird"], "unknown jvp mode 'weird'"),
+    (["profile-memory", "--out", "adir"], "--out adir is a folder"),
+    (["profile-memory", "--horizons", "4,x"], "got '4,x'"),
+    (["profile-train-step", "--profiles", "nope"], "unknown profile 'nope'"),
+    (["profile-train-step", "--method", "nope"], "unknown method 'nope'"),
+    # experts
+    (["experts", "install", "--from", "afile"], "--from afile is not a folder"),
+    (["experts", "report", "--episodes", "0"], "'--episodes'"),
+    (["experts", "report", "--tasks", "metaworld-nope"], "unknown task 'metaworld-nope'"),
+    (["experts", "report", "--doc", "adir"], "--doc adir is a folder"),
+    # show
+    (["show", "--task", "metaworld-nope"], "unknown task 'metaworld-nope'"),
+    (["show", "--task", "metaworld-reach", "--out", "pc.gif"], "unknown image format '.gif'"),
+    (["show", "--task", "metaworld-reach", "--out", "adir"], "--out adir is a folder"),
+    (["show", "--task", "metaworld-reach", "--points", "0"], "'--points'"),
+]
+
+
+def omp_bench(args: list[str], cwd: Path) -> subprocess.CompletedProcess:
+    env = dict(os.environ, PYTHONPATH=os.pathsep.join([str(ROOT), os.environ.get("PYTHONPATH", "")]),
+               COLUMNS="200", MUJOCO_GL="egl")
+    return subprocess.run([sys.executable, "-m", "omp_bench.cli", *args], cwd=cwd, env=env, capture_output=True,
+                          text=True, timeout=300)
+
+
+def snapshot(folder: Path) -> dict[str, float]:
+    return {str(p.relative_to(folder)): p.stat().st_mtime_ns for p in folder.rglob("*")}
+
+
+@pytest.fixture
+def workdir(tmp_path):
+    """A fresh folder holding a file and a folder, for the options that need the other kind."""
+    (tmp_path / "afile").write_text("not a folder\n")
+    (tmp_path / "adir").mkdir()
+    return tmp_path
+
+
+def assert_refused(result: subprocess.CompletedProcess, needle: str, before: dict, after: dict) -> None:
+    out = result.stdout + result.stderr
+    assert result.returncode == 2, out
+    assert "Traceback" not in out, out
+    assert needle in " ".join(out.split()), out  # rich may wrap a long line
+    assert len(result.stderr.strip().splitlines()) <= MAX_LINES, out
+    assert after == before, f"written: {sorted(set(after) - set(before))}"
+
+
+@pytest.mark.parametrize("args, needle", CASES, ids=[" ".join(a[:1] + a[-2:]) for a, _ in CASES])
+def test_bad_input_is_a_short_error_with_exit_code_2_and_nothing_written(workdir, args, needle):
+    before = snapshot(workdir)
+    assert_refused(omp_bench(args, workdir), needle, before, snapshot(workdir))
