@@ -10,8 +10,8 @@ from omp_bench.core.config import resolve
 pytestmark = pytest.mark.slow
 
 
-class Stop(Exception):
-    pass
+class Stop(BaseException):
+    """A kill, as the run sees it: not an error (an Exception is recorded as `failed`), like the worker's Stopped."""
 
 
 def test_run_stopped_after_first_evaluation_resumes_without_repeating_or_losing(tmp_path, smoke_dataset):
