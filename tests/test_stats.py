@@ -5,6 +5,7 @@ import csv
 import io
 import json
 import math
+import re
 
 import numpy as np
 import pytest
@@ -189,3 +190,54 @@ def test_single_seed_cells_say_n1_with_a_wilson_interval(results):
     rows, cols = tables.build_rows("main", [r for r in tables.collect(results, "exp", "last") if r.method == "dp3"],
                                    with_paper=False)
     assert "60.0 (n=1)" in tables.render(rows, cols, "markdown", False, "cap")
+
+
+# -- every table in every format --------------------------------------------------------------------------------
+def memory_json(tmp_path):
+    path = tmp_path / "memory.json"
+    path.write_text(json.dumps({"header": {"device": "cpu", "batch": 16}, "rows": [
+        {"task": "adroit-hammer", "points": 512, "horizon": 4, "method": "omp-jvp (forward JVP)",
+         "peak_allocated_mb": None, "peak_rss_above_baseline_mb": 900.0, "saved_for_backward_mb": 300.0,
+         "step_seconds": 1.5}]}))
+    return path
+
+
+def all_tables(results, tmp_path, fmt):
+    return {"main": tables.make_table(results, "main", fmt, True, "last", "exp"),
+            "per-task": tables.per_task_table(results, "last", "exp", fmt),
+            "memory": tables.memory_table(memory_json(tmp_path), fmt),
+            "stats": stats.report(tables.collect(results, "exp", "last"), fmt, "last", 100, 0)}
+
+
+def test_every_table_in_latex_is_a_booktabs_table_without_markdown(results, tmp_path):
+    for name, text in all_tables(results, tmp_path, "latex").items():
+        assert text.count("\\begin{tabular}") == text.count("\\end{tabular}") >= 1, name
+        assert "\\toprule" in text and "\\bottomrule" in text, name
+        assert "`" not in text and "**" not in text and "| " not in text, name  # no Markdown left
+        outside_math = re.sub(r"\$[^$]*\$", "", text)
+        assert re.search(r"(?<!\\)[_%#]", outside_math) is None, name  # specials escaped
+    memory = all_tables(results, tmp_path, "latex")["memory"]
+    assert "\\texttt{peak\\_rss\\_above\\_baseline\\_mb}" in memory and "omp-jvp (forward JVP) & 900" in memory
+
+
+def test_every_table_in_csv_parses_with_one_width(results, tmp_path):
+    for name, text in all_tables(results, tmp_path, "csv").items():
+        rows = list(csv.reader(io.StringIO(text)))
+        assert len(rows) >= 2 and len({len(r) for r in rows}) == 1, name
+        assert not any(cell.startswith("|") for r in rows for cell in r), name
+
+
+@pytest.mark.skipif(__import__("shutil").which("pdflatex") is None, reason="pdflatex is not installed")
+def test_every_latex_table_compiles(results, tmp_path):
+    import subprocess
+
+    body = "\n".join(all_tables(results, tmp_path, "latex").values())
+    # multirow ships in texlive-latex-extra; without it, a stand-in that keeps the cell's text
+    has_multirow = subprocess.run(["kpsewhich", "multirow.sty"], capture_output=True).returncode == 0
+    multirow = "\\usepackage{multirow}" if has_multirow else "\\newcommand{\\multirow}[3]{#3}"
+    doc = ("\\documentclass{article}\\usepackage[utf8]{inputenc}\\usepackage{booktabs}" + multirow
+           + "\\begin{document}\n" + body + "\n\\end{document}\n")
+    (tmp_path / "t.tex").write_text(doc)
+    res = subprocess.run(["pdflatex", "-interaction=nonstopmode", "-halt-on-error", "t.tex"], cwd=tmp_path,
+                         capture_output=True, text=True, timeout=120)
+    assert res.returncode == 0, res.stdout[-3000:]
