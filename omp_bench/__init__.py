@@ -6,3 +6,16 @@ import os as _os
 _os.environ.setdefault("MUJOCO_GL", "egl")
 
 __version__ = "0.1.0"
+
+
+def __getattr__(name: str):
+    """`from omp_bench import load_policy` without importing torch on `import omp_bench` (planning and reading
+    results never need it)."""
+    if name == "load_policy":
+        from omp_bench.model.policy import load_policy
+
+        return load_policy
+    raise AttributeError(f"module 'omp_bench' has no attribute {name!r}")
+
+
+__all__ = ["load_policy", "__version__"]

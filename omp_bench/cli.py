@@ -634,7 +634,7 @@ def run_sweep(suite: Optional[str] = typer.Option(None, help="Task suite (omp-be
     import time
 
     from omp_bench.core import config
-    from omp_bench.sweep import executors
+    from omp_bench.sweep import executors, launcher, progress
     from omp_bench.sweep import sweeper as sweep
 
     t0 = time.perf_counter()
@@ -665,7 +665,8 @@ def run_sweep(suite: Optional[str] = typer.Option(None, help="Task suite (omp-be
                          tensorboard=tensorboard, partition=partition, time_min=time_min, gpus=gpus,
                          cpus=cpus, cluster=cluster, address=ray_address, slurm_options=slurm_option)
     console.print(f"{line}; executor {executor}", highlight=False)
-    summary = sweep.execute(runs, spec, exe, console, wait=not no_wait)
+    summary = launcher.execute(runs, spec, exe, progress.LiveProgress(spec.experiment_name(), console),
+                               wait=not no_wait)
     if no_wait:
         console.print(f"submitted {len(exe.jobs)} jobs ({', '.join(exe.job_ids[:3])}...); "
                       f"follow with: omp-bench status --results {results} --experiment {spec.experiment_name()}")

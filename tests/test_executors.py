@@ -9,6 +9,7 @@ import pytest
 
 from omp_bench.sweep import executors
 from omp_bench.core import rundir, store
+from omp_bench.sweep import launcher
 from omp_bench.sweep import sweeper as sweep
 from omp_bench.core.errors import UserError
 
@@ -104,10 +105,10 @@ def check_done(runs):
 def test_smoke_sweep_through_submitit_local_executor(tmp_path, smoke_dataset):
     spec, runs = smoke_runs(tmp_path, [0, 1], "submitit")
     exe = executors.make("slurm", workers=2, folder=tmp_path / "submitit", cluster="local", gpus=0)
-    summary = sweep.execute(runs, spec, exe)
+    summary = launcher.execute(runs, spec, exe)
     assert summary.ok and summary.count("done") == 2, summary
     check_done(runs)
-    again = sweep.execute(runs, spec, executors.make("slurm", folder=tmp_path / "submitit", cluster="local", gpus=0))
+    again = launcher.execute(runs, spec, executors.make("slurm", folder=tmp_path / "submitit", cluster="local", gpus=0))
     assert again.skipped == 2 and not again.states
 
 
@@ -119,7 +120,7 @@ def test_smoke_sweep_through_ray_on_a_local_instance(tmp_path, smoke_dataset):
         exe = executors.RayExecutor(workers=2, temp_dir=temp)
         try:
             assert exe.ray.cluster_resources()["CPU"] == 2 and exe.workers == 2
-            summary = sweep.execute(runs, spec, exe)
+            summary = launcher.execute(runs, spec, exe)
         finally:
             exe.close()
         assert not exe.ray.is_initialized()

@@ -274,3 +274,39 @@ def test_mp1_forward_and_double_backward_jvp_give_the_same_target():
     torch.testing.assert_close(out["forward"][1], out["mp1"][1], rtol=1e-4, atol=1e-5)
     torch.testing.assert_close(out["forward"][0], out["mp1"][0])
     assert (out["forward"][1] - v).norm() > 1e-2 * v.norm()  # the du/dt term is not trivially zero
+
+
+# -- a method describes itself ----------------------------------------------------------------------------------
+def test_tables_name_and_order_methods_from_the_registry(monkeypatch):
+    from omp_bench.methods.registry import MethodSpec
+
+    assert methods.table_order() == ["DP3", "Simple DP3", "FlowPolicy", "MP1", "OMP-JVP", "OMP-DDE"]
+    extra = {"late": MethodSpec("late", "baselines.mp1:MP1", "no order: comes last"),
+             "early": MethodSpec("early", "baselines.mp1:MP1", "before DP3", display="Early", table_order=5)}
+    monkeypatch.setattr(methods, "REGISTRY", {**methods.REGISTRY, **extra})
+    assert methods.table_order()[:2] == ["Early", "DP3"] and methods.table_order()[-1] == "late"
+    assert methods.display_names()["early"] == "Early"
+
+
+def test_an_objective_without_its_contract_is_refused_at_definition():
+    from omp_bench.methods.objective import Objective
+
+    with pytest.raises(TypeError, match="Settings dataclass"):
+        class NoSettings(Objective):  # noqa: F841 (defining it is the test)
+            nfe = 1
+
+            def loss(self, net, x, cond):
+                return x.sum(), {}
+
+            def sample(self, net, noise, cond):
+                return noise
+
+    class Partial(Objective):  # no sample: abstract, so it cannot be built
+        Settings = methods.get("mp1").objective_class().Settings
+        nfe = 1
+
+        def loss(self, net, x, cond):
+            return x.sum(), {}
+
+    with pytest.raises(TypeError, match="abstract"):
+        Partial(None)

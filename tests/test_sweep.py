@@ -195,19 +195,22 @@ def test_live_view_redraws_in_a_terminal_and_prints_lines_in_a_log(tmp_path):
         sweep.write_config(r)
     rundir.write_status(runs[0].dir, state="done", epoch=2, epochs=2, best_success=1.0)
     rundir.write_status(runs[1].dir, state="failed", error="boom")  # retried by this sweep: shown as queued
-    by_dir = {r.dir: (r.rel, 2) for r in runs}
-    todo = {r.dir for r in runs[1:]}
+    todo = runs[1:]
     out = io.StringIO()
-    with progress.LiveProgress("exp", by_dir, todo, Console(file=out, force_terminal=True, width=150)) as live:
-        assert [s.state for s in live.snapshot()] == ["done", "queued", "queued", "queued"]
-        rundir.write_status(runs[1].dir, state="running", epoch=1, epochs=2, last_success=0.5, error=None)
-        live.update({runs[1].dir})
+    live = progress.LiveProgress("exp", Console(file=out, force_terminal=True, width=150))
+    live.on_sweep_start(runs, todo, {})
+    assert [s.state for s in live.snapshot()] == ["done", "queued", "queued", "queued"]
+    rundir.write_status(runs[1].dir, state="running", epoch=1, epochs=2, last_success=0.5, error=None)
+    live.on_poll({runs[1].dir}, [])
+    live.on_sweep_end()
     text = out.getvalue()
     assert runs[1].rel in text and "1/2" in text and "50%" in text and "running" in text
     log = io.StringIO()
-    with progress.LiveProgress("exp", by_dir, todo, Console(file=log, force_terminal=False)) as live:
-        rundir.write_status(runs[1].dir, state="done", epoch=2, epochs=2, best_success=0.5)
-        live.update(set(), [runs[1].dir])
+    live = progress.LiveProgress("exp", Console(file=log, force_terminal=False))
+    live.on_sweep_start(runs, todo, {})
+    rundir.write_status(runs[1].dir, state="done", epoch=2, epochs=2, best_success=0.5)
+    live.on_poll(set(), [runs[1].dir])
+    live.on_sweep_end()
     assert log.getvalue().strip() == f"[1/3] done {runs[1].rel} (best 50%)"
 
 

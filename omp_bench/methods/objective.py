@@ -5,6 +5,7 @@ Every method is the same `Policy` (encoder + UNet) with one of these; objectives
 """
 from __future__ import annotations
 
+import abc
 import dataclasses
 from typing import Any, ClassVar
 
@@ -14,10 +15,23 @@ from omp_bench.core.errors import unknown
 from omp_bench.core.validation import build
 
 
-class Objective:
-    Settings: ClassVar[type]  # a pydantic dataclass of the objective's typed, bounded settings (defaults = the
-    # reference code's)
+class Objective(abc.ABC):
+    """The base of every method's objective. A concrete subclass sets `Settings` (a dataclass: a pydantic
+    dataclass of its typed, bounded settings, defaults = the reference code's) and `uses_r`, and implements `nfe`,
+    `loss` and `sample`; the checks in `__init_subclass__` refuse a subclass that does not, at import."""
+
+    Settings: ClassVar[type]
     uses_r: ClassVar[bool] = False  # whether the UNet embeds a second time (MeanFlow's r)
+
+    def __init_subclass__(cls, **kwargs):
+        super().__init_subclass__(**kwargs)
+        if any(getattr(getattr(cls, name, None), "__isabstractmethod__", False) for name in _ABSTRACT):
+            return  # an intermediate base: checked in its concrete subclasses
+        settings = getattr(cls, "Settings", None)
+        if settings is None or not dataclasses.is_dataclass(settings):
+            raise TypeError(f"objective {cls.__name__} needs a Settings dataclass, not {settings!r}")
+        if not isinstance(cls.uses_r, bool):
+            raise TypeError(f"objective {cls.__name__}: uses_r must be a bool, not {cls.uses_r!r}")
 
     def __init__(self, settings):
         self.s = settings
@@ -31,12 +45,17 @@ class Objective:
         return build(cls.Settings, overrides or {}, prefix="objective.")
 
     @property
+    @abc.abstractmethod
     def nfe(self) -> int:
         """Network evaluations per predicted action chunk."""
-        raise NotImplementedError
 
+    @abc.abstractmethod
     def loss(self, net, x: torch.Tensor, cond: torch.Tensor) -> tuple[torch.Tensor, dict[str, float]]:
-        raise NotImplementedError
+        """The training loss on a normalised action chunk x (B, T, A) given cond (B, C), and its logged terms."""
 
+    @abc.abstractmethod
     def sample(self, net, noise: torch.Tensor, cond: torch.Tensor) -> torch.Tensor:
-        raise NotImplementedError
+        """An action chunk (B, T, A), normalised, from noise of that shape."""
+
+
+_ABSTRACT = ("nfe", "loss", "sample")

@@ -1,7 +1,7 @@
 """The one Policy: DP3's point-cloud encoder + a ConditionalUnet1D, trained and sampled by an Objective.
 
 The trainer, evaluator and profilers use only this interface: compute_loss(batch), predict_action(obs), reset(),
-nfe, and save/load of weights + config. They never branch on the method.
+nfe, and `export` / `load_policy` of weights + config. They never branch on the method.
 """
 from __future__ import annotations
 
@@ -97,3 +97,30 @@ def build_policy(cfg, action_dim: int, state_dim: int, device) -> Policy:
 
     objective = methods.get(cfg.method).build(cfg.objective)
     return Policy(objective, action_dim, state_dim, cfg.horizon, cfg.network, device).to(device)
+
+
+def load_policy(export_dir: Path, device: str = "cpu") -> Policy:
+    """The policy a run exported (RUN/export: model.safetensors + config.yaml), rebuilt for any method and ready to
+    act: `from omp_bench import load_policy; policy = load_policy(run_dir / "export")`. The normalisers' statistics
+    are in the weights, and their sizes give the action and state dimensions, so no dataset is needed."""
+    from safetensors import SafetensorError
+    from safetensors.torch import load_file
+
+    from omp_bench.core import rundir
+    from omp_bench.core.config import from_dict
+    from omp_bench.core.errors import UserError
+    from omp_bench.core.store import load_yaml_safe
+
+    export_dir = Path(export_dir)
+    weights, config = export_dir / rundir.EXPORT_WEIGHTS, export_dir / rundir.CONFIG
+    for path in (weights, config):
+        if not path.exists():
+            raise UserError(f"not a policy export (no {path.name}): {export_dir}")
+    try:
+        state = load_file(str(weights))
+    except (SafetensorError, OSError) as exc:
+        raise UserError(f"corrupt {weights}: {str(exc).splitlines()[0][:200]}") from None
+    cfg = from_dict(load_yaml_safe(config))
+    policy = build_policy(cfg, state["norm.action.scale"].shape[0], state["norm.agent_pos.scale"].shape[0], device)
+    policy.load_state_dict(state)
+    return policy.eval()

@@ -111,3 +111,16 @@ def score_with_episodes(run_dir: Path, evals: list[dict], name: str = "top5") ->
 def score_run(run_dir: Path, name: str = "top5") -> float | None:
     """The named score of a run folder (a truncated last line of eval.jsonl, from a killed writer, is skipped)."""
     return score_with_episodes(run_dir, rundir.evaluations(run_dir), name)[0]
+
+
+def wilson_interval(successes: float, episodes: int, confidence: float = 0.95) -> tuple[float, float]:
+    """The Wilson score interval of a run's success rate over its episodes (scipy); a fractional count (Adroit's
+    half successes) is rounded to the nearest episode. Here, not in stats.py, because tables.py needs it and
+    stats.py builds on tables.py."""
+    from scipy.stats import binomtest
+
+    if episodes < 1:
+        raise ValueError("a Wilson interval needs at least one episode")
+    k = int(round(successes))
+    ci = binomtest(k, episodes).proportion_ci(confidence_level=confidence, method="wilson")
+    return float(ci.low), float(ci.high)

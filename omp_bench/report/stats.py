@@ -18,6 +18,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from omp_bench.report import tables
+from omp_bench.report.scoring import wilson_interval  # noqa: F401 (kept importable from here)
 from omp_bench.report.tables import RunScore
 
 METRICS = ("IQM", "Mean", "Median", "Optimality gap")
@@ -191,18 +192,6 @@ def performance_profiles(runs: list[RunScore], taus: np.ndarray, reps: int = DEF
         profiles, intervals = library.create_performance_profile(
             {k: b.scores for k, b in blocks.items()}, taus, reps=reps, confidence_interval_size=CONFIDENCE)
     return profiles, intervals, blocks
-
-
-def wilson_interval(successes: float, episodes: int, confidence: float = CONFIDENCE) -> tuple[float, float]:
-    """The Wilson score interval of a success rate (scipy); a fractional count (Adroit's half successes) is
-    rounded to the nearest episode."""
-    from scipy.stats import binomtest
-
-    if episodes < 1:
-        raise ValueError("a Wilson interval needs at least one episode")
-    k = int(round(successes))
-    ci = binomtest(k, episodes).proportion_ci(confidence_level=confidence, method="wilson")
-    return float(ci.low), float(ci.high)
 
 
 # -- rendering ------------------------------------------------------------------------------------------------

@@ -14,6 +14,7 @@ from pathlib import Path
 
 import numpy as np
 
+from omp_bench.methods import registry as methods
 from omp_bench.report import scoring
 from omp_bench.core import rundir
 from omp_bench.envs import tasks
@@ -21,9 +22,11 @@ from omp_bench.core import resources
 from omp_bench.core.errors import UserError
 from omp_bench.report.render import latex_escape, table_text
 
-METHOD_DISPLAY = {"dp3": "DP3", "simple-dp3": "Simple DP3", "flowpolicy": "FlowPolicy", "mp1": "MP1",
-                  "omp-jvp": "OMP-JVP", "omp-dde": "OMP-DDE"}
-PAPER_ROW_ORDER = ["DP", "AdaFlow", "CP", "DP3", "Simple DP3", "FlowPolicy", "MP1", "OMP-JVP", "OMP-DDE"]
+# Display names and row order come from the method registry; the paper's tables also list methods the benchmark
+# does not run, and those rows come first, as in the paper.
+METHOD_DISPLAY = methods.display_names()
+PAPER_ONLY_METHODS = ["DP", "AdaFlow", "CP"]
+PAPER_ROW_ORDER = PAPER_ONLY_METHODS + methods.table_order()
 LOSS_VARIANTS = ["full", "-L_DA", "-L_dis", "-L_dis-L_DA"]
 
 
@@ -191,8 +194,6 @@ def normalise_variant(kind: str, variant: str) -> str:
 
 
 def build_rows(kind: str, runs: list[RunScore], with_paper: bool, seeds=None) -> tuple[list[Row], list[Column]]:
-    from omp_bench.methods import registry as methods
-
     if kind not in TABLES:
         raise UserError(f"unknown table {kind!r}; allowed: {', '.join(TABLES)}")
     csv_name, variant_col, shown_variants = TABLES[kind]
@@ -268,8 +269,6 @@ def build_rows(kind: str, runs: list[RunScore], with_paper: bool, seeds=None) ->
 
 
 def _nfe_of_runs(runs: list[RunScore]) -> int:
-    from omp_bench.methods import registry as methods
-
     cfg = rundir.read_config_dict(runs[0].path)
     return methods.get(cfg["method"]).build(cfg["objective"]).nfe
 
@@ -405,8 +404,6 @@ def make_table(results: Path, kind: str = "main", fmt: str = "markdown", with_pa
 def per_task_table(results: Path, score: str = "top5", experiment: str | None = None, fmt: str = "markdown") -> str:
     """Every task (rows) x method/variant (columns): mean ± std over seeds (n seeds); a one-seed cell shows its
     run's score with the Wilson 95% interval of the episodes behind it."""
-    from omp_bench.report.stats import wilson_interval
-
     runs = collect(results, experiment, score)
     keys = sorted({(r.method, r.variant) for r in runs})
     heads = [f"{METHOD_DISPLAY.get(m, m)}{' ' + v if v else ''}" for m, v in keys]
@@ -421,7 +418,7 @@ def per_task_table(results: Path, score: str = "top5", experiment: str | None = 
         (r,) = scored
         if not r.episodes:
             return _fmt(values[0], None, 1)
-        low, high = wilson_interval(r.successes, r.episodes)
+        low, high = scoring.wilson_interval(r.successes, r.episodes)
         return f"{values[0]:.1f} [{100 * low:.0f}, {100 * high:.0f}] (n=1, {r.episodes} ep.)"
 
     task_names = sorted({r.task for r in runs})

@@ -6,7 +6,8 @@ checkpoint (train.run does that). Its outcome lands in status.json: `done`; `fai
 traceback in error.log); `stopped` after SIGINT/SIGTERM. A lock on the folder keeps two workers (say, a requeued
 Slurm job and a rerun sweep) from writing the same run.
 
-Exit codes: 0 done, 1 failed, 75 busy (another worker holds the folder), 130 stopped.
+Exit codes: 0 done, 1 failed, 75 busy (another worker holds the folder), 130 stopped. `outcome` is the one place
+that reads them (and a worker's death without one) back into the run's state.
 """
 from __future__ import annotations
 
@@ -22,6 +23,30 @@ from omp_bench.core import rundir
 from omp_bench.run import video
 
 EXIT_DONE, EXIT_FAILED, EXIT_BUSY, EXIT_STOPPED = 0, 1, 75, 130
+FINAL_STATES = ("done", "failed", "stopped")
+
+
+def describe_exit(code: int | None) -> str:
+    """A worker's end in words, for a status.json the worker itself could not write."""
+    if code is None:
+        return "the job ended without a result (its node or process died)"
+    if code < 0:
+        return f"worker killed by {signal.Signals(-code).name}"
+    return f"worker exited with code {code}"
+
+
+def outcome(run_dir: Path, code: int | None, stopping: bool = False) -> str:
+    """A run's final state once its worker ended with `code` (None: no code came back): done, failed, stopped,
+    or busy (another worker holds the folder, and this one left it alone). A worker that died without saying
+    (kill -9, out of memory) is recorded here: as failed, or as stopped when the sweep itself was stopping it."""
+    if code == EXIT_BUSY:
+        return "busy"
+    status = rundir.read_status(run_dir)
+    if status.get("state") in FINAL_STATES:
+        return status["state"]
+    state = "stopped" if stopping else "failed"
+    rundir.write_status(run_dir, state=state, error=describe_exit(code), finished=time.time())
+    return state
 
 
 class Stopped(BaseException):

@@ -199,41 +199,44 @@ def _add_queue(states: list[RunState]) -> None:
 
 
 class LiveProgress:
-    """The live table while a sweep executes: re-reads the status of the runs that are running or just ended
-    (the others cannot change), a few times a second at most. Without a terminal (a log file, CI) it prints one
-    line per ended run instead of redrawing, and a line on where the sweep stands every HEARTBEAT_S seconds."""
+    """The live table while a sweep executes: the launcher's callback (omp_bench.sweep.launcher.Callback).
+    Re-reads the status of the runs that are running or just ended (the others cannot change), a few times a
+    second at most. Without a terminal (a log file, CI) it prints one line per ended run instead of redrawing,
+    and a line on where the sweep stands every HEARTBEAT_S seconds."""
 
     HEARTBEAT_S = 60.0
 
-    def __init__(self, experiment: str, runs: dict[Path, tuple[str, int | None]], todo: set[Path],
-                 console: Console | None = None, conflicts: dict[Path, str] | None = None):
+    def __init__(self, experiment: str, console: Console | None = None):
         self.experiment = experiment
         self.console = console or Console()
-        self.runs = runs  # run_dir -> (rel, planned epochs) of every run of the sweep
-        self.todo = len(todo)  # the runs this sweep executes
-        conflicts = conflicts or {}
-        self.states = {d: read_state(d, rel, epochs, conflicts.get(d)) for d, (rel, epochs) in runs.items()}
-        for d in todo:  # a failed or stopped run about to be retried waits in the queue
-            self.states[d].state, self.states[d].error = "queued", None
+        self.runs: dict[Path, tuple[str, int | None]] = {}  # run_dir -> (rel, planned epochs), every run
+        self.states: dict[Path, RunState] = {}
+        self.todo = 0  # the runs this sweep executes
         self.live = None
         self.ended = 0
         self.last_line = time.time()
 
-    def __enter__(self) -> "LiveProgress":
+    def on_sweep_start(self, runs, todo, conflicts: dict[str, str]) -> None:
+        self.runs = {r.dir: (r.rel, r.epochs) for r in runs}
+        self.todo = len(todo)
+        self.states = {r.dir: read_state(r.dir, r.rel, r.epochs, conflicts.get(r.rel)) for r in runs}
+        for r in todo:  # a failed or stopped run about to be retried waits in the queue
+            self.states[r.dir].state, self.states[r.dir].error = "queued", None
+        self.last_line = time.time()
         if self.console.is_terminal:
             self.live = Live(self._renderable(), console=self.console, refresh_per_second=2, transient=False)
             self.live.__enter__()
-        return self
 
-    def __exit__(self, *exc) -> None:
+    def on_sweep_end(self) -> None:
         if self.live is not None:
             self.live.update(self._renderable())
-            self.live.__exit__(*exc)
+            self.live.__exit__(None, None, None)
+            self.live = None
 
     def _renderable(self) -> Group:
         return render({self.experiment: list(self.states.values())})
 
-    def update(self, active: set[Path], ended: list[Path] = ()) -> None:
+    def on_poll(self, active: set[Path], ended: list[Path] = ()) -> None:
         for d in set(active) | set(ended):
             if d in self.runs:
                 rel, epochs = self.runs[d]

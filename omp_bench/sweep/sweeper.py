@@ -2,8 +2,10 @@
 
     results/runs/<experiment>/<method>[/<variant>]/<task>/seed<k>/
 
-`plan` is cheap (no torch, no simulator: see `_template`), so `--dry-run` of the full paper sweep takes well under
-two seconds. `execute` hands the runs to an executor (omp_bench.executors), one worker process per run:
+Planning (this module) knows nothing of processes: `plan` is cheap (no torch, no simulator: see `_template`), so
+`--dry-run` of the full paper sweep takes well under two seconds, and `prepare` checks the plan against the
+folders on disk. omp_bench.sweep.launcher then hands the runs left to an executor (omp_bench.sweep.executors), one
+worker process per run, and tells a callback (the CLI's live view, omp_bench.sweep.progress) what happened:
 
 - a folder whose status is `done` with the same config hash is skipped;
 - an unfinished one (stopped, failed, killed) resumes from its latest checkpoint;
@@ -19,7 +21,6 @@ import copy
 import hashlib
 import json
 import re
-import signal
 import time
 from dataclasses import dataclass, field
 from functools import cached_property
@@ -99,7 +100,7 @@ class SweepSpec:
 
 
 @dataclass
-class Run:
+class PlannedRun:
     method: str
     variant: str  # "" without a grid
     task: str
@@ -127,7 +128,10 @@ class Run:
         return self.template.epochs  # the template has the run's family
 
 
-def plan(spec: SweepSpec) -> list[Run]:
+Run = PlannedRun  # the name before it said what it is
+
+
+def plan(spec: SweepSpec) -> list[PlannedRun]:
     """Every run of the sweep, with its resolved config and folder (nothing is written)."""
     from omp_bench.methods import registry as methods_mod
     from omp_bench.envs import tasks as tasks_mod
@@ -168,7 +172,7 @@ def plan(spec: SweepSpec) -> list[Run]:
                 for seed in seeds:
                     run_dir = rundir.RunKey(method, vname, task, seed).path(root)
                     h = config.hash_of({**as_dict, "task": task, "seed": seed})
-                    runs.append(Run(method, vname, task, seed, template, run_dir, h))
+                    runs.append(PlannedRun(method, vname, task, seed, template, run_dir, h))
     return runs
 
 
@@ -248,7 +252,7 @@ def _code_fingerprint() -> str:
 
 
 # -- what to do with each run ---------------------------------------------------------------------------------
-def action_of(run: Run) -> tuple[str, str | None]:
+def action_of(run: PlannedRun) -> tuple[str, str | None]:
     """run (a fresh folder) | resume | skip (done) | conflict (the folder holds another config), with a message."""
     try:
         conflict = rundir.different_config(run.dir, run.hash, "use another --experiment or remove the folder")
@@ -263,12 +267,12 @@ def action_of(run: Run) -> tuple[str, str | None]:
     return ("resume" if rundir.checkpoint_file(run.dir, "last").exists() else "run"), None
 
 
-def write_config(run: Run) -> None:
+def write_config(run: PlannedRun) -> None:
     """The run's config.yaml (the worker's train.run re-checks it)."""
     rundir.write_config(run.dir, run.hash, run.cfg.to_dict())
 
 
-def write_ledger(exp_dir: Path, runs: list[Run], conflicts: dict[str, str], spec: SweepSpec) -> None:
+def write_ledger(exp_dir: Path, runs: list[PlannedRun], conflicts: dict[str, str], spec: SweepSpec) -> None:
     """Add this invocation's runs to the experiment's sweep.json."""
     entries = {r.rel: {"method": r.method, "variant": r.variant, "task": r.task, "seed": r.seed,
                        "config_hash": r.hash, "epochs": r.epochs, "conflict": conflicts.get(r.rel)} for r in runs}
@@ -277,49 +281,15 @@ def write_ledger(exp_dir: Path, runs: list[Run], conflicts: dict[str, str], spec
     rundir.add_to_ledger(exp_dir, entries, invocation)
 
 
-# -- execution ------------------------------------------------------------------------------------------------
 @dataclass
-class Summary:
-    experiment: str
-    planned: int
-    skipped: int = 0
-    states: dict[str, str] = field(default_factory=dict)  # rel -> final state of the runs executed now
-    errors: dict[str, str] = field(default_factory=dict)  # rel -> error (failed and refused runs)
-    conflicts: dict[str, str] = field(default_factory=dict)
-    seconds: float = 0.0
-
-    def count(self, state: str) -> int:
-        return sum(1 for s in self.states.values() if s == state)
-
-    @property
-    def ok(self) -> bool:
-        return not self.conflicts and all(s == "done" for s in self.states.values())
+class Prepared:
+    """A plan checked against the folders on disk: what is left to run, what is done, what is refused."""
+    todo: list[PlannedRun]
+    skipped: int
+    conflicts: dict[str, str]  # rel -> why the folder is refused
 
 
-def describe_exit(code: int | None) -> str:
-    if code is None:
-        return "the job ended without a result (its node or process died)"
-    if code < 0:
-        return f"worker killed by {signal.Signals(-code).name}"
-    return f"worker exited with code {code}"
-
-
-def _finish(run: Run, code: int | None, stopping: bool = False) -> str:
-    """A run's final state once its worker ended. A worker that died without saying (kill -9, out of memory) is
-    recorded here: as failed, or as stopped when the sweep itself was stopping it."""
-    from omp_bench.run.worker import EXIT_BUSY
-
-    if code == EXIT_BUSY:
-        return "busy"
-    status = rundir.read_status(run.dir)
-    if status.get("state") in ("done", "failed", "stopped"):
-        return status["state"]
-    state = "stopped" if stopping else "failed"
-    rundir.write_status(run.dir, state=state, error=describe_exit(code), finished=time.time())
-    return state
-
-
-def prepare_datasets(runs: list[Run], console=None) -> list[Path]:
+def prepare_datasets(runs: list[PlannedRun], console=None) -> list[Path]:
     """Every dataset the runs need, made (in parallel, here) or checked once before a cluster sweep submits: its
     jobs then only read them, instead of racing to generate the same demos behind a shared-filesystem lock."""
     import os
@@ -340,63 +310,20 @@ def prepare_datasets(runs: list[Run], console=None) -> list[Path]:
                              show_progress=console is not None and console.is_terminal)
 
 
-def execute(runs: list[Run], spec: SweepSpec, executor, console=None, wait: bool = True) -> Summary:
-    """Run what is left of the plan on `executor`, showing live progress; returns what happened.
-    On KeyboardInterrupt the started runs are stopped (they record `stopped` and resume on the next call)."""
-    from omp_bench.sweep.progress import LiveProgress
-
-    t0 = time.time()
-    experiment = spec.experiment_name()
-    exp_dir = Path(spec.results) / experiment
-    summary = Summary(experiment, len(runs))
-    todo: list[Run] = []
+def prepare(runs: list[PlannedRun], spec: SweepSpec) -> Prepared:
+    """Record the plan in the experiment's ledger and write the config.yaml of every run left to do."""
+    todo, skipped, conflicts = [], 0, {}
     for run in runs:
         action, message = action_of(run)
         if action == "conflict":
-            summary.conflicts[run.rel] = message
+            conflicts[run.rel] = message
         elif action == "skip":
-            summary.skipped += 1
+            skipped += 1
         else:
             todo.append(run)
+    exp_dir = Path(spec.results) / spec.experiment_name()
     exp_dir.mkdir(parents=True, exist_ok=True)
-    write_ledger(exp_dir, runs, summary.conflicts, spec)
+    write_ledger(exp_dir, runs, conflicts, spec)
     for run in todo:
         write_config(run)
-    by_dir = {run.dir: run for run in todo}
-    progress = LiveProgress(experiment, {r.dir: (r.rel, r.epochs) for r in runs}, {r.dir for r in todo}, console,
-                            {r.dir: summary.conflicts[r.rel] for r in runs if r.rel in summary.conflicts})
-    started: set[Path] = set()
-    if todo and getattr(executor, "prepares_datasets", False):
-        prepare_datasets(todo, console)
-    try:
-        executor.submit([r.dir for r in todo])
-        if not wait:
-            return summary
-        pending = set(by_dir)
-        with progress:
-            while pending:
-                ended = executor.poll()
-                started |= executor.active()
-                for run_dir, code in ended:
-                    summary.states[by_dir[run_dir].rel] = _finish(by_dir[run_dir], code)
-                    pending.discard(run_dir)
-                progress.update(executor.active(), [d for d, _ in ended])
-                if pending:
-                    time.sleep(executor.poll_interval)
-    except KeyboardInterrupt:
-        previous = signal.signal(signal.SIGINT, signal.SIG_IGN)  # a second Ctrl-C must not orphan the workers
-        try:
-            executor.stop()
-        finally:
-            signal.signal(signal.SIGINT, previous)
-        for run_dir in started:
-            if by_dir[run_dir].rel not in summary.states:
-                summary.states[by_dir[run_dir].rel] = _finish(by_dir[run_dir], None, stopping=True)
-        raise
-    finally:
-        executor.close()
-    for run in todo:
-        if summary.states.get(run.rel) != "done":
-            summary.errors[run.rel] = rundir.read_status(run.dir).get("error") or summary.states.get(run.rel, "")
-    summary.seconds = time.time() - t0
-    return summary
+    return Prepared(todo, skipped, conflicts)

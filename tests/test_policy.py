@@ -1,0 +1,60 @@
+"""The public way back from an export: `omp_bench.load_policy(run_dir / "export")` for every registered method."""
+import subprocess
+import sys
+
+import pytest
+import torch
+
+from omp_bench.core.config import resolve
+from omp_bench.core.errors import UserError
+from omp_bench.methods import registry as methods
+from omp_bench.model.policy import build_policy
+
+
+def trained_looking_policy(method: str):
+    """A smoke-size policy with fitted normalisers and weights moved away from any fresh initialisation."""
+    cfg = resolve(method, "metaworld-reach", 0, "smoke")
+    policy = build_policy(cfg, action_dim=4, state_dim=9, device="cpu")
+    gen = torch.Generator().manual_seed(1)
+    policy.fit_normalizers(torch.rand(50, 4, generator=gen) * 2 - 1, torch.rand(50, 9, generator=gen),
+                           torch.rand(50, 32, 3, generator=gen))
+    with torch.no_grad():
+        for p in policy.parameters():
+            p.add_(0.05 * torch.randn(p.shape, generator=gen))
+    return cfg, policy.eval()
+
+
+def actions(policy, seed: int = 7) -> torch.Tensor:
+    gen = torch.Generator().manual_seed(seed)
+    to = policy.n_obs_steps
+    obs = {"point_cloud": torch.rand(2, to, 64, 3, generator=gen), "agent_pos": torch.rand(2, to, 9, generator=gen)}
+    return policy.predict_action(obs, generator=torch.Generator().manual_seed(seed))["action_pred"]
+
+
+@pytest.mark.parametrize("method", methods.names())
+def test_export_then_load_gives_the_same_actions_for_the_same_noise(tmp_path, method):
+    from omp_bench import load_policy
+
+    cfg, policy = trained_looking_policy(method)
+    policy.export(tmp_path / "export", cfg.to_dict())
+    loaded = load_policy(tmp_path / "export")
+    assert type(loaded.objective) is type(policy.objective) and loaded.nfe == policy.nfe
+    assert torch.equal(actions(loaded), actions(policy))
+    _, other = trained_looking_policy(method)  # the check can fail: other weights act otherwise
+    assert not torch.equal(actions(other), actions(policy))
+
+
+def test_loading_a_folder_that_is_not_an_export_is_a_clear_error(tmp_path):
+    from omp_bench import load_policy
+
+    with pytest.raises(UserError, match="not a policy export"):
+        load_policy(tmp_path)
+    (tmp_path / "model.safetensors").write_bytes(b"not safetensors")
+    (tmp_path / "config.yaml").write_text("method: mp1\n")
+    with pytest.raises(UserError, match="corrupt"):
+        load_policy(tmp_path)
+
+
+def test_import_omp_bench_stays_light():
+    code = "import sys, omp_bench; omp_bench.__version__; sys.exit('torch' in sys.modules)"
+    assert subprocess.run([sys.executable, "-c", code]).returncode == 0
