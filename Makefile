@@ -35,11 +35,11 @@ demo: install
 
 # Both profilers, the train-step and du/dt comparisons on small settings -> results/bench/*.md
 bench: install
-	$(BIN)/omp-bench profile-memory --methods omp-jvp,omp-dde,mp1 --task adroit-hammer --horizons 4,16 \
+	$(BIN)/omp-bench bench memory --methods omp-jvp,omp-dde,mp1 --task adroit-hammer --horizons 4,16 \
 	  --points 512,1024 --batch 16 --profile quick --out results/bench/memory.json
-	$(BIN)/omp-bench profile-latency --methods all --profile quick --calls 30 --out results/bench/latency.json
-	$(BIN)/omp-bench profile-train-step --profiles quick --batch 64 --points 256 --out results/bench/train_step.md
-	$(BIN)/omp-bench profile-derivatives --profile quick --batch 16 --points 512 --rounds 10 \
+	$(BIN)/omp-bench bench latency --methods all --profile quick --calls 30 --out results/bench/latency.json
+	$(BIN)/omp-bench bench train-step --profiles quick --batch 64 --points 256 --out results/bench/train_step.md
+	$(BIN)/omp-bench bench derivatives --profile quick --batch 16 --points 512 --rounds 10 \
 	  --out results/bench/derivatives.md
 
 test: install

@@ -62,21 +62,21 @@ class DP3(Objective):
 
     @property
     def nfe(self) -> int:
-        return self.s.inference_steps
+        return self.settings.inference_steps
 
     def loss(self, net, x, cond):
         noise = torch.randn_like(x)
-        k = torch.randint(0, self.s.num_train_timesteps, (x.shape[0],), device=x.device)
+        k = torch.randint(0, self.settings.num_train_timesteps, (x.shape[0],), device=x.device)
         x_k = self.scheduler.add_noise(x, noise, k)
         pred = net(x_k, k, cond)
-        target = x if self.s.prediction_type == "sample" else noise
+        target = x if self.settings.prediction_type == "sample" else noise
         loss = F.mse_loss(pred, target)
         return loss, {"loss": loss.item()}
 
     @torch.no_grad()
     def sample(self, net, noise, cond):
         sched = self.scheduler
-        sched.set_timesteps(self.s.inference_steps)  # per call: step() reads the count set here
+        sched.set_timesteps(self.settings.inference_steps)  # per call: step() reads the count set here
         # add_noise moves alphas_cumprod to the training device; sampling may run elsewhere (CPU evaluation)
         sched.alphas_cumprod = sched.alphas_cumprod.to(noise.device)
         z = noise

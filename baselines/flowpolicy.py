@@ -38,19 +38,19 @@ class FlowPolicy(Objective):
 
     @property
     def nfe(self) -> int:
-        return self.s.inference_steps
+        return self.settings.inference_steps
 
     def v(self, net, x, t, cond):
-        return net(x, t * self.s.time_scale, cond)
+        return net(x, t * self.settings.time_scale, cond)
 
     def segment_ends(self, t: torch.Tensor) -> torch.Tensor:
         """End of the segment holding t: segments[clamp(searchsorted(linspace(0, 1, K + 1), t), min=1)]; with
         side='left' a t on a segment end belongs to the segment it closes."""
-        segments = torch.linspace(0.0, 1.0, self.s.num_segments + 1, device=t.device)
+        segments = torch.linspace(0.0, 1.0, self.settings.num_segments + 1, device=t.device)
         return segments[torch.searchsorted(segments, t, side="left").clamp(min=1)]
 
     def loss(self, net, x, cond):
-        s = self.s
+        s = self.settings
         b = x.shape[0]
         view = (-1,) + (1,) * (x.dim() - 1)
         noise = torch.randn_like(x)
@@ -90,9 +90,9 @@ class FlowPolicy(Objective):
     @torch.no_grad()
     def sample(self, net, noise, cond):
         """Euler steps on t_i = eps + i (1 - eps) / N with dt = 1 / N (FlowPolicy's sampler, sigma 0)."""
-        n = self.s.inference_steps
+        n = self.settings.inference_steps
         z = noise
         for i in range(n):
-            t = torch.full((z.shape[0],), i / n * (1.0 - self.s.eps) + self.s.eps, device=z.device)
+            t = torch.full((z.shape[0],), i / n * (1.0 - self.settings.eps) + self.settings.eps, device=z.device)
             z = z + self.v(net, z, t, cond) / n
         return z

@@ -25,6 +25,9 @@ prelim_app = typer.Typer(no_args_is_help=True, help="The paper's preliminary exp
 app.add_typer(prelim_app, name="prelim")
 experts_app = typer.Typer(no_args_is_help=True, help="Install and measure the expert policies.")
 app.add_typer(experts_app, name="experts")
+bench_app = typer.Typer(no_args_is_help=True, help="Performance: training memory, inference latency, training-step "
+                        "time, derivative forms (docs/results.md).")
+app.add_typer(bench_app, name="bench")
 console = Console()
 RESULTS = rundir.DEFAULT_RESULTS
 
@@ -58,7 +61,7 @@ def train(method: str = typer.Option(..., help="Method name (omp-bench list meth
     from omp_bench.run import train as train_mod
 
     console.print(f"run folder [bold]{run_dir}[/]  config {cfg.config_hash()}  epochs {cfg.epochs}")
-    status = train_mod.run(cfg, run_dir, show_progress=not quiet)
+    status = train_mod.train_run(cfg, run_dir, show_progress=not quiet)
     evals = rundir.evaluations(run_dir)
     _print_curve(evals)
     console.print(f"done: best success {status.get('best_success', 0):.0%} over {len(evals)} evaluations "
@@ -157,7 +160,7 @@ def _ints(value: str) -> list[int]:
         raise UserError(f"expected a comma-separated list of integers, got {value!r}") from None
 
 
-@app.command("profile-memory")
+@bench_app.command("memory")
 def profile_memory(methods_: str = typer.Option("omp-jvp,omp-dde,mp1", "--methods", help="Methods, or 'all'."),
                    task: str = typer.Option("adroit-hammer", help="Task whose action/state sizes are used."),
                    horizons: str = typer.Option("4,16", help="Prediction horizons."),
@@ -212,7 +215,7 @@ def profile_memory(methods_: str = typer.Option("omp-jvp,omp-dde,mp1", "--method
     console.print(f"wrote {out} and {out.with_suffix('.md')}")
 
 
-@app.command("profile-latency")
+@bench_app.command("latency")
 def profile_latency(methods_: str = typer.Option("all", "--methods", help="Methods, or 'all'."),
                     task: str = typer.Option("metaworld-reach", help="Task whose sizes are used."),
                     profile: str = typer.Option("paper", help="Profile whose network is measured."),
@@ -247,7 +250,7 @@ def profile_latency(methods_: str = typer.Option("all", "--methods", help="Metho
     print(md)
 
 
-@app.command("profile-train-step")
+@bench_app.command("train-step")
 def profile_train_step(method: str = typer.Option("omp-dde", help="Method."),
                        profiles: str = typer.Option("paper,quick", help="Profiles whose networks are timed."),
                        batch: int = typer.Option(128, min=1, help="Batch size."),
@@ -281,7 +284,7 @@ def profile_train_step(method: str = typer.Option("omp-dde", help="Method."),
     print(md)
 
 
-@app.command("profile-derivatives")
+@bench_app.command("derivatives")
 def profile_derivatives(task: str = typer.Option("adroit-hammer", help="Task whose action/state sizes are used."),
                         profile: str = typer.Option("paper", help="Profile whose network is timed."),
                         batch: int = typer.Option(16, help="Batch size."),
@@ -311,6 +314,12 @@ def profile_derivatives(task: str = typer.Option("adroit-hammer", help="Task who
     md = profiling.markdown(head, [asdict(r) for r in rows], interleaved.COLUMNS)
     atomic_write_text(out, md)
     print(md)
+
+
+# the names before `bench` (the word "profile" now means the protocol profile only); hidden, still working
+for _old, _command in {"profile-memory": profile_memory, "profile-latency": profile_latency,
+                       "profile-train-step": profile_train_step, "profile-derivatives": profile_derivatives}.items():
+    app.command(_old, hidden=True)(_command)
 
 
 @app.command()
@@ -721,7 +730,7 @@ def _wide() -> Console:
     return console if console.is_terminal else Console(width=max(console.width, 140))
 
 
-@app.command("eval")
+@app.command("reeval")
 def eval_cmd(run: Path = typer.Option(..., "--run", help="Run folder."),
              episodes: int = typer.Option(100, min=1, help="Fresh seeded episodes."),
              checkpoint: str = typer.Option("best", help="best (the best training evaluation), last, or top5 (each "
@@ -750,6 +759,9 @@ def eval_cmd(run: Path = typer.Option(..., "--run", help="Run folder."),
                       f"{where}", highlight=False)
     if video:
         console.print(f"videos: {run}/reeval-{checkpoint}*-seed*.mp4 ({video} per checkpoint)", highlight=False)
+
+
+app.command("eval", hidden=True)(eval_cmd)  # its name before it matched its module and its reeval-*.json
 
 
 def main() -> None:

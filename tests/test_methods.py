@@ -267,7 +267,7 @@ def test_mp1_forward_and_double_backward_jvp_give_the_same_target():
     out = {}
     for mode in ("forward", "mp1"):
         obj = spec.build(spec.objective_settings({"jvp_mode": mode}))
-        assert obj.s.guidance_w == 2.0  # the registered MP1 target (v_hat), not pure MeanFlow
+        assert obj.settings.guidance_w == 2.0  # the registered MP1 target (v_hat), not pure MeanFlow
         u, target, feats = obj.target(net, z, r, t, cond, v)
         assert u.requires_grad and not target.requires_grad and feats
         out[mode] = (u, target)

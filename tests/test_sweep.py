@@ -352,7 +352,7 @@ def test_reevaluation_of_best_and_last_checkpoints_on_fresh_seeds(tmp_path, smok
     cfg = config.resolve("mp1", "metaworld-drawer-close", 3, "smoke",
                          {"train": {"epochs": 2}, "eval": {"episodes": 1}})
     run_dir = tmp_path / "run"
-    train.run(cfg, run_dir, show_progress=False)
+    train.train_run(cfg, run_dir, show_progress=False)
     trained_seeds = {s for r in store.read_jsonl(run_dir / "eval.jsonl") for s in r["seeds"]}
     res = cli("eval", "--run", str(run_dir), "--episodes", "2", "--checkpoint", "last")
     assert res.returncode == 0, res.stderr

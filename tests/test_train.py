@@ -23,13 +23,13 @@ def test_run_stopped_after_first_evaluation_resumes_without_repeating_or_losing(
             raise Stop
 
     with pytest.raises(Stop):
-        train.run(cfg, run_dir, show_progress=False, on_event=stop_after_first_eval)
+        train.train_run(cfg, run_dir, show_progress=False, on_event=stop_after_first_eval)
     evals = store.read_jsonl(run_dir / "eval.jsonl")
     assert [r["epoch"] for r in evals] == [0, 1]
     assert rundir.read_status(run_dir)["state"] == "running"
 
     resumed = []
-    status = train.run(cfg, run_dir, show_progress=False, on_event=lambda kind, **kw: resumed.append((kind, kw)))
+    status = train.train_run(cfg, run_dir, show_progress=False, on_event=lambda kind, **kw: resumed.append((kind, kw)))
     assert ("resume", {"epoch": 1}) in resumed
     evals = store.read_jsonl(run_dir / "eval.jsonl")
     assert [r["epoch"] for r in evals] == [0, 1, 2, 3]
@@ -49,9 +49,9 @@ def test_a_line_written_after_the_last_checkpoint_is_dropped_on_resume(tmp_path,
             raise Stop
 
     with pytest.raises(Stop):
-        train.run(cfg, run_dir, show_progress=False, on_event=stop)
+        train.train_run(cfg, run_dir, show_progress=False, on_event=stop)
     store.append_jsonl(run_dir / "eval.jsonl", {"epoch": 2, "step": 10, "success_rate": 0.0})  # orphan line
-    train.run(cfg, run_dir, show_progress=False)
+    train.train_run(cfg, run_dir, show_progress=False)
     assert [r["epoch"] for r in store.read_jsonl(run_dir / "eval.jsonl")] == [0, 1, 2]
 
 

@@ -11,7 +11,7 @@
         checkpoints/top/     epoch<e>.pt: the EMA policies of the train.keep_top_k best evaluations
         videos/              epoch<e>-seed<s>.mp4: rollouts of training evaluations (eval.video_episodes)
         export/              model.safetensors + config.yaml: the final EMA policy, loadable without the run
-        reeval-<ckpt>.json   a fixed checkpoint re-evaluated on fresh seeds (`omp-bench eval`); top5: each of the
+        reeval-<ckpt>.json   a fixed checkpoint re-evaluated on fresh seeds (`omp-bench reeval`); top5: each of the
                              top-5 checkpoints, and reeval-<ckpt>-seed<s>.mp4 beside it with --video
         error.log            the traceback of a failed run
         tensorboard/         scalars, when the worker ran with --tensorboard
@@ -37,7 +37,7 @@ ENVIRONMENT = "environment.json"
 EVAL_LOG = "eval.jsonl"
 TRAIN_LOG = "train.jsonl"
 CHECKPOINTS = "checkpoints"
-CHECKPOINT_FILES = {"best": "best.pt", "last": "latest.pt"}  # the names `omp-bench eval --checkpoint` takes
+CHECKPOINT_FILES = {"best": "best.pt", "last": "latest.pt"}  # the names `omp-bench reeval --checkpoint` takes
 TOP = "top"  # checkpoints/top/: the top-k evaluations' EMA policies
 VIDEOS = "videos"
 EXPORT = "export"

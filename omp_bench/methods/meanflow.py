@@ -53,32 +53,32 @@ class MeanFlow(Objective):
 
     @property
     def nfe(self) -> int:
-        return self.s.sample_steps
+        return self.settings.sample_steps
 
     # -- pieces ------------------------------------------------------------------------------------------------
     def u(self, net, z, r, t, cond, return_features=False):
         """u(z, r, t | cond); t and r are (B,) and scaled before the embedding."""
-        k = self.s.time_scale
+        k = self.settings.time_scale
         return net(z, t * k, cond, r=r * k, return_features=return_features)
 
     def sample_times(self, batch: int, device) -> tuple[torch.Tensor, torch.Tensor]:
-        s = torch.sigmoid(torch.randn(batch, 2, device=device) * self.s.time_sigma + self.s.time_mu)
+        s = torch.sigmoid(torch.randn(batch, 2, device=device) * self.settings.time_sigma + self.settings.time_mu)
         t, r = s.max(dim=1).values, s.min(dim=1).values
-        r = torch.where(torch.rand(batch, device=device) < self.s.flow_ratio, t, r)
+        r = torch.where(torch.rand(batch, device=device) < self.settings.flow_ratio, t, r)
         return t, r
 
     def dudt(self, net, z, r, t, cond, tangent):
         """Total derivative of u along (dz, dr, dt) = (tangent, 0, 1), without a graph (it enters a detached
         target). JVP: forward mode; DDE: central difference of step epsilon, clamped to [0, 1]."""
         cond = cond.detach()
-        if self.s.derivative == "jvp":
+        if self.settings.derivative == "jvp":
             def fn(z_, r_, t_):
                 return self.u(net, z_, r_, t_, cond)
 
             with torch.no_grad():
                 _, d = torch.func.jvp(fn, (z, r, t), (tangent, torch.zeros_like(r), torch.ones_like(t)))
             return d
-        eps = self.s.epsilon
+        eps = self.settings.epsilon
         with torch.no_grad():
             t_hi, t_lo = (t + eps).clamp(max=1.0), (t - eps).clamp(min=0.0)
             view = (-1,) + (1,) * (z.dim() - 1)
@@ -90,14 +90,14 @@ class MeanFlow(Objective):
         """The detached regression target u_tgt = v_hat - (t - r) du/dt, plus u itself (with gradient) and the
         features of the gradient-carrying pass (for the dispersive loss)."""
         view = (-1,) + (1,) * (z.dim() - 1)
-        if self.s.guidance_w != 1.0:
+        if self.settings.guidance_w != 1.0:
             with torch.no_grad():
                 u_tt = self.u(net, z, t, t, cond.detach())
-            v_hat = self.s.guidance_w * v + (1.0 - self.s.guidance_w) * u_tt
+            v_hat = self.settings.guidance_w * v + (1.0 - self.settings.guidance_w) * u_tt
         else:
             v_hat = v
         h = (t - r).clamp(0.0, 1.0).view(view)
-        if self.s.derivative == "jvp" and self.s.jvp_mode == "mp1":
+        if self.settings.derivative == "jvp" and self.settings.jvp_mode == "mp1":
             # MP1's code: double-backward JVP whose primal output is the u that is trained (its graph is kept).
             captured = {}
 
@@ -109,7 +109,7 @@ class MeanFlow(Objective):
             u, d = torch.autograd.functional.jvp(fn, (z, r, t), (v_hat, torch.zeros_like(r), torch.ones_like(t)),
                                                  create_graph=True)
             return u, (v_hat - h * d).detach(), captured["features"]
-        tangent = v_hat if self.s.dde_tangent == "v_hat" or self.s.derivative == "jvp" else v
+        tangent = v_hat if self.settings.dde_tangent == "v_hat" or self.settings.derivative == "jvp" else v
         moving = (t > r)
         d = torch.zeros_like(z)
         if moving.any():  # samples with r = t have (t - r) = 0: their derivative is never used
@@ -120,7 +120,7 @@ class MeanFlow(Objective):
 
     # -- objective ---------------------------------------------------------------------------------------------
     def loss(self, net, x, cond):
-        s = self.s
+        s = self.settings
         e = torch.randn_like(x)
         t, r = self.sample_times(x.shape[0], x.device)
         view = (-1,) + (1,) * (x.dim() - 1)
@@ -145,7 +145,7 @@ class MeanFlow(Objective):
     def sample(self, net, noise, cond):
         """k-step average-velocity sampler on linspace(1, 0, k + 1); k = 1 is x = e - u(e, 0, 1)."""
         z = noise
-        times = torch.linspace(1.0, 0.0, self.s.sample_steps + 1, device=noise.device)
+        times = torch.linspace(1.0, 0.0, self.settings.sample_steps + 1, device=noise.device)
         for t_, r_ in zip(times[:-1], times[1:]):
             t = t_.expand(z.shape[0])
             r = r_.expand(z.shape[0])

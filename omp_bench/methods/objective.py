@@ -34,10 +34,16 @@ class Objective(abc.ABC):
             raise TypeError(f"objective {cls.__name__}: uses_r must be a bool, not {cls.uses_r!r}")
 
     def __init__(self, settings):
-        self.s = settings
+        self.settings = settings  # an instance of Settings
+
+    @property
+    def s(self):
+        """The name `settings` had before; kept so that code written against it still runs."""
+        return self.settings
 
     @classmethod
-    def settings(cls, overrides: dict[str, Any] | None = None):
+    def make_settings(cls, overrides: dict[str, Any] | None = None):
+        """A validated Settings from overrides of its defaults (an unknown key is refused, naming the allowed)."""
         names = {f.name for f in dataclasses.fields(cls.Settings)}
         for key in overrides or {}:
             if key not in names:

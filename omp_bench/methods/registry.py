@@ -36,11 +36,11 @@ class MethodSpec:
     def objective_settings(self, overrides: dict[str, Any]) -> dict[str, Any]:
         """The method's full objective settings (validated; unknown keys refused with the allowed ones named)."""
         merged = {**self.objective_defaults, **(overrides or {})}
-        return dataclasses.asdict(self.objective_class().settings(merged))
+        return dataclasses.asdict(self.objective_class().make_settings(merged))
 
     def build(self, settings: dict[str, Any]):
         cls = self.objective_class()
-        return cls(cls.settings(settings))
+        return cls(cls.make_settings(settings))
 
     @property
     def nfe(self) -> int:

@@ -56,7 +56,7 @@ def speed_success(results: Path, latency_json: Path, out: Path, experiment: str 
     import re
 
     if not Path(latency_json).exists():
-        raise UserError(f"missing file: {latency_json}; run `omp-bench profile-latency` first")
+        raise UserError(f"missing file: {latency_json}; run `omp-bench bench latency` first")
     lat = json.loads(Path(latency_json).read_text())
     hz = {r["method"]: r["chunk_hz"] for r in lat["rows"]}
     runs = tables.collect(results, experiment, score)

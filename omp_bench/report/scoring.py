@@ -7,7 +7,7 @@ Scores (success rates in [0, 1]):
 - ``last``: the final evaluation's success rate.
 - ``last-K``: the mean of the last K evaluations (all of them when fewer).
 - ``top5-reeval``: the mean success of the run's top-5 checkpoints, each re-evaluated on fresh seeds
-  (`omp-bench eval --checkpoint top5`, RUN/reeval-top5.json): the top-5 without selecting on the very sample
+  (`omp-bench reeval --checkpoint top5`, RUN/reeval-top5.json): the top-5 without selecting on the very sample
   that is scored. A run not yet re-evaluated has no score.
 
 The log is ordered by epoch and, should an epoch appear twice (a log edited by hand, or copied together from two

@@ -434,7 +434,7 @@ def memory_table(path: Path, fmt: str = "markdown") -> str:
     import json
 
     if not Path(path).exists():
-        raise UserError(f"missing file: {path}; run `omp-bench profile-memory` first")
+        raise UserError(f"missing file: {path}; run `omp-bench bench memory` first")
     data = json.loads(Path(path).read_text())
     head = data["header"]
     key = "peak_allocated_mb" if data["rows"] and data["rows"][0].get("peak_allocated_mb") is not None \

@@ -1,4 +1,4 @@
-"""Re-evaluation of one fixed checkpoint on fresh seeds: `omp-bench eval --run DIR --episodes 100`.
+"""Re-evaluation of one fixed checkpoint on fresh seeds: `omp-bench reeval --run DIR --episodes 100`.
 
 The paper's top-5 score picks the best of many 20-episode evaluations on the same seeds, which is optimistic. This
 evaluates one checkpoint chosen in advance (`best`: the EMA model of the best training evaluation; `last`: the

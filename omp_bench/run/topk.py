@@ -1,5 +1,5 @@
 """The top-k checkpoints of a run (`train.keep_top_k`): the EMA policy of each of its k best evaluations, so the
-top-k score can be re-measured on fresh seeds (`omp-bench eval --checkpoint top5`) instead of being read off the
+top-k score can be re-measured on fresh seeds (`omp-bench reeval --checkpoint top5`) instead of being read off the
 very samples it was selected on.
 
 Ranking: evaluation success, then the later epoch on ties. The files are the state (checkpoints/top/epoch<e>.pt,

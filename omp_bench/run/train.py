@@ -55,7 +55,7 @@ def seed_everything(seed: int) -> torch.Generator:
     return torch.Generator().manual_seed(seed)
 
 
-def run(cfg: RunConfig, run_dir: Path, show_progress: bool = True, on_event=None) -> dict:
+def train_run(cfg: RunConfig, run_dir: Path, show_progress: bool = True, on_event=None) -> dict:
     """Train one run to completion (resuming if its folder has a checkpoint). Returns the final status; a run
     that raises is recorded as `failed` with its error (a non-finite step: its step and loss terms) before the
     exception goes on, and its last good checkpoint stays as it was."""
@@ -172,6 +172,9 @@ def _train(cfg: RunConfig, run_dir: Path, device: str, show_progress: bool, on_e
     ema.sync(policy).export(rundir.export_dir(run_dir), cfg.to_dict())
     rundir.write_status(run_dir, state="done", epoch=epoch, epochs=epochs, best_success=best)
     return rundir.read_status(run_dir)
+
+
+run = train_run  # the name before it said which of the eight things called "run" it is
 
 
 def _to(batch: dict, device) -> dict:

@@ -2,7 +2,7 @@
 belongs to (a yellow border on the first step of each chunk, where the policy was queried) and success drawn on
 the frame; written as MP4 with imageio + imageio-ffmpeg (which ships its own ffmpeg), atomically.
 
-Rendering colour costs 22-60 ms a frame on a CPU, so videos are opt-in: `omp-bench eval --video K` and
+Rendering colour costs 22-60 ms a frame on a CPU, so videos are opt-in: `omp-bench reeval --video K` and
 `eval.video_episodes` for the training evaluations."""
 from __future__ import annotations
 

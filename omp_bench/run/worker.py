@@ -2,7 +2,7 @@
 
 The resolved config is read from RUN_DIR/config.yaml (written by the sweep), so a worker needs nothing but the
 folder: the same entry point serves the local pool, a Slurm job and a Ray task. The run resumes from its latest
-checkpoint (train.run does that). Its outcome lands in status.json: `done`; `failed` with the error (and the
+checkpoint (train_run does that). Its outcome lands in status.json: `done`; `failed` with the error (and the
 traceback in error.log); `stopped` after SIGINT/SIGTERM. A lock on the folder keeps two workers (say, a requeued
 Slurm job and a rerun sweep) from writing the same run.
 
@@ -77,7 +77,7 @@ def egl_device_from_cuda() -> None:
 
 
 class TensorBoardEvents:
-    """train.run's events -> TensorBoard scalars (loss per epoch, success per evaluation) in RUN_DIR/tensorboard."""
+    """train_run's events -> TensorBoard scalars (loss per epoch, success per evaluation) in RUN_DIR/tensorboard."""
 
     def __init__(self, run_dir: Path):
         require_tensorboard()
@@ -144,12 +144,12 @@ def run_job(run_dir: str | Path, tensorboard: bool = False) -> int:
                             **scheduler_fields())
         import torch
 
-        torch.set_num_threads(1)  # train.run then applies train.threads (1 unless a config asks for more)
+        torch.set_num_threads(1)  # train_run then applies train.threads (1 unless a config asks for more)
         from omp_bench.run import train
 
         cfg = rundir.read_config(run_dir)
         events = TensorBoardEvents(run_dir) if tensorboard else None
-        train.run(cfg, run_dir, show_progress=True, on_event=events)  # plain lines in a log: no terminal here
+        train.train_run(cfg, run_dir, show_progress=True, on_event=events)  # plain lines in a log: no terminal here
         return EXIT_DONE
     except (Stopped, KeyboardInterrupt) as exc:
         rundir.write_status(run_dir, state="stopped", error=f"stopped by {exc or 'SIGINT'}", finished=time.time())

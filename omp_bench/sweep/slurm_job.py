@@ -1,7 +1,7 @@
 """The callable a Slurm job array runs (imported only with `--executor slurm`, since it needs submitit).
 
 A Checkpointable: when Slurm preempts the job or its time limit comes, submitit requeues the same call, and the
-run resumes from its latest checkpoint (train.run does that), so long runs fit short partitions. An external
+run resumes from its latest checkpoint (train_run does that), so long runs fit short partitions. An external
 `scontrol requeue` (or a preemption without a signal) kills the job instead; the requeued call resumes the same
 way, from the checkpoint the run last wrote.
 """

@@ -268,7 +268,7 @@ def action_of(run: PlannedRun) -> tuple[str, str | None]:
 
 
 def write_config(run: PlannedRun) -> None:
-    """The run's config.yaml (the worker's train.run re-checks it)."""
+    """The run's config.yaml (the worker's train_run re-checks it)."""
     rundir.write_config(run.dir, run.hash, run.cfg.to_dict())
 
 
