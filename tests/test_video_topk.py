@@ -85,7 +85,7 @@ def test_top5_checkpoints_reevaluated_on_fresh_seeds_and_scored(tmp_path, smoke_
 
     cfg = smoke_cfg(smoke_dataset, seed=1, train={"epochs": 5, "eval_every": 1, "keep_top_k": 5})
     run_dir = tmp_path / "exp" / "omp-dde" / "metaworld-drawer-close" / "seed1"
-    train.run(cfg, run_dir, show_progress=False)
+    train.train_run(cfg, run_dir, show_progress=False)
     evals = rundir.evaluations(run_dir)
     assert len(evals) == 6 and len(rundir.top_checkpoints(run_dir)) == 5
     assert set(rundir.top_checkpoints(run_dir)) == {e for _, e in topk.ranked(run_dir)}
