@@ -1,6 +1,7 @@
 """Rollout videos from a real rendered episode, read back from the MP4; the top-k checkpoints of a real (smoke)
 run, kept by success with ties to the later epoch, re-evaluated on fresh seeds and scored as top5-reeval."""
 import json
+from pathlib import Path
 
 import imageio.v3 as iio
 import numpy as np
@@ -83,11 +84,16 @@ def test_top5_checkpoints_reevaluated_on_fresh_seeds_and_scored(tmp_path, smoke_
     from omp_bench.report import scoring
     from omp_bench.run import train
 
-    cfg = smoke_cfg(smoke_dataset, seed=1, train={"epochs": 5, "eval_every": 1, "keep_top_k": 5})
+    cfg = smoke_cfg(smoke_dataset, seed=1, train={"epochs": 5, "eval_every": 1, "keep_top_k": 5},
+                    eval={"video_episodes": 1})
     run_dir = tmp_path / "exp" / "omp-dde" / "metaworld-drawer-close" / "seed1"
     train.train_run(cfg, run_dir, show_progress=False)
     evals = rundir.evaluations(run_dir)
     assert len(evals) == 6 and len(rundir.top_checkpoints(run_dir)) == 5
+    # eval.video_episodes=1: each training evaluation's first episode, named by epoch and seed, listed in its line
+    assert [r["videos"] for r in evals] == [[str(rundir.eval_video_file(run_dir, e, r["seeds"][0]))]
+                                            for e, r in zip(range(6), evals)]
+    assert all(Path(r["videos"][0]).exists() for r in evals)
     assert set(rundir.top_checkpoints(run_dir)) == {e for _, e in topk.ranked(run_dir)}
     runner = CliRunner()
     res = runner.invoke(app, ["eval", "--run", str(run_dir), "--episodes", "2", "--checkpoint", "top5",
