@@ -660,8 +660,7 @@ def run_sweep(suite: Optional[str] = typer.Option(None, help="Task suite (omp-be
                            profile=profile, grid=grid, overrides=config.parse_set(set_), results=results,
                            experiment=experiment)
     runs = sweep.plan(spec)
-    if executor == "local":  # elsewhere the runs' machines, not this one, must have the device
-        sweep.check_devices(runs)
+    sweep.check_inputs(runs, local=executor == "local")  # elsewhere the runs' machines must have the device
     actions = {r.rel: sweep.action_of(r) for r in runs}
     n = {a: sum(1 for x, _ in actions.values() if x == a) for a in ("run", "resume", "skip", "conflict")}
     line = (f"{len(runs)} runs in {results / spec.experiment_name()}: {n['run']} to run, {n['resume']} to resume, "

@@ -11,6 +11,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from omp_bench.data.zarr_io import write_dataset
+
 ROOT = Path(__file__).resolve().parents[1]
 MAX_LINES = 8  # our own errors are one line per bad value; click's usage errors take a few lines with their box
 
@@ -34,6 +36,8 @@ CASES = [
     (TRAIN + ["--device", "cuda:99"], "'cuda:99'"),  # no machine has it: CUDA missing, or too few devices
     (TRAIN + ["--out", "afile/run"], "afile is a file"),
     (TRAIN + ["--dataset", "missing.zarr"], "missing dataset"),
+    (TRAIN + ["--dataset", "nan.zarr"], "data/action has NaN or inf in 2 of 30 rows (first: 3, 17)"),
+    (TRAIN + ["--dataset", "adir"], "corrupt dataset adir"),
     (["train", "--method", "nope", "--task", "metaworld-reach"], "unknown method 'nope'"),
     (["train", "--method", "mp1", "--task", "metaworld-nope"], "unknown task 'metaworld-nope'"),
     (["train", "--method", "mp1", "--task", "metaworld-reach", "--profile", "nope"], "unknown profile 'nope'"),
@@ -47,6 +51,7 @@ CASES = [
     (RUN + ["--results", "afile"], "afile is a file"),
     (RUN + ["--set", "train.device=cuda:99"], "'cuda:99'"),
     (RUN + ["--set", "objective.flow_ratio=2"], "objective.flow_ratio=2: must be <= 1"),
+    (RUN + ["--set", "data.dataset=nan.zarr"], "data/action has NaN or inf"),
     (RUN[:-1] + ["--no-wait"], "--no-wait applies to --executor slurm only"),
     (["run", "--suite", "nope", "--methods", "mp1", "--dry-run"], "unknown suite 'nope'"),
     (["run", "--tasks", "metaworld-reach", "--methods", "nope", "--dry-run"], "unknown method 'nope'"),
@@ -106,6 +111,11 @@ def workdir(tmp_path):
     """A fresh folder holding a file and a folder, for the options that need the other kind."""
     (tmp_path / "afile").write_text("not a folder\n")
     (tmp_path / "adir").mkdir()
+    rng = np.random.default_rng(0)
+    arrays = {"point_cloud": rng.normal(size=(30, 256, 6)), "state": rng.normal(size=(30, 39)),
+              "action": rng.normal(size=(30, 4))}
+    arrays["action"][[3, 17]] = np.nan  # the dataset a broken converter writes: refused on open
+    write_dataset(tmp_path / "nan.zarr", {k: v.astype(np.float32) for k, v in arrays.items()}, np.array([10, 30]))
     return tmp_path
 
 

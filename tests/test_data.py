@@ -74,3 +74,62 @@ def test_missing_and_corrupt_datasets_give_one_line_errors(tmp_path):
                                            "state": np.zeros((5, 2), np.float32)}, np.array([5]))
     with pytest.raises(UserError, match="missing action"):
         read_dataset(tmp_path / "short.zarr")
+
+
+def _arrays(rows=30, points=16):
+    rng = np.random.default_rng(0)
+    return {"point_cloud": rng.normal(size=(rows, points, 6)).astype(np.float32),
+            "state": rng.normal(size=(rows, 4)).astype(np.float32),
+            "action": rng.normal(size=(rows, 4)).astype(np.float32)}
+
+
+def _nan_actions(a):
+    a["action"][[3, 17]] = np.nan
+
+
+def _inf_point(a):
+    a["point_cloud"][5, 2, 1] = np.inf
+
+
+def _four_channels(a):
+    a["point_cloud"] = a["point_cloud"][..., :4]
+
+
+def _state_rank_3(a):
+    a["state"] = a["state"][..., None]
+
+
+def _one_state_row_short(a):
+    a["state"] = a["state"][:29]
+
+
+@pytest.mark.parametrize("spoil, ends, message", [
+    (_nan_actions, [10, 30], "data/action has NaN or inf in 2 of 30 rows (first: 3, 17)"),
+    (_inf_point, [10, 30], "data/point_cloud has NaN or inf in 1 of 30 rows (first: 5)"),
+    (_four_channels, [10, 30], "data/point_cloud has shape (30, 16, 4); expected (rows, points, 3 or 6)"),
+    (_state_rank_3, [10, 30], "data/state has shape (30, 4, 1); expected (rows, state dim)"),
+    (_one_state_row_short, [10, 30], "different row counts: data/point_cloud 30, data/state 29, data/action 30"),
+    (None, [20, 10, 30], "meta/episode_ends must increase from above 0: episode_ends[1]=10 after 20"),
+    (None, [0, 30], "meta/episode_ends must increase from above 0: episode_ends[0]=0 after 0"),
+    (None, [10, 25], "meta/episode_ends ends at row 25, but the arrays have 30 rows"),
+])
+def test_a_dataset_is_validated_on_open_naming_the_array_and_the_rows(tmp_path, spoil, ends, message):
+    arrays = _arrays()
+    if spoil:
+        spoil(arrays)
+    write_dataset(tmp_path / "d.zarr", arrays, np.array(ends))
+    with pytest.raises(UserError) as exc:
+        read_dataset(tmp_path / "d.zarr")
+    assert str(exc.value).startswith(f"corrupt dataset {tmp_path / 'd.zarr'}: ") and message in str(exc.value)
+    assert len(str(exc.value).splitlines()) == 1
+
+
+def test_train_points_beyond_a_given_datasets_clouds_are_refused_before_a_run_folder_is_made(tmp_path):
+    from omp_bench.core import preflight
+    from omp_bench.core.config import resolve
+
+    write_dataset(tmp_path / "d.zarr", _arrays(points=16), np.array([10, 30]))
+    cfg = resolve("mp1", "metaworld-reach", 0, "smoke", {"data": {"dataset": str(tmp_path / "d.zarr")}})
+    with pytest.raises(UserError, match="train.train_points=128 must be <= the 16 points per cloud"):
+        preflight.run_inputs(cfg, tmp_path / "run")
+    assert not (tmp_path / "run").exists()

@@ -75,6 +75,18 @@ def run_inputs(cfg, run_dir: Path) -> str:
     the device, the dataset. Returns the torch device."""
     folder_path(run_dir, "run folder")
     resolved = device(cfg.train.device, "train.device")
-    if cfg.data.dataset is not None and not Path(cfg.data.dataset).exists():
-        raise UserError(f"missing dataset: data.dataset={cfg.data.dataset}")
+    if cfg.data.dataset is not None:
+        dataset(Path(cfg.data.dataset).expanduser(), cfg.train.train_points)
     return resolved
+
+
+def dataset(path: Path, train_points: int | None = None) -> None:
+    """A dataset given by the user (--dataset, data.dataset) holds the reference layout with finite values
+    (zarr_io's checks), and clouds of at least train.train_points points."""
+    from omp_bench.data.zarr_io import read_dataset
+
+    arrays, _ = read_dataset(path, keys=("point_cloud", "state", "action"))
+    stored = arrays["point_cloud"].shape[1]
+    if train_points is not None and train_points > stored:
+        raise UserError(f"train.train_points={train_points} must be <= the {stored} points per cloud of dataset "
+                        f"{path}")

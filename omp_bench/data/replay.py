@@ -11,6 +11,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from omp_bench.core.errors import UserError
 from omp_bench.data.zarr_io import read_dataset
 
 
@@ -53,7 +54,8 @@ class SequenceDataset:
         pc = arrays["point_cloud"]
         if points is not None:
             if points > pc.shape[1]:
-                raise ValueError(f"train_points {points} > the dataset's {pc.shape[1]} points per cloud")
+                raise UserError(f"train.train_points={points} must be <= the {pc.shape[1]} points per cloud of "
+                                f"dataset {path}")
             pc = pc[:, :points]  # the stored clouds are in FPS order: a prefix is an FPS subsample
         self.point_cloud = torch.from_numpy(np.ascontiguousarray(pc[..., :3]))
         self.state = torch.from_numpy(arrays["state"].astype(np.float32))

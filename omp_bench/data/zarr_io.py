@@ -58,8 +58,46 @@ def read_dataset(path: Path, keys=REQUIRED_KEYS) -> tuple[dict[str, np.ndarray],
         ends = np.asarray(meta["episode_ends"][...], dtype=np.int64)
     except Exception as exc:
         raise UserError(f"corrupt dataset {path}: cannot read its arrays ({type(exc).__name__}: {exc})") from None
-    n = len(arrays[keys[0]])
-    if any(len(a) != n for a in arrays.values()) or len(ends) == 0 or ends[-1] != n or np.any(np.diff(ends) <= 0):
-        raise UserError(f"corrupt dataset {path}: array lengths and episode_ends disagree "
-                        f"(rows {n}, last episode end {ends[-1] if len(ends) else None})")
+    check_layout(path, arrays, ends)
     return arrays, ends
+
+
+RANKS = {"point_cloud": 3, "state": 2, "action": 2}  # rows x points x channels, rows x D, rows x A
+SHAPES = {"point_cloud": "(rows, points, 3 or 6)", "state": "(rows, state dim)", "action": "(rows, action dim)"}
+FINITE = ("action", "state", "point_cloud")  # what training reads: one NaN there makes every loss NaN
+
+
+def check_layout(path: Path, arrays: dict[str, np.ndarray], ends: np.ndarray) -> None:
+    """The reference layout's invariants, each refused with one line naming the array: ranks and shapes, one row
+    count, episode_ends increasing and ending at the last row, and no NaN or inf in actions, states or points."""
+    def bad(message: str) -> UserError:
+        return UserError(f"corrupt dataset {path}: {message}")
+
+    for key, a in arrays.items():
+        if key in RANKS and a.ndim != RANKS[key]:
+            raise bad(f"data/{key} has shape {a.shape}; expected {SHAPES[key]}")
+        if key in FINITE and not np.issubdtype(a.dtype, np.number):
+            raise bad(f"data/{key} holds {a.dtype} values, not numbers")
+    pc = arrays.get("point_cloud")
+    if pc is not None and (pc.shape[2] not in (3, 6) or pc.shape[1] < 1):
+        raise bad(f"data/point_cloud has shape {pc.shape}; expected {SHAPES['point_cloud']} (xyz or xyz+rgb)")
+    rows = {key: len(a) for key, a in arrays.items()}
+    n = next(iter(rows.values()))
+    if len(set(rows.values())) > 1:
+        raise bad("its arrays have different row counts: " + ", ".join(f"data/{k} {r}" for k, r in rows.items()))
+    if ends.ndim != 1 or len(ends) == 0:
+        raise bad(f"meta/episode_ends has shape {ends.shape}; expected (episodes,) with at least one episode")
+    steps = np.diff(np.concatenate([[0], ends]))
+    if np.any(steps <= 0):
+        k = int(np.flatnonzero(steps <= 0)[0])
+        raise bad(f"meta/episode_ends must increase from above 0: episode_ends[{k}]={ends[k]} after "
+                  f"{ends[k - 1] if k else 0}")
+    if ends[-1] != n:
+        raise bad(f"meta/episode_ends ends at row {ends[-1]}, but the arrays have {n} rows")
+    for key in FINITE:
+        if key in arrays:
+            finite = np.isfinite(arrays[key].reshape(n, -1)).all(axis=1)
+            if not finite.all():
+                rows_bad = np.flatnonzero(~finite)
+                shown = ", ".join(map(str, rows_bad[:5])) + (" ..." if len(rows_bad) > 5 else "")
+                raise bad(f"data/{key} has NaN or inf in {len(rows_bad)} of {n} rows (first: {shown})")

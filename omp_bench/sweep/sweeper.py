@@ -176,10 +176,14 @@ def plan(spec: SweepSpec) -> list[PlannedRun]:
     return runs
 
 
-def check_devices(runs: list[Run]) -> None:
-    """The device every run asks for exists on this machine (a CUDA device is refused at planning where there is
-    none); torch is imported only when a run asks for something other than cpu or auto."""
-    for device in sorted({r.template.train.device for r in runs} - {"cpu", "auto"}):
+def check_inputs(runs: list[Run], local: bool) -> None:
+    """At planning: every dataset the runs are given (data.dataset) is valid, and, when they run here (`local`),
+    the device each asks for exists on this machine (a CUDA device where there is none is refused). Torch is
+    imported only when a run asks for a device other than cpu or auto."""
+    for path, points in {(r.template.data.dataset, r.template.train.train_points) for r in runs
+                         if r.template.data.dataset}:
+        preflight.dataset(Path(path).expanduser(), points)
+    for device in sorted({r.template.train.device for r in runs} - {"cpu", "auto"}) if local else []:
         preflight.device(device, "train.device")
 
 
