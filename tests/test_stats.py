@@ -155,6 +155,7 @@ def test_table_stats_in_all_three_formats(results):
     assert "| DP3 | All tasks | 1 | 1/2 | 0 |" in md.output
     assert f"| OMP-DDE | MP1 | {p_improvement_by_hand(X, Y):.2f} [" in md.output
     assert "| Method | NFE |" in md.output  # the paper-style table comes first
+    assert "Still training" in md.output  # the synthetic runs have no status.json saying done
 
     latex = runner.invoke(app, base + ["--format", "latex"])
     assert latex.exit_code == 0, latex.output

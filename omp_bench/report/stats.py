@@ -18,6 +18,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from omp_bench.report import tables
+from omp_bench.report.render import latex_escape
 from omp_bench.report.scoring import wilson_interval  # noqa: F401 (kept importable from here)
 from omp_bench.report.tables import RunScore
 
@@ -252,6 +253,14 @@ def report(runs: list[RunScore], fmt: str = "markdown", score: str = "top5", rep
     """The `table --stats` section for a list of scored runs."""
     from omp_bench.core.errors import UserError
 
+    from omp_bench.core import rundir
+
     if not any(r.score is not None for r in runs):
         raise UserError(f"no run has a {score!r} score yet; nothing to aggregate")
-    return render(aggregates(runs, reps, seed), improvements(runs, reps, seed), fmt, score, reps, seed)
+    text = render(aggregates(runs, reps, seed), improvements(runs, reps, seed), fmt, score, reps, seed)
+    unfinished = [f"{method_label(r.method, r.variant)} {r.task} seed {r.seed}" for r in runs
+                  if r.score is not None and rundir.read_status(r.path).get("state") != "done"]
+    if unfinished and fmt != "csv":  # their score so far is in the aggregates: say so
+        note = f"Still training (scored on the evaluations so far): {'; '.join(unfinished)}."
+        text += "\n" + (f"\\noindent {latex_escape(note)}\n" if fmt == "latex" else note + "\n")
+    return text
