@@ -32,12 +32,19 @@ class DP3Settings:
     # diffusers' spacing of the inference timesteps. 'leading' (the reference) gives 90, 80, ..., 0 for 10 steps,
     # but the single timestep 0 for 1 step (so does 'linspace'); a one-step DP3 needs 'trailing' (timestep 99).
     timestep_spacing: Literal["leading", "trailing", "linspace"] = "leading"
+    # DP3 pinned diffusers 0.11.1, whose DDIM step for prediction_type 'sample' used the x0 prediction itself as the
+    # noise direction (diffusers issue #1486, fixed by PR #2094): the published DP3 rows came from that step.
+    # true reproduces it (`legacy_ddim_step`); false (default) runs the correct DDIM step of today's diffusers.
+    legacy_ddim: Flag = False
 
     @model_validator(mode="after")
     def _inference_steps_fit(self):
         if self.inference_steps > self.num_train_timesteps:
             raise ValueError(f"objective.inference_steps={self.inference_steps} must be <= "
                              f"objective.num_train_timesteps={self.num_train_timesteps}")
+        if self.legacy_ddim and self.prediction_type != "sample":
+            raise ValueError("objective.legacy_ddim reproduces diffusers 0.11.1's step for prediction_type 'sample' "
+                             f"only (it was correct for {self.prediction_type!r}); set objective.prediction_type=sample")
         if self.timestep_spacing != "trailing" and self.inference_steps == 1:
             raise ValueError(f"dp3 inference_steps 1 with timestep_spacing {self.timestep_spacing!r} would denoise "
                              f"only at timestep 0 (never from noise); set objective.timestep_spacing=trailing")
@@ -82,5 +89,17 @@ class DP3(Objective):
         z = noise
         for k in sched.timesteps:
             pred = net(z, k.to(z.device).expand(z.shape[0]), cond)
-            z = sched.step(pred, k, z).prev_sample
+            z = legacy_ddim_step(sched, pred, int(k)) if self.s.legacy_ddim else sched.step(pred, k, z).prev_sample
         return z
+
+
+def legacy_ddim_step(sched, x0_pred: torch.Tensor, timestep: int) -> torch.Tensor:
+    """diffusers 0.11.1's deterministic (eta 0) DDIM step for prediction_type 'sample', bug included:
+    prev = sqrt(abar_prev) * clip(x0_hat) + sqrt(1 - abar_prev) * x0_hat, where the correct step has the noise
+    estimate (z - sqrt(abar_t) x0_hat) / sqrt(1 - abar_t) in place of the second x0_hat (unclipped: 0.11.1 clipped
+    only its copy of x0, and DP3 left use_clipped_model_output off)."""
+    prev_t = timestep - sched.config.num_train_timesteps // sched.num_inference_steps
+    abar_prev = sched.alphas_cumprod[prev_t] if prev_t >= 0 else sched.final_alpha_cumprod
+    abar_prev = abar_prev.to(x0_pred.device, x0_pred.dtype)
+    x0 = x0_pred.clamp(-1, 1) if sched.config.clip_sample else x0_pred
+    return abar_prev.sqrt() * x0 + (1 - abar_prev).sqrt() * x0_pred

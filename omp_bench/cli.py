@@ -78,6 +78,23 @@ def _print_curve(evals: list[dict]) -> None:
     console.print(table)
 
 
+@app.command("config")
+def show_config(method: str = typer.Option(..., help="Method name (omp-bench list methods)."),
+                task: str = typer.Option(..., help="Task name, e.g. adroit-pen (omp-bench list tasks)."),
+                profile: str = typer.Option("paper", help="Protocol profile (suites/profiles/): paper, clean, "
+                                            "mp1-code, quick, smoke."),
+                seed: int = typer.Option(0, help="Run seed."),
+                set_: Optional[List[str]] = typer.Option(None, "--set", help="Override a setting: section.key=value.")):
+    """The fully resolved settings of a run as YAML on stdout (its config hash on stderr); nothing runs."""
+    import yaml
+
+    from omp_bench.core import config
+
+    cfg = config.resolve(method, task, seed, profile, config.parse_set(set_))
+    sys.stdout.write(yaml.safe_dump(cfg.to_dict(), sort_keys=False))
+    sys.stderr.write(f"config hash {cfg.config_hash()}\n")
+
+
 @app.command()
 def demos(task: Optional[str] = typer.Option(None, help="One task, e.g. metaworld-reach."),
           suite: Optional[str] = typer.Option(None, help="Every task of a suite, e.g. paper."),
@@ -330,6 +347,8 @@ def table(results: Path = typer.Option(Path("results/runs"), help="Results folde
           horizon: bool = typer.Option(False, "--horizon", help="The action-chunk horizon table."),
           memory: bool = typer.Option(False, "--memory", help="The training-memory table (profiler output)."),
           per_task: bool = typer.Option(False, "--per-task", help="Every task's own row."),
+          grid: Optional[str] = typer.Option(None, "--grid", help="An ablation grid's table (suites/ablations/), "
+                                             "e.g. lambda-da, dde-tangent: a row per method and variant."),
           paper: bool = typer.Option(False, "--paper", help="The published numbers beside each cell."),
           stats: bool = typer.Option(False, "--stats", help="Add IQM, mean, median, optimality gap with 95% "
                                      "bootstrap intervals and P(X > Y) (rliable); CSV: the statistics only."),
@@ -344,8 +363,8 @@ def table(results: Path = typer.Option(Path("results/runs"), help="Results folde
     from omp_bench.core.store import atomic_write_text
 
     chosen = [k for k, on in (("ablation", ablation), ("epsilon", epsilon), ("horizon", horizon)) if on]
-    if len(chosen) + memory + per_task > 1:
-        raise UserError("choose at most one of --ablation, --epsilon, --horizon, --memory, --per-task")
+    if len(chosen) + memory + per_task + (grid is not None) > 1:
+        raise UserError("choose at most one of --ablation, --epsilon, --horizon, --memory, --per-task, --grid")
     if fmt not in ("markdown", "latex", "csv"):
         raise UserError(f"unknown format {fmt!r}; allowed: markdown, latex, csv")
     from omp_bench.report.scoring import scorer
@@ -370,6 +389,8 @@ def table(results: Path = typer.Option(Path("results/runs"), help="Results folde
         text = tables.memory_table(memory_json, fmt)
     elif per_task:
         text = tables.per_task_table(results, score, experiment, fmt)
+    elif grid is not None:
+        text = tables.grid_table(results, grid, fmt, score, experiment)
     else:
         text = tables.make_table(results, chosen[0] if chosen else "main", fmt, paper, score, experiment)
     if out:

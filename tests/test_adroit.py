@@ -20,7 +20,8 @@ def test_adroit_builds_and_renders_a_cloud_inside_its_crop(task):
     env = tasks.make_env(f"adroit-{task}", EnvConfig(), n_points=256)
     try:
         assert (env.action_dim, env.state_dim, env.n_points) == (ACTION_DIMS[task], 24, 256)
-        assert env.episode_length == 100  # 200 simulator steps, action repeat 2
+        # 200 simulator steps, action repeat 2; pen 100 steps (pen-v0's length in the references)
+        assert env.episode_length == (50 if task == "pen" else 100)
         obs = env.reset(seed=1)
         pc = obs["point_cloud"]
         assert pc.shape == (256, 6) and pc.dtype == np.float32

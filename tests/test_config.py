@@ -7,12 +7,13 @@ from omp_bench.core.errors import UserError
 
 # Hashes computed before the settings were typed (stdlib dataclasses). A run folder is found by its hash, so
 # these change only when a setting's value (or the set of settings) changes: then update them deliberately.
+# Updated for issue 11 (new settings lr_schedule_epochs, tf32, fresh_seeds; grad_clip null; Adroit 512 points).
 PINNED = [
-    ("omp-dde", "metaworld-reach", "paper", {}, "0dd7e09e884db674"),
-    ("mp1", "adroit-door", "smoke", {}, "8dc2733a3bc5e1d9"),
-    ("omp-jvp", "metaworld-reach", "paper", {"objective": {"lambda_da": 0}}, "2b73428a55a04a27"),  # an int 0
+    ("omp-dde", "metaworld-reach", "paper", {}, "75efaccd2e039d50"),
+    ("mp1", "adroit-door", "smoke", {}, "e0fa27b8674090b9"),
+    ("omp-jvp", "metaworld-reach", "paper", {"objective": {"lambda_da": 0}}, "14ee34319d810f6f"),  # an int 0
     ("flowpolicy", "adroit-door", "paper", {"horizon": {"horizon": 16, "n_action_steps": 8, "n_obs_steps": 2}},
-     "2a05b76ed3ff0c52"),
+     "0b9dbd4a1ed7d723"),
 ]
 
 

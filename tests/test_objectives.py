@@ -65,7 +65,7 @@ def test_directional_alignment_gradient_does_not_starve_for_slow_targets():
 
 def test_adaptive_weight_is_detached_and_bounded():
     err = torch.randn(8, 4, 4, requires_grad=True)
-    loss = adaptive_l2(err, gamma=0.5, c=1e-3)
+    loss = adaptive_l2(err, p=0.5, c=1e-3)
     loss.backward()
     d = err.detach().flatten(1).pow(2).mean(1)
     expected = (d / (d + 1e-3).sqrt()).mean()

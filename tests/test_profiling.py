@@ -53,7 +53,7 @@ def test_latency_timer_synchronises_around_every_call(monkeypatch):
     assert events == ["call"] + ["sync", "call", "sync"] * 3
 
 
-def test_profilers_time_and_measure_the_training_step(monkeypatch):
+def test_profilers_time_and_measure_the_training_step(monkeypatch, tmp_path):
     """Both profilers run run/step.py's train_step with training's scheduler, EMA and clip, not a step of their own."""
     from omp_bench.run import step as step_mod
 
@@ -64,7 +64,9 @@ def test_profilers_time_and_measure_the_training_step(monkeypatch):
         return step_mod.train_step(policy, batch, optimizer, scheduler, ema, grad_clip, step)
 
     monkeypatch.setattr(profiling, "train_step", recording_step)
-    profiling.measure_train_step("mp1", "metaworld-reach", "smoke", "unfold", batch=2, points=32, steps=1)
-    mem = profiling.measure_step_memory("omp-dde", "metaworld-reach", 4, 32, 2, "smoke", "cpu")
-    assert calls == [(True, True, 1.0)] * 4  # a warm-up and a timed step each
+    clipped = tmp_path / "smoke-clipped.yaml"
+    clipped.write_text("extends: smoke\ntrain: {grad_clip: 0.5}\n")
+    profiling.measure_train_step("mp1", "metaworld-reach", str(clipped), "unfold", batch=2, points=32, steps=1)
+    mem = profiling.measure_step_memory("omp-dde", "metaworld-reach", 4, 32, 2, str(clipped), "cpu")
+    assert calls == [(True, True, 0.5)] * 4  # a warm-up and a timed step each, with the profile's clip
     assert mem.saved_for_backward_mb > 0

@@ -46,7 +46,7 @@ def test_a_users_folder_adds_suites_profiles_and_grids_and_wins_over_the_shipped
     assert config.resolve("omp-dde", "metaworld-reach", 0, "tiny").train.epochs == 1
     assert config.resolve("omp-dde", "metaworld-reach", 0, "smoke").train.epochs == 7
     assert sweep.load_grid("lr").variants["long"] == {"train": {"epochs": 5}}
-    with pytest.raises(UserError, match=r"unknown profile 'tinyy'; allowed: paper, quick, smoke, tiny"):
+    with pytest.raises(UserError, match=r"unknown profile 'tinyy'; allowed: clean, mp1-code, paper, quick, smoke, tiny"):
         config.load_profile("tinyy")
 
     out = cli("list", "profiles")

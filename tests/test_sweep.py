@@ -70,17 +70,23 @@ def test_planned_configs_are_exactly_what_config_resolve_gives(tmp_path):
 
 
 def test_grids_shipped_with_the_project():
-    assert sweep.available_grids() == ["epsilon", "horizon", "loss"]
+    assert sweep.available_grids() == ["dde-tangent", "epsilon", "horizon", "lambda-da", "loss"]
     eps = sweep.load_grid("epsilon")
     assert [v["objective"]["epsilon"] for v in eps.variants.values()] == [0.005, 0.01, 0.001, 0.0005, 0.0001]
     assert eps.methods == ["omp-dde"]
     horizon = sweep.load_grid("horizon")
     assert {k: (v["horizon"]["horizon"], v["horizon"]["n_action_steps"]) for k, v in horizon.variants.items()} == \
         {"short": (4, 3), "medium": (8, 4), "long": (16, 8)}
+    lam = sweep.load_grid("lambda-da")  # the two choices the paper leaves open (issue 11, item 10)
+    assert [v["objective"]["lambda_da"] for v in lam.variants.values()] == [0.1, 0.5, 1.0, 2.0]
+    assert lam.methods == ["omp-jvp", "omp-dde"]
+    tangent = sweep.load_grid("dde-tangent")
+    assert [v["objective"]["dde_tangent"] for v in tangent.variants.values()] == ["v_hat", "v"]
+    assert tangent.methods == ["omp-dde"]
 
 
 @pytest.mark.parametrize("kw, needle", [
-    ({"grid": "losses"}, "unknown grid 'losses'; allowed: epsilon, horizon, loss"),
+    ({"grid": "losses"}, "unknown grid 'losses'; allowed: dde-tangent, epsilon, horizon, lambda-da, loss"),
     ({"grid": "epsilon"}, "grid 'epsilon' does not apply to method 'mp1'"),
     ({"grid": "loss", "methods": ["omp-dde"], "overrides": {"objective": {"lambda_da": 0.5}}},
      "--set objective.lambda_da clashes with grid 'loss'"),

@@ -90,3 +90,21 @@ def test_epsilon_and_horizon_variants_map_to_paper_rows(tmp_path):
     rows, _ = tables.build_rows("horizon", [r for r in runs if r.method == "omp-jvp"], with_paper=True)
     row = next(r for r in rows if r.method == "omp-jvp" and r.variant == "medium")
     assert row.cells["mw_easy"].mean == 75.0 and row.cells["mw_easy"].paper_mean == 86.3
+
+
+def test_grid_table_renders_each_variant_and_names_each_cells_seed_protocol(tmp_path):
+    make_run(tmp_path, "omp-dde", "metaworld-reach", 0, [.5] * 3, variant="lambda-0.5")
+    fresh = make_run(tmp_path, "omp-jvp", "metaworld-reach", 0, [1.0] * 3, variant="lambda-2")
+    make_run(tmp_path, "omp-dde", "metaworld-reach", 0, [.2] * 3, variant="no-da")  # another grid's run
+    text = tables.grid_table(tmp_path, "lambda-da", experiment="exp")
+    assert "| OMP-JVP lambda-2 |" in text and "| OMP-DDE lambda-0.5 |" in text and "no-da" not in text
+    assert "Evaluation seeds: the same seeds at every evaluation" in text  # older logs: fixed seeds
+    with open(fresh / "eval.jsonl", "w") as f:
+        for epoch in range(3):
+            f.write(json.dumps({"epoch": epoch, "success_rate": 1.0, "episodes": 20, "seed_protocol": "fresh"}) + "\n")
+    text = tables.grid_table(tmp_path, "lambda-da", experiment="exp")
+    lines = {line.split(" | ")[0]: line for line in text.splitlines() if line.startswith("| OMP")}
+    assert "(fresh seeds)" in lines["| OMP-JVP lambda-2"] and "(fixed seeds)" not in lines["| OMP-JVP lambda-2"]
+    assert "(fixed seeds)" in lines["| OMP-DDE lambda-0.5"]
+    with pytest.raises(tables.UserError, match="no runs of grid 'dde-tangent'"):
+        tables.grid_table(tmp_path, "dde-tangent", experiment="exp")

@@ -36,6 +36,12 @@ def test_run_stopped_after_first_evaluation_resumes_without_repeating_or_losing(
     assert [r["step"] for r in evals] == [0, 5, 10, 15]  # training continued from its step count
     assert status["state"] == "done"
     assert all(len(r["seeds"]) == r["episodes"] == 2 for r in evals)
+    # fresh seeds (the smoke profile keeps the paper's default): new at every evaluation, recorded, replayable
+    from omp_bench.run.evaluate import evaluation_seeds
+
+    assert all(r["seed_protocol"] == "fresh" and r["seeds"] == evaluation_seeds(cfg, r["epoch"])[0] for r in evals)
+    assert len({tuple(r["seeds"]) for r in evals}) == len(evals)
+    assert store.read_json_or_empty(run_dir / "environment.json")["precision"]["matmul"] == "ieee"  # CPU float32
     assert (run_dir / "checkpoints" / "best.pt").exists() and (run_dir / "export" / "model.safetensors").exists()
 
 

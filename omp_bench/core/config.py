@@ -72,10 +72,12 @@ class NetworkConfig:
 
 @dataclass
 class EnvConfig:
-    episode_length: Count = 200
+    # simulator steps per episode; None: the task's reference length (pen 100 as pen-v0 had, every other task 200)
+    episode_length: Count | None = None
     points: Count = 512  # points fed to the policy at evaluation (demos are stored with data.points_stored)
     image_size: Count | None = None  # None: the family's default (Meta-World 128, Adroit 84)
-    # Meta-World: "any" = success at any step; "reference" = only the last 2 of every 3 executed steps are checked
+    # Meta-World: "any" = success at any step; "reference" = only the last n_obs_steps flags of every executed chunk
+    # of n_action_steps are checked (the references' multi-step wrapper)
     # Adroit: "end" = goal achieved at the end (mean of the last two flags, the references); "any" = any step
     success_rule: Literal["any", "reference", "end"] | None = None
     action_repeat: Count | None = None  # None: family default (Adroit references: 2; Meta-World 1)
@@ -87,7 +89,7 @@ class EnvConfig:
 @dataclass
 class DataConfig:
     demos: Count = 10
-    points_stored: Count = 1024
+    points_stored: Count | None = None  # None: the family's reference count (Meta-World 1024, Adroit 512)
     min_success_steps: Count | None = None  # None: family default (Meta-World 5, Adroit 10)
     holdout_validation: Flag = False  # references hold out 2% (>= 1 episode): "10 demos" trained on 9
     dataset: Text | None = None  # a dataset in the reference zarr layout instead of the cached demos
@@ -105,7 +107,9 @@ class TrainConfig:
         field(default_factory=lambda: [0.95, 0.999])
     weight_decay: NonNegative = 1e-6
     warmup_steps: NonNegativeInt = 500
-    grad_clip: Positive | None = 1.0  # None: no clipping (the norm is still logged)
+    grad_clip: Positive | None = None  # max gradient norm; None: no clipping (no reference clips; the norm is logged)
+    lr_schedule_epochs: Count | None = None  # epochs the cosine schedule spans; None: the run's (MP1's code: 3000)
+    tf32: Flag | None = None  # CUDA TF32 for matmul and cuDNN conv; None: torch's defaults (matmul fp32, conv tf32)
     ema_power: Positive = 0.75
     ema_max: Probability = 0.9999
     eval_every: Count = 200  # epochs; also at epoch 0
@@ -123,6 +127,9 @@ class EvalConfig:
     # episode i of an evaluation uses seed seed_base + 1000 * run_seed + i: disjoint from demo seeds
     seed_base: NonNegativeInt = 1_000_000
     video_episodes: NonNegativeInt = 0  # the first k episodes of every evaluation as MP4 (RUN/videos/)
+    # true: new recorded seeds at every evaluation, drawn from (seed_base, run seed, epoch), as the references draw
+    # fresh initial states; false: the same seeds at every evaluation (the clean protocol)
+    fresh_seeds: Flag = True
 
 
 @dataclass
@@ -141,18 +148,37 @@ class RunConfig:
 
     @model_validator(mode="after")
     def _sections_agree(self):
+        self._fill_task_defaults()
+        schedule = self.train.lr_schedule_epochs
+        if schedule is not None and schedule < self.epochs:
+            raise ValueError(f"train.lr_schedule_epochs={schedule} must be >= the run's {self.epochs} epochs "
+                             f"(or null: the run's epochs)")
         stages = 2 ** (len(self.network.down_dims) - 1)  # the UNet halves the chunk once per stage but the last
         if self.horizon.horizon % stages:
             raise ValueError(f"horizon.horizon={self.horizon.horizon} must be a multiple of {stages} for "
                              f"{len(self.network.down_dims)} network.down_dims (the UNet halves it per stage)")
         points = self.train.train_points
-        if points is not None and self.data.dataset is None and points > self.data.points_stored:
+        stored = self.data.points_stored
+        if points is not None and self.data.dataset is None and stored is not None and points > stored:
             raise ValueError(f"train.train_points={points} must be <= data.points_stored={self.data.points_stored}")
         rules = SUCCESS_RULES.get(self.family)
         if self.env.success_rule is not None and rules and self.env.success_rule not in rules:
             raise ValueError(f"env.success_rule={self.env.success_rule!r} is not a {self.family} rule; allowed: "
                              f"{', '.join(rules)}")
         return self
+
+    def _fill_task_defaults(self) -> None:
+        """Settings left None mean the task's reference value; write it in, so the config (its hash, the demo cache
+        key, `omp-bench config`) shows the number that runs."""
+        from omp_bench.envs import tasks  # no simulator: names and reference values only
+
+        spec = tasks.registry().get(self.task)
+        if spec is None:  # an unknown task is resolve()'s one-line error
+            return
+        if self.env.episode_length is None:
+            self.env.episode_length = spec.episode_length
+        if self.data.points_stored is None:
+            self.data.points_stored = spec.points_stored
 
     def to_dict(self) -> dict:
         return dataclasses.asdict(self)
@@ -221,11 +247,15 @@ def available_profiles() -> list[str]:
     return resources.names("profile")
 
 
-def load_profile(name: str) -> dict:
-    """A protocol profile by name (suites/profiles/<name>.yaml) or by the path of a YAML file."""
+def load_profile(name: str, _seen: tuple[str, ...] = ()) -> dict:
+    """A protocol profile by name (suites/profiles/<name>.yaml) or by the path of a YAML file. `extends: <profile>`
+    starts from another profile, so a protocol that differs from the paper's in a few settings says only those."""
+    if name in _seen:
+        raise UserError(f"profile {name!r} extends itself through {' -> '.join(_seen + (name,))}")
     data = load_named_yaml("profile", name)
     data.pop("description", None)
-    return data
+    base = data.pop("extends", None)
+    return deep_update(load_profile(str(base), _seen + (name,)), data) if base else data
 
 
 _EXPONENT_FLOAT = re.compile(r"^[-+]?(\d+\.?\d*|\.\d+)[eE][-+]?\d+$")

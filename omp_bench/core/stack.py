@@ -1,4 +1,4 @@
-"""The environment stack every reported number carries: package versions, device, threads."""
+"""The environment stack every reported number carries: package versions, device, threads, float32 precision."""
 from __future__ import annotations
 
 import platform
@@ -29,8 +29,11 @@ def device_name(device: str) -> str:
 def stack(device: str) -> dict:
     import torch
 
+    from omp_bench.core.precision import effective
+
     return {"versions": versions(), "device": str(device), "device_name": device_name(device),
-            "torch_threads": torch.get_num_threads(), "platform": platform.platform()}
+            "torch_threads": torch.get_num_threads(), "platform": platform.platform(),
+            "precision": effective(device)}
 
 
 def resolve_device(requested: str) -> str:

@@ -52,6 +52,14 @@ def all_tasks() -> list[str]:
     return sorted(name[: -len("-v3")] for name in metaworld.ALL_V3_ENVIRONMENTS)
 
 
+def reference_success(flags: list[bool], n_obs_steps: int, n_action_steps: int) -> bool:
+    """The references' episode success: their multi-step wrapper returns the infos of the last n_obs_steps steps of
+    each executed chunk of n_action_steps, and the runner ORs those (MP1 gym_util/multistep_wrapper.py,
+    env_runner/metaworld_runner.py). With n_action_steps <= n_obs_steps every step is seen."""
+    chunks = [flags[i:i + n_action_steps] for i in range(0, len(flags), n_action_steps)]
+    return any(any(chunk[-n_obs_steps:]) for chunk in chunks)
+
+
 class MetaWorldEnv:
     """One Meta-World task. obs: point_cloud (n_points, 6), agent_pos (9,) = hand, right and left finger pads."""
 
@@ -60,7 +68,7 @@ class MetaWorldEnv:
 
     def __init__(self, task: str, n_points: int = 512, image_size: int | None = None, episode_length: int = 200,
                  success_rule: str | None = None, record: bool = False, color: bool = True,
-                 frame: str | None = None):
+                 frame: str | None = None, n_obs_steps: int = 2, n_action_steps: int = 3):
         from metaworld import ALL_V3_ENVIRONMENTS_GOAL_OBSERVABLE
         from metaworld.policies import ENV_POLICY_MAP
 
@@ -70,6 +78,7 @@ class MetaWorldEnv:
         self.n_points = n_points
         self.episode_length = episode_length
         self.success_rule = success_rule or "any"
+        self.n_obs_steps, self.n_action_steps = int(n_obs_steps), int(n_action_steps)  # for the 'reference' rule
         self.frame = frame or "reference"
         if self.frame not in FRAMES:
             raise ValueError(f"unknown Meta-World point-cloud frame {self.frame!r}; allowed: {', '.join(FRAMES)}")
@@ -127,12 +136,12 @@ class MetaWorldEnv:
         return Step(self.observe(), float(reward), bool(info["success"]))
 
     def episode_success(self, flags: list[bool]) -> float:
-        """'any': success at any step (default). 'reference': the references checked only the last 2 of every 3
-        executed steps."""
+        """'any': success at any step (default). 'reference': the references' multi-step wrapper reported only the
+        last n_obs_steps step infos of every executed chunk of n_action_steps (the last, cut-off chunk too)."""
         if self.success_rule == "any":
             return float(any(flags))
         if self.success_rule == "reference":
-            return float(any(f for i, f in enumerate(flags) if i % 3 != 0))
+            return float(reference_success(flags, self.n_obs_steps, self.n_action_steps))
         raise ValueError(f"unknown Meta-World success_rule {self.success_rule!r}; allowed: any, reference")
 
     def expert_action(self) -> np.ndarray:

@@ -22,6 +22,12 @@ NOT_IN_PAPER = {"button-press-topdown", "button-press-topdown-wall", "coffee-but
                 "handle-press-side", "handle-pull-side", "basketball", "bin-picking", "box-close", "coffee-push",
                 "push-wall", "sweep", "sweep-into", "pick-out-of-hole", "push-back"}
 ADROIT_TASKS = ["hammer", "door", "pen"]
+# The references' per-task protocol, the defaults of env.episode_length and data.points_stored:
+# pen-v0 had 100 simulator steps (every other task 200); Adroit demos and evaluation used 512 points throughout,
+# Meta-World demos 1024 (evaluated on 512, the references' own quirk).
+REFERENCE_EPISODE_LENGTH = {"adroit-pen": 100}
+DEFAULT_EPISODE_LENGTH = 200
+FAMILY_POINTS_STORED = {"metaworld": 1024, "adroit": 512}
 
 
 @dataclass(frozen=True)
@@ -31,6 +37,15 @@ class TaskSpec:
     env_task: str  # the family's own name, e.g. reach
     group: str  # easy | medium | hard | very-hard for Meta-World; the task itself for Adroit
     in_paper: bool
+
+    @property
+    def episode_length(self) -> int:
+        """The reference episode length in simulator steps."""
+        return REFERENCE_EPISODE_LENGTH.get(self.name, DEFAULT_EPISODE_LENGTH)
+
+    @property
+    def points_stored(self) -> int:
+        return FAMILY_POINTS_STORED[self.family]
 
 
 @lru_cache(maxsize=1)
@@ -61,17 +76,22 @@ def dims(name: str) -> tuple[int, int]:
     return METAWORLD_DIMS if spec.family == "metaworld" else ADROIT_DIMS[spec.env_task]
 
 
-def make_env(name: str, env_cfg, n_points: int, record: bool = False, color: bool = False):
-    """Build the task's environment with the point-cloud observation (`envs.base.PointCloudEnv`)."""
+def make_env(name: str, env_cfg, n_points: int, record: bool = False, color: bool = False, horizon=None):
+    """Build the task's environment with the point-cloud observation (`envs.base.PointCloudEnv`).
+
+    `horizon` (a HorizonConfig) tells Meta-World's `reference` success rule which steps the references checked."""
     spec = get(name)
+    episode_length = env_cfg.episode_length or spec.episode_length
     if spec.family == "metaworld":
         from omp_bench.envs.metaworld import MetaWorldEnv
 
+        chunk = {} if horizon is None else {"n_obs_steps": horizon.n_obs_steps,
+                                            "n_action_steps": horizon.n_action_steps}
         return MetaWorldEnv(spec.env_task, n_points=n_points, image_size=env_cfg.image_size,
-                            episode_length=env_cfg.episode_length, success_rule=env_cfg.success_rule,
-                            record=record, color=color, frame=env_cfg.pc_frame)
+                            episode_length=episode_length, success_rule=env_cfg.success_rule,
+                            record=record, color=color, frame=env_cfg.pc_frame, **chunk)
     from omp_bench.envs.adroit import AdroitEnv
 
     return AdroitEnv(spec.env_task, n_points=n_points, image_size=env_cfg.image_size,
-                     episode_length=env_cfg.episode_length, success_rule=env_cfg.success_rule,
+                     episode_length=episode_length, success_rule=env_cfg.success_rule,
                      action_repeat=env_cfg.action_repeat, record=record, color=color)

@@ -4,12 +4,12 @@ from __future__ import annotations
 import torch
 
 
-def adaptive_l2(err: torch.Tensor, gamma: float, c: float, reduce: str = "mean") -> torch.Tensor:
+def adaptive_l2(err: torch.Tensor, p: float, c: float, reduce: str = "mean") -> torch.Tensor:
     """MeanFlow's adaptively weighted loss: per sample d = ||err||^2 (mean or sum over elements),
-    w = 1 / (d + c)^gamma (no gradient), loss = mean(w * d). MP1: gamma 0.5, c 1e-3, mean."""
+    w = 1 / (d + c)^p (no gradient), loss = mean(w * d). MP1: p = 1 - gamma = 0.5, c 1e-3, mean."""
     d = err.flatten(1).pow(2)
     d = d.mean(1) if reduce == "mean" else d.sum(1)
-    w = (d.detach() + c).pow(-gamma)
+    w = (d.detach() + c).pow(-p)
     return (w * d).mean()
 
 

@@ -34,7 +34,8 @@ class MeanFlowSettings:
     epsilon: Annotated[Real, Field(gt=0, le=0.5)] = 0.005  # DDE step
     dde_tangent: Literal["v_hat", "v"] = "v_hat"  # the direction DDE moves z along: v_hat (the JVP tangent) or v
     # loss
-    adaptive_gamma: NonNegative = 0.5
+    # MeanFlow's exponent p of w = 1 / (d + c)^p (MP1 writes p = 1 - gamma with gamma 0.5; official MeanFlow p 1.0)
+    adaptive_p: NonNegative = 0.5
     adaptive_c: Positive = 1e-3
     adaptive_reduce: Literal["mean", "sum"] = "mean"  # mean (MP1) | sum (official MeanFlow)
     lambda_disp: NonNegative = 0.5
@@ -49,6 +50,7 @@ class MeanFlowSettings:
 
 class MeanFlow(Objective):
     Settings = MeanFlowSettings
+    renamed = {"adaptive_gamma": "adaptive_p"}  # it always held MeanFlow's p, never its gamma
     uses_r = True
 
     @property
@@ -127,7 +129,7 @@ class MeanFlow(Objective):
         z = (1 - t.view(view)) * x + t.view(view) * e
         v = e - x
         u, u_tgt, feats = self.target(net, z, r, t, cond, v)
-        l_mse = adaptive_l2(u - u_tgt, s.adaptive_gamma, s.adaptive_c, s.adaptive_reduce)
+        l_mse = adaptive_l2(u - u_tgt, s.adaptive_p, s.adaptive_c, s.adaptive_reduce)
         total = l_mse
         metrics = {"loss_mse": l_mse.item()}
         if s.lambda_disp:

@@ -11,7 +11,7 @@ from typing import Any, ClassVar
 
 import torch
 
-from omp_bench.core.errors import unknown
+from omp_bench.core.errors import UserError, unknown
 from omp_bench.core.validation import build
 
 
@@ -22,6 +22,7 @@ class Objective(abc.ABC):
 
     Settings: ClassVar[type]
     uses_r: ClassVar[bool] = False  # whether the UNet embeds a second time (MeanFlow's r)
+    renamed: ClassVar[dict[str, str]] = {}  # old setting name -> its new name (refused with the new one named)
 
     def __init_subclass__(cls, **kwargs):
         super().__init_subclass__(**kwargs)
@@ -46,6 +47,9 @@ class Objective(abc.ABC):
         """A validated Settings from overrides of its defaults (an unknown key is refused, naming the allowed)."""
         names = {f.name for f in dataclasses.fields(cls.Settings)}
         for key in overrides or {}:
+            if key in cls.renamed:
+                raise UserError(f"objective.{key} was renamed objective.{cls.renamed[key]}; "
+                                f"use objective.{cls.renamed[key]}={overrides[key]}")
             if key not in names:
                 raise unknown(f"objective setting 'objective.{key}' for {cls.__name__}", key, names)
         return build(cls.Settings, overrides or {}, prefix="objective.")

@@ -160,7 +160,7 @@ def objective(method: str, s: SpectralSettings):
     """The project's objectives with this experiment's settings (dispersive off; see the module docstring)."""
     if method == "flow":
         # r = t on every sample: the MeanFlow identity's derivative term vanishes and the target is v = e - x
-        return MeanFlow(MeanFlowSettings(flow_ratio=1.0, guidance_w=1.0, adaptive_gamma=0.0, lambda_disp=0.0,
+        return MeanFlow(MeanFlowSettings(flow_ratio=1.0, guidance_w=1.0, adaptive_p=0.0, lambda_disp=0.0,
                                          lambda_da=0.0, sample_steps=s.flow_steps))
     if method == "meanflow":
         return MeanFlow(MeanFlowSettings(lambda_disp=0.0, lambda_da=0.0, sample_steps=1, derivative=s.derivative))

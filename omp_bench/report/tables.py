@@ -61,6 +61,13 @@ class RunScore:
     path: Path
     successes: float = 0.0  # the episodes behind the score (pooled over the evaluations it averages)
     episodes: int = 0
+    seed_protocol: str = "fixed"  # fresh | fixed | mixed: how its evaluations drew their episode seeds
+
+
+def seed_protocol_of(evals: list[dict]) -> str:
+    """'fresh' or 'fixed' when every evaluation drew its seeds that way, else 'mixed' (older logs: fixed)."""
+    kinds = {e.get("seed_protocol", "fixed") for e in evals}
+    return kinds.pop() if len(kinds) == 1 else ("mixed" if kinds else "fixed")
 
 
 def collect(results: Path, experiment: str | None = None, score: str = "top5") -> list[RunScore]:
@@ -78,7 +85,7 @@ def collect(results: Path, experiment: str | None = None, score: str = "top5") -
             evals = rundir.evaluations(run_dir)
             value, successes, episodes = scoring.score_with_episodes(run_dir, evals, score)
             runs.append(RunScore(key.method, key.variant, key.task, key.seed, value, len(evals), run_dir, successes,
-                                 episodes))
+                                 episodes, seed_protocol_of(evals)))
     return runs
 
 
@@ -95,6 +102,8 @@ class Cell:
     paper_mean: float | None = None
     paper_std: float | None = None
     bold: bool = False
+    protocols: tuple[str, ...] = ()  # the seed protocols of the runs it averages
+    protocol_note: str = ""  # shown in the cell when a table mixes protocols
 
     @property
     def complete(self) -> bool:
@@ -129,7 +138,8 @@ def aggregate(runs: list[RunScore], columns: list[Column], seeds: tuple[int, ...
     all_present = []
     for col in columns:
         present = [t for t in col.tasks if t in stats]
-        cell = Cell(tasks_present=len(present), tasks_expected=len(col.tasks), seeds=expected_seeds)
+        cell = Cell(tasks_present=len(present), tasks_expected=len(col.tasks), seeds=expected_seeds,
+                    protocols=tuple(sorted({r.seed_protocol for r in runs if r.task in present})))
         if present:
             cell.mean = float(np.mean([stats[t][0] for t in present]))
             cell.std = float(np.mean([stats[t][1] for t in present]))
@@ -138,7 +148,8 @@ def aggregate(runs: list[RunScore], columns: list[Column], seeds: tuple[int, ...
         cells[col.key] = cell
         all_present += present
     avg = Cell(tasks_present=len(all_present), tasks_expected=sum(len(c.tasks) for c in columns),
-               seeds=expected_seeds)
+               seeds=expected_seeds, protocols=tuple(sorted({r.seed_protocol for r in runs
+                                                             if r.task in all_present})))
     if all_present:
         avg.mean = float(np.mean([stats[t][0] for t in all_present]))  # task-weighted
         avg.std = float(np.mean([stats[t][1] for t in all_present]))
@@ -258,6 +269,11 @@ def build_rows(kind: str, runs: list[RunScore], with_paper: bool, seeds=None) ->
             row.paper_average_printed = _num(p["average_mean"])
             row.paper_average_recomputed = recomputed_average(p, columns)
         rows.append(row)
+    _mark_best(rows, columns)
+    return rows, columns
+
+
+def _mark_best(rows: list[Row], columns: list[Column]) -> None:
     for key in [c.key for c in columns] + ["average"]:
         values = [r.cells[key].mean for r in rows if r.cells[key].mean is not None]
         if values:
@@ -265,7 +281,22 @@ def build_rows(kind: str, runs: list[RunScore], with_paper: bool, seeds=None) ->
             for r in rows:
                 if r.cells[key].mean is not None and abs(r.cells[key].mean - best) < 1e-9:
                     r.cells[key].bold = True
-    return rows, columns
+
+
+SEED_PROTOCOLS = {"fresh": "fresh seeds at every evaluation (the references' protocol, eval.fresh_seeds true)",
+                  "fixed": "the same seeds at every evaluation (eval.fresh_seeds false)"}
+
+
+def mark_protocols(rows: list[Row]) -> str:
+    """The caption's sentence on evaluation seeds; when cells differ, each cell names its own protocol."""
+    used = sorted({p for r in rows for c in r.cells.values() if c.mean is not None for p in c.protocols})
+    if len(used) == 1 and used[0] in SEED_PROTOCOLS:
+        return f"Evaluation seeds: {SEED_PROTOCOLS[used[0]]}."
+    for r in rows:
+        for c in r.cells.values():
+            c.protocol_note = "+".join(c.protocols) + " seeds" if c.protocols else ""
+    return "Evaluation seeds differ between cells: each cell names its runs' (fresh: " \
+           f"{SEED_PROTOCOLS['fresh']}; fixed: {SEED_PROTOCOLS['fixed']})." if used else ""
 
 
 def _nfe_of_runs(runs: list[RunScore]) -> int:
@@ -313,6 +344,8 @@ def cell_text(cell: Cell, with_paper: bool, fmt: str) -> str:
             text += f" ({cell.tasks_present}/{cell.tasks_expected} tasks)"
         if cell.missing_seeds:
             text += "†"
+    if cell.mean is not None and cell.protocol_note:
+        text += f" ({cell.protocol_note})"
     if with_paper and cell.paper_mean is not None:
         # a difference only where the cell covers the same tasks as the paper's
         diff = "" if cell.mean is None or cell.tasks_present < cell.tasks_expected \
@@ -359,6 +392,7 @@ def render(rows: list[Row], columns: list[Column], fmt: str, with_paper: bool, c
 
 
 def caption_for(kind: str, runs: list[RunScore], score: str, rows: list[Row], with_paper: bool) -> str:
+    """The caption; it also marks the cells' seed protocols when they differ (so call it before rendering)."""
     seeds = sorted({r.seed for r in runs})
     n_tasks = len({r.task for r in runs})
     parts = [f"Success rate (%), {kind} table: mean ± std over seeds {seeds or '-'} of each run's `{score}` score "
@@ -368,6 +402,7 @@ def caption_for(kind: str, runs: list[RunScore], score: str, rows: list[Row], wi
         parts.append("(k/n tasks): the cell covers only k of its n tasks.")
     if any(c.missing_seeds for r in rows for c in r.cells.values()):
         parts.append("†: some tasks lack seeds.")
+    parts.append(mark_protocols(rows))
     env = _environment_line(runs)
     if env:
         parts.append(env)
@@ -380,6 +415,8 @@ def caption_for(kind: str, runs: list[RunScore], score: str, rows: list[Row], wi
 def _environment_line(runs: list[RunScore]) -> str:
     import json
 
+    from omp_bench.core.precision import describe
+
     stacks = set()
     for r in runs:
         p = rundir.environment_file(r.path)
@@ -390,7 +427,8 @@ def _environment_line(runs: list[RunScore]) -> str:
                 continue
             v = e.get("versions", {})
             stacks.add(f"{e.get('device_name', e.get('device'))}; torch {v.get('torch')}, mujoco {v.get('mujoco')}, "
-                       f"metaworld {v.get('metaworld')}, gymnasium-robotics {v.get('gymnasium-robotics')}")
+                       f"metaworld {v.get('metaworld')}, gymnasium-robotics {v.get('gymnasium-robotics')}; "
+                       f"float32 {describe(e.get('precision'))}")
     return ("Stack: " + " | ".join(sorted(stacks)) + ".") if stacks else ""
 
 
@@ -399,6 +437,28 @@ def make_table(results: Path, kind: str = "main", fmt: str = "markdown", with_pa
     runs = collect(results, experiment, score)
     rows, columns = build_rows(kind, runs, with_paper, seeds)
     return render(rows, columns, fmt, with_paper, caption_for(kind, runs, score, rows, with_paper))
+
+
+def grid_table(results: Path, grid: str, fmt: str = "markdown", score: str = "top5",
+               experiment: str | None = None) -> str:
+    """An ablation grid's runs (suites/ablations/<grid>.yaml): one row per method and variant, no paper numbers
+    (the grids for the choices the paper leaves open have none)."""
+    from omp_bench.sweep.sweeper import load_grid
+
+    variants = list(load_grid(grid).variants)
+    runs = [r for r in collect(results, experiment, score) if r.variant in variants]
+    if not runs:
+        raise UserError(f"no runs of grid {grid!r} under {results}; run `omp-bench run --grid {grid} ...` first")
+    columns = paper_columns()
+    order = {m: i for i, m in enumerate(METHOD_DISPLAY)}
+    keys = sorted({(r.method, r.variant) for r in runs}, key=lambda k: (order.get(k[0], 99), variants.index(k[1])))
+    rows = []
+    for method, variant in keys:
+        runs_k = [r for r in runs if (r.method, r.variant) == (method, variant)]
+        rows.append(Row(f"{METHOD_DISPLAY.get(method, method)} {variant}", method, variant,
+                        str(_nfe_of_runs(runs_k)), aggregate(runs_k, columns)))
+    _mark_best(rows, columns)
+    return render(rows, columns, fmt, False, caption_for(f"{grid} grid", runs, score, rows, False))
 
 
 def per_task_table(results: Path, score: str = "top5", experiment: str | None = None, fmt: str = "markdown") -> str:

@@ -15,10 +15,25 @@ import torch
 from omp_bench.envs import tasks
 
 
+FRESH_SEED_FLOOR = 2 ** 30  # fresh seeds lie in [2^30, 2^31): above every fixed, re-evaluation and demo seed
+
+
 def episode_seeds(cfg, n: int, offset: int = 0) -> list[int]:
     """Evaluation seeds of a run: disjoint from the demo seeds (which start at data.demo_seed, near 0)."""
     base = cfg.eval.seed_base + 1000 * cfg.seed + offset
     return [base + i for i in range(n)]
+
+
+def evaluation_seeds(cfg, epoch: int) -> tuple[list[int], str]:
+    """The seeds of the evaluation at `epoch` and the protocol's name (recorded in eval.jsonl).
+
+    'fresh' (eval.fresh_seeds): an independent draw per evaluation, as the references' unseeded resets were, yet
+    a pure function of (seed_base, run seed, epoch), so any evaluation can be replayed. 'fixed': the same seeds at
+    every evaluation, so epochs are compared on the same initial states."""
+    if not cfg.eval.fresh_seeds:
+        return episode_seeds(cfg, cfg.eval.episodes), "fixed"
+    words = np.random.SeedSequence(cfg.eval.seed_base, spawn_key=(cfg.seed, epoch)).generate_state(cfg.eval.episodes)
+    return [FRESH_SEED_FLOOR + int(w) % FRESH_SEED_FLOOR for w in words], "fresh"
 
 
 def _window_tensor(window: deque, device) -> dict:
@@ -56,7 +71,7 @@ class Evaluator:
     def __init__(self, cfg, device):
         self.cfg = cfg
         self.device = device
-        self.env = tasks.make_env(cfg.task, cfg.env, n_points=cfg.env.points)
+        self.env = tasks.make_env(cfg.task, cfg.env, n_points=cfg.env.points, horizon=cfg.horizon)
 
     def evaluate(self, policy, seeds: list[int], videos: int = 0, video_path=None, label: str = "") -> dict:
         """Success over seeded episodes; the first `videos` episodes are also written as MP4 to

@@ -40,6 +40,12 @@ def train_step(policy, batch: dict, optimizer, scheduler=None, ema=None, grad_cl
     return {**metrics, "grad_norm": round(grad_norm, 6)}
 
 
+def schedule_steps(cfg, steps_per_epoch: int) -> int:
+    """Steps the learning-rate schedule spans: train.lr_schedule_epochs (default: the run's epochs) epochs. A schedule
+    longer than the run never anneals: MP1's code trained 1005 epochs of a 3000-epoch schedule."""
+    return (cfg.train.lr_schedule_epochs or cfg.epochs) * steps_per_epoch
+
+
 def optimisation(cfg, policy, total_steps: int):
     """The optimiser, learning-rate schedule and EMA that training uses for `policy`, from cfg.train:
     AdamW, a cosine schedule with linear warm-up over `total_steps`, DP3's EMA. Returns (optimizer, scheduler, ema).

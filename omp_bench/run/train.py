@@ -14,7 +14,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from omp_bench.core import preflight
+from omp_bench.core import precision, preflight
 from omp_bench.core import stack as envinfo
 from omp_bench.core import rundir, store
 from omp_bench.core.config import RunConfig
@@ -22,8 +22,8 @@ from omp_bench.data.demos import dataset_for_run
 from omp_bench.data.replay import SequenceDataset
 from omp_bench.core.errors import UserError
 from omp_bench.run import topk
-from omp_bench.run.evaluate import Evaluator, episode_seeds
-from omp_bench.run.step import NonFiniteStep, optimisation, train_step
+from omp_bench.run.evaluate import Evaluator, evaluation_seeds
+from omp_bench.run.step import NonFiniteStep, optimisation, schedule_steps, train_step
 from omp_bench.model.policy import build_policy
 
 
@@ -81,6 +81,7 @@ def failure_message(exc: BaseException, run_dir: Path) -> str:
 
 def _train(cfg: RunConfig, run_dir: Path, device: str, show_progress: bool, on_event) -> dict:
     torch.set_num_threads(cfg.train.threads)
+    precision.apply_tf32(cfg.train.tf32)  # before anything runs on the device; recorded in environment.json
     store.atomic_write_json(rundir.environment_file(run_dir), envinfo.stack(device))
     rundir.write_status(run_dir, state="running", config_hash=cfg.config_hash(), error=None)
     say = on_event or (lambda **kw: None)
@@ -93,7 +94,7 @@ def _train(cfg: RunConfig, run_dir: Path, device: str, show_progress: bool, on_e
     policy.fit_normalizers(ds.action, ds.state, ds.point_cloud)
     steps_per_epoch = cfg.train.steps_per_epoch or max(1, len(ds) // cfg.train.batch_size)
     epochs = cfg.epochs
-    optimizer, scheduler, ema = optimisation(cfg, policy, epochs * steps_per_epoch)
+    optimizer, scheduler, ema = optimisation(cfg, policy, schedule_steps(cfg, steps_per_epoch))
 
     latest, best_file = rundir.checkpoint_file(run_dir, "last"), rundir.checkpoint_file(run_dir, "best")
     eval_log, train_log = rundir.eval_log(run_dir), rundir.train_log(run_dir)
@@ -125,8 +126,8 @@ def _train(cfg: RunConfig, run_dir: Path, device: str, show_progress: bool, on_e
         while True:
             if (epoch % cfg.train.eval_every == 0 or epoch == epochs) and epoch > last_eval:
                 ema_policy = ema.sync(policy)
-                seeds = episode_seeds(cfg, cfg.eval.episodes, offset=0)  # the same seeds at every evaluation: comparable across epochs
-                rec = {"epoch": epoch, "step": step, "time": round(time.time(), 1),
+                seeds, seed_protocol = evaluation_seeds(cfg, epoch)
+                rec = {"epoch": epoch, "step": step, "time": round(time.time(), 1), "seed_protocol": seed_protocol,
                        **evaluator.evaluate(ema_policy, seeds, cfg.eval.video_episodes,
                                             lambda s, e=epoch: rundir.eval_video_file(run_dir, e, s),
                                             f"{cfg.method} epoch {epoch}")}

@@ -203,18 +203,23 @@ def _tasks_of(spec: SweepSpec) -> list[str]:
     return suite_tasks
 
 
-# A resolved config depends on the method, the task's family, the profile and the overrides; the seed and the
-# task name are only copied in. Resolving validates the objective settings, which imports the objective modules
-# and so torch (about 1.5 s). The resolved template is therefore kept in the cache, keyed by those inputs and by
-# a fingerprint of the code and profile files, so planning the paper sweep imports neither torch nor a simulator.
+# A resolved config depends on the method, the task's family and reference defaults (pen's episode), the profile and
+# the overrides; the seed and the task name are only copied in. Resolving validates the objective settings, which
+# imports the objective modules and so torch (about 1.5 s). The resolved template is therefore kept in the cache,
+# keyed by those inputs and by a fingerprint of the code and profile files, so planning the paper sweep imports
+# neither torch nor a simulator.
 _TEMPLATES: dict[str, tuple[RunConfig, dict]] = {}
 
 
 def _template(method: str, task: str, profile: str, overrides: dict) -> tuple[RunConfig, dict]:
-    """The resolved config for (method, the task's family, profile, overrides), and its to_dict()."""
-    family = task.split("-", 1)[0]
+    """The resolved config for (method, the task's family and defaults, profile, overrides), and its to_dict()."""
+    from omp_bench.envs import tasks as tasks_mod
+
+    spec = tasks_mod.get(task)
+    task_class = [spec.family, spec.episode_length, spec.points_stored]  # pen's shorter episode has its own
     fingerprint = _code_fingerprint()
-    key_blob = json.dumps([method, family, profile, _profile_stamp(profile), overrides], sort_keys=True, default=str)
+    key_blob = json.dumps([method, task_class, profile, _profile_stamp(profile), overrides], sort_keys=True,
+                          default=str)
     key = f"{fingerprint[:12]}-{hashlib.sha256(key_blob.encode()).hexdigest()[:16]}"
     if key not in _TEMPLATES:
         folder = store.cache_dir("plans")
