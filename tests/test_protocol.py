@@ -233,6 +233,25 @@ def test_reference_success_rule_follows_the_execution_horizon():
     assert reference_success([False] * 6 + [True], 2, 3)  # the cut-off last chunk counts too
 
 
+def test_the_evaluators_metaworld_env_counts_chunks_of_the_runs_horizon():
+    from omp_bench.run.evaluate import Evaluator
+
+    cfg = resolve("omp-dde", "metaworld-drawer-close", 0, "smoke",
+                  {"horizon": {"horizon": 16, "n_obs_steps": 2, "n_action_steps": 8},
+                   "network": {"down_dims": [32, 64]}, "env": {"success_rule": "reference"}})
+    evaluator = Evaluator(cfg, "cpu")
+    try:
+        env = evaluator.env
+        assert (env.n_obs_steps, env.n_action_steps) == (2, 8)
+        flags = [False] * 16
+        flags[4] = True  # the old rule (every step but each 3rd) counted it; chunks of 8 report steps 6, 7 only
+        assert env.episode_success(flags) == 0.0
+        flags[7] = True
+        assert env.episode_success(flags) == 1.0
+    finally:
+        evaluator.close()
+
+
 # -- 9. names -----------------------------------------------------------------------------------------------------
 def test_adaptive_gamma_is_refused_with_its_new_name(tmp_path):
     assert resolve("mp1", "metaworld-reach", 0, "paper").objective["adaptive_p"] == 0.5

@@ -108,3 +108,11 @@ def test_grid_table_renders_each_variant_and_names_each_cells_seed_protocol(tmp_
     assert "(fixed seeds)" in lines["| OMP-DDE lambda-0.5"]
     with pytest.raises(tables.UserError, match="no runs of grid 'dde-tangent'"):
         tables.grid_table(tmp_path, "dde-tangent", experiment="exp")
+
+
+def test_per_task_table_names_the_seed_protocol_of_its_runs(tmp_path):
+    run = make_run(tmp_path, "mp1", "metaworld-reach", 0, [1.0])
+    assert "Evaluation seeds: the same seeds at every evaluation" in tables.per_task_table(tmp_path, experiment="exp")
+    with open(run / "eval.jsonl", "w") as f:
+        f.write(json.dumps({"epoch": 0, "success_rate": 1.0, "episodes": 20, "seed_protocol": "fresh"}) + "\n")
+    assert "Evaluation seeds: fresh seeds at every evaluation" in tables.per_task_table(tmp_path, experiment="exp")

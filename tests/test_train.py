@@ -83,6 +83,8 @@ def cli(*args):
     (["train", "--method", "omp-dde", "--task", "metaworld-reach", "--set", "objective.lambda_daa=1"],
      "lambda_daa"),
     (["train", "--method", "omp-dde", "--task", "metaworld-reach", "--profile", "fast"], "unknown profile 'fast'"),
+    (["train", "--method", "mp1", "--task", "metaworld-reach", "--set", "objective.adaptive_gamma=0.5"],
+     "objective.adaptive_gamma was renamed objective.adaptive_p"),
     (["train", "--method", "omp-dde", "--task", "metaworld-reach", "--dataset", "/nonexistent.zarr"],
      "missing dataset"),
 ])

@@ -485,8 +485,17 @@ def per_task_table(results: Path, score: str = "top5", experiment: str | None = 
     rows = [[t] + [cell(t, k) for k in keys] for t in task_names]
     caption = (f"Per-task success (%), `{score}` score: mean ± std over n seeds; a one-seed cell: the score "
                "[Wilson 95% interval] over the episodes behind it (pooled over the evaluations the score averages, "
-               "which reuse the same episode seeds, so for top-k and last-k the interval is indicative).")
+               "which the selection of top-k and last-k makes dependent, so for them the interval is indicative). "
+               + " ".join(p for p in (runs_protocol_line(runs), _environment_line(runs)) if p))
     return table_text(["Task"] + heads, rows, fmt, caption)
+
+
+def runs_protocol_line(runs: list[RunScore]) -> str:
+    """The evaluation-seed protocol of a set of runs, in one sentence (a table without cells to mark)."""
+    used = sorted({r.seed_protocol for r in runs if r.evaluations})
+    if len(used) == 1 and used[0] in SEED_PROTOCOLS:
+        return f"Evaluation seeds: {SEED_PROTOCOLS[used[0]]}."
+    return f"Evaluation seeds differ between runs ({', '.join(used)})." if used else ""
 
 
 def memory_table(path: Path, fmt: str = "markdown") -> str:
