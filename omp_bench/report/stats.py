@@ -18,7 +18,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from omp_bench.report import tables
-from omp_bench.report.render import latex_escape
+from omp_bench.report.render import latex_escape, table_text
 from omp_bench.report.scoring import wilson_interval  # noqa: F401 (kept importable from here)
 from omp_bench.report.tables import RunScore
 
@@ -130,6 +130,12 @@ def by_method(runs: list[RunScore]) -> dict[str, list[RunScore]]:
                                                     if kv[0].split(" ")[0] in order else 99, kv[0])))
 
 
+def method_blocks(runs: list[RunScore]) -> dict[str, Block]:
+    """Each method's complete block over all its tasks (methods without a scored run left out)."""
+    blocks = {label: complete_block(rs) for label, rs in by_method(runs).items()}
+    return {k: b for k, b in blocks.items() if b is not None}
+
+
 def aggregates(runs: list[RunScore], reps: int = DEFAULT_REPS, seed: int = 0) -> list[Aggregate]:
     """Per method: the suite (every task it has) and each paper group it has runs in, with 95% intervals."""
     from rliable import library
@@ -161,8 +167,7 @@ def improvements(runs: list[RunScore], reps: int = DEFAULT_REPS, seed: int = 0) 
     reverse interval is the mirror of the same resamples."""
     from rliable import library, metrics
 
-    blocks = {label: complete_block(rs) for label, rs in by_method(runs).items()}
-    blocks = {k: b for k, b in blocks.items() if b is not None}
+    blocks = method_blocks(runs)
     labels = list(blocks)
     out = []
     for i, x in enumerate(labels):
@@ -187,8 +192,7 @@ def performance_profiles(runs: list[RunScore], taus: np.ndarray, reps: int = DEF
     complete block: (profiles, intervals, blocks) keyed by method label."""
     from rliable import library
 
-    blocks = {label: complete_block(rs) for label, rs in by_method(runs).items()}
-    blocks = {k: b for k, b in blocks.items() if b is not None}
+    blocks = method_blocks(runs)
     with seeded(seed):
         profiles, intervals = library.create_performance_profile(
             {k: b.scores for k, b in blocks.items()}, taus, reps=reps, confidence_interval_size=CONFIDENCE)
@@ -206,8 +210,6 @@ def _interval(point: float, low: float, high: float) -> str:
 
 def render(aggs: list[Aggregate], imps: list[Improvement], fmt: str, score: str, reps: int, seed: int) -> str:
     """The --stats section: aggregates, then pairwise P(X > Y), then what each aggregate covers."""
-    from omp_bench.report.render import table_text
-
     agg_head = ["Method", "Group", "Runs", "Tasks", "Seeds"] + list(METRICS)
     agg_rows = [[a.method, a.group, str(a.block.runs), f"{len(a.block.tasks)}/{a.tasks_expected}",
                  ",".join(map(str, a.block.seeds))]
