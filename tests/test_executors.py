@@ -126,3 +126,34 @@ def test_smoke_sweep_through_ray_on_a_local_instance(tmp_path, smoke_dataset):
         assert not exe.ray.is_initialized()
     assert summary.ok and summary.count("done") == 1, summary
     check_done(runs)
+
+
+def test_slurm_and_ray_clients_missing_or_unreachable_are_one_line_errors(tmp_path, monkeypatch):
+    pytest.importorskip("submitit")
+    monkeypatch.setenv("PATH", str(tmp_path))  # no sbatch, squeue, scontrol here
+    with pytest.raises(UserError, match=r"--executor slurm needs the Slurm client \(sbatch, squeue, scontrol not "
+                                        r"on PATH\)"):
+        executors.make("slurm", folder=tmp_path, gpus=0)
+    executors.make("slurm", folder=tmp_path, cluster="local", gpus=0)  # the local trial path needs no client
+    pytest.importorskip("ray")
+    import socket
+
+    with socket.socket() as s:  # a port nothing listens on
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    t0 = time.time()
+    with pytest.raises(UserError, match=rf"--ray-address 127.0.0.1:{port}: no Ray cluster reachable there"):
+        executors.make("ray", address=f"127.0.0.1:{port}")
+    assert time.time() - t0 < 10  # not ray.init's minutes of retries
+
+
+def test_extra_sbatch_options_and_the_signal_before_a_time_limit():
+    assert executors.parse_slurm_options(["account=lab", "--qos=high", "constraint=a100&nvlink"]) == \
+        {"account": "lab", "qos": "high", "constraint": "a100&nvlink"}
+    for bad in ("account", "=x", "qos="):
+        with pytest.raises(UserError, match=rf"--slurm-option '{bad}' is not KEY=VALUE"):
+            executors.parse_slurm_options([bad])
+    # Slurm checks limits every 30 s: the warning must come well after a short job starts
+    assert [executors.slurm_signal_delay_s(m) for m in (2, 5, 6, 60, 24 * 60)] == [30, 75, 90, 90, 90]
+    with pytest.raises(UserError, match="--time must be at least 1, not 0"):
+        executors.make("slurm", time_min=0)

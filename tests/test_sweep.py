@@ -395,3 +395,54 @@ def torch_load_epoch(path):
     import torch
 
     return torch.load(path, map_location="cpu", weights_only=True)["epoch"]
+
+
+def test_a_sweep_without_a_terminal_says_where_it_stands_every_heartbeat(tmp_path):
+    import io
+
+    from rich.console import Console
+
+    runs = sweep.plan(spec(tmp_path))
+    by_dir = {r.dir: (r.rel, 2) for r in runs}
+    log = io.StringIO()
+    with progress.LiveProgress("exp", by_dir, set(by_dir), Console(file=log, force_terminal=False)) as live:
+        live.HEARTBEAT_S = 0.0
+        rundir.write_status(runs[0].dir, state="running", epoch=1, epochs=2)
+        live.update({runs[0].dir})
+    line = log.getvalue().strip()
+    assert f"0/{len(runs)} ended (0 done, 0 failed); 1 running: {runs[0].rel} 1/2; ETA" in line, line
+
+
+def test_status_shows_the_slurm_job_and_the_log_of_a_failed_run(tmp_path):
+    import io
+
+    from rich.console import Console
+
+    runs = sweep.plan(spec(tmp_path))
+    for r in runs:
+        sweep.write_config(r)
+    rundir.write_status(runs[0].dir, state="failed", error="ValueError: boom")
+    rundir.write_scheduler(runs[0].dir, executor="slurm", job_id="41_0", stdout="/logs/41_0_0_log.out")
+    out = io.StringIO()
+    Console(file=out, width=250).print(progress.render(progress.collect(tmp_path / "runs")))
+    row = next(line for line in out.getvalue().splitlines() if runs[0].rel in line)
+    # no Slurm client (or the job left the queue): the job reads as ended
+    assert "41_0 ended" in row and "ValueError: boom (log: /logs/41_0_0_log.out)" in row, row
+
+
+def test_plain_progress_lines_in_a_log(capsys):
+    from types import SimpleNamespace
+
+    from omp_bench.run.train import _progress
+
+    bar = _progress(True, 20, 0, SimpleNamespace(method="mp1", task="metaworld-reach", seed=3))
+    for epoch in range(1, 21):
+        bar.advance(0.5, None, 0.01)
+        if epoch % 10 == 0:
+            bar.evaluated(epoch, {"success_rate": 0.25, "episodes": 4, "eval_seconds": 2.0})
+    bar.close()
+    lines = capsys.readouterr().out.splitlines()
+    assert all(": " in ln and "mp1 metaworld-reach seed 3" in ln for ln in lines)
+    assert sum("epoch" in ln and "loss 0.5000" in ln for ln in lines) == 10  # every 2nd of 20 epochs
+    assert sum("eval at epoch" in ln and "success 25% over 4 episodes" in ln for ln in lines) == 2
+    assert "starting epoch 0/20" in lines[0]

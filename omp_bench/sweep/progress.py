@@ -248,12 +248,13 @@ class LiveProgress:
             if self.live is None and d in self.states:
                 s = self.states[d]
                 extra = f" ({s.error})" if s.error else f" (best {_pct(s.best_success)})"
-                self.console.print(f"[{self.ended}/{self.todo}] {s.state} {s.rel}{extra}", highlight=False)
+                self.console.print(f"[{self.ended}/{self.todo}] {s.state} {s.rel}{extra}", highlight=False,
+                                   soft_wrap=True, markup=False)  # one line per event in a log: never wrapped
                 self.last_line = time.time()
         if self.live is not None:
             self.live.update(self._renderable())
         elif time.time() - self.last_line >= self.HEARTBEAT_S:
-            self.console.print(self.heartbeat(), highlight=False)
+            self.console.print(self.heartbeat(), highlight=False, soft_wrap=True, markup=False)
             self.last_line = time.time()
 
     def heartbeat(self) -> str:

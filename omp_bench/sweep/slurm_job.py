@@ -25,8 +25,11 @@ class RunJob(submitit.helpers.Checkpointable):
 
     def checkpoint(self, run_dir: str, tensorboard: bool = False):
         """submitit's USR2 (time limit coming, or preemption): the run's own checkpoints are on disk already, so
-        only say so in its status, then let submitit requeue this same call."""
-        epoch = rundir.read_status(run_dir).get("epoch")
+        only say so in its status, then let submitit requeue this same call (None: do not requeue)."""
+        status = rundir.read_status(run_dir)
+        if status.get("state") == "done":  # the signal came as a finished run was exiting: nothing to resume
+            return None
+        epoch = status.get("epoch")
         rundir.write_status(run_dir, state="stopped", finished=time.time(),
                            error=f"requeued by Slurm (time limit or preemption) at epoch {epoch}; resumes")
         return super().checkpoint(run_dir, tensorboard)
