@@ -4,6 +4,8 @@ import json
 import subprocess
 from pathlib import Path
 
+import pytest
+
 from conftest import eval_epochs, omp_bench, status_of, wait_until
 
 TASK = "metaworld-drawer-close"
@@ -81,6 +83,7 @@ def start_sweep(args, log_path: Path) -> subprocess.Popen:
                             stderr=subprocess.STDOUT, env=dict(os.environ, COLUMNS="200"))
 
 
+@pytest.mark.timeout(1800)  # about 3 minutes on an idle 2-core machine; each attempt gets less done under load
 def test_time_limit_and_scontrol_requeue_resume_with_every_evaluation_once(tmp_path, slurm):
     """Two sweeps at once. "limit": one run with a 2-minute limit and more work than fits in one attempt; submitit
     signals it before the limit, it checkpoints and requeues itself (maybe more than once). "requeue": one run
@@ -105,7 +108,7 @@ def test_time_limit_and_scontrol_requeue_resume_with_every_evaluation_once(tmp_p
                    status_of(requeued).get("state") == "running", 120, "the run to start again after the requeue")
         back_after = time.time() - t0
         for exp, sweep in sweeps.items():
-            assert sweep.wait(timeout=900) == 0, (tmp_path / f"{exp}.log").read_text()
+            assert sweep.wait(timeout=1500) == 0, (tmp_path / f"{exp}.log").read_text()
     finally:
         for sweep in sweeps.values():
             if sweep.poll() is None:
