@@ -403,12 +403,13 @@ def test_a_sweep_without_a_terminal_says_where_it_stands_every_heartbeat(tmp_pat
     from rich.console import Console
 
     runs = sweep.plan(spec(tmp_path))
-    by_dir = {r.dir: (r.rel, 2) for r in runs}
     log = io.StringIO()
-    with progress.LiveProgress("exp", by_dir, set(by_dir), Console(file=log, force_terminal=False)) as live:
-        live.HEARTBEAT_S = 0.0
-        rundir.write_status(runs[0].dir, state="running", epoch=1, epochs=2)
-        live.update({runs[0].dir})
+    live = progress.LiveProgress("exp", Console(file=log, force_terminal=False))
+    live.on_sweep_start(runs, runs, {})
+    live.HEARTBEAT_S = 0.0
+    rundir.write_status(runs[0].dir, state="running", epoch=1, epochs=2)
+    live.on_poll({runs[0].dir}, [])
+    live.on_sweep_end()
     line = log.getvalue().strip()
     assert f"0/{len(runs)} ended (0 done, 0 failed); 1 running: {runs[0].rel} 1/2; ETA" in line, line
 
