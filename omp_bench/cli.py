@@ -313,7 +313,6 @@ def profile_derivatives(task: str = typer.Option("adroit-hammer", help="Task who
     network, interleaved, with medians, intervals and each one's paired ratio to OMP-DDE."""
     from dataclasses import asdict
 
-    from omp_bench.bench import derivatives, interleaved, profiling
     from omp_bench.core import stack as envinfo
     from omp_bench.core.store import atomic_write_text
     from omp_bench.envs import tasks
@@ -321,7 +320,9 @@ def profile_derivatives(task: str = typer.Option("adroit-hammer", help="Task who
     tasks.get(task)
     if rounds < 1:
         raise UserError(f"--rounds must be >= 1, got {rounds}")
+    preflight.file_path(out, "--out")
     dev = envinfo.resolve_device(device)
+    from omp_bench.bench import derivatives, interleaved, profiling  # torch: after the checks
     load_before = interleaved.load_average()
     with console.status(f"{rounds} interleaved rounds of 3 training steps ({profile} network) ..."):
         rows = derivatives.compare_derivative_steps(task, profile, batch, points, rounds, dev)

@@ -61,9 +61,9 @@ CASES = [
     (DEMOS + ["--workers", "0"], "'--workers'"),
     (["demos", "--task", "metaworld-reach", "--suite", "paper"], "give exactly one of --task"),
     (["demos", "--task", "adroit-nope"], "unknown task 'adroit-nope'"),
-    # eval
-    (["eval", "--run", "missing"], "not a run folder (no config.yaml): missing"),
-    (["eval", "--run", "missing", "--checkpoint", "middle"], "unknown checkpoint 'middle'"),
+    # reeval (and its old name, eval)
+    (["reeval", "--run", "missing"], "not a run folder (no config.yaml): missing"),
+    (["reeval", "--run", "missing", "--checkpoint", "middle"], "unknown checkpoint 'middle'"),
     (["eval", "--run", "missing", "--episodes", "0"], "'--episodes'"),
     # table
     (["table", "--score", "top0"], "unknown score 'top0'"),
@@ -73,15 +73,18 @@ CASES = [
     # plot
     (["plot", "bars"], "unknown plot 'bars'; allowed: curves, speed-success, velocity"),
     (["plot", "curves", "--out", "afile"], "--out afile is a file"),
-    # profile-*
-    (["profile-latency", "--device", "cuda:99"], "'cuda:99'"),
-    (["profile-latency", "--calls", "0"], "'--calls'"),
-    (["profile-latency", "--methods", "nope"], "unknown method 'nope'"),
-    (["profile-memory", "--jvp-modes", "weird"], "unknown jvp mode 'weird'"),
-    (["profile-memory", "--out", "adir"], "--out adir is a folder"),
-    (["profile-memory", "--horizons", "4,x"], "got '4,x'"),
-    (["profile-train-step", "--profiles", "nope"], "unknown profile 'nope'"),
-    (["profile-train-step", "--method", "nope"], "unknown method 'nope'"),
+    # bench (and its old names, profile-*)
+    (["bench", "latency", "--device", "cuda:99"], "'cuda:99'"),
+    (["bench", "latency", "--calls", "0"], "'--calls'"),
+    (["bench", "latency", "--methods", "nope"], "unknown method 'nope'"),
+    (["bench", "memory", "--jvp-modes", "weird"], "unknown jvp mode 'weird'"),
+    (["bench", "memory", "--out", "adir"], "--out adir is a folder"),
+    (["bench", "memory", "--horizons", "4,x"], "got '4,x'"),
+    (["bench", "train-step", "--profiles", "nope"], "unknown profile 'nope'"),
+    (["bench", "train-step", "--method", "nope"], "unknown method 'nope'"),
+    (["bench", "derivatives", "--rounds", "0"], "--rounds must be >= 1, got 0"),
+    (["profile-latency", "--device", "gpu"], "unknown device 'gpu'"),
+    (["profile-memory", "--out", "afile/memory.json"], "afile is a file"),
     # experts
     (["experts", "install", "--from", "afile"], "--from afile is not a folder"),
     (["experts", "report", "--episodes", "0"], "'--episodes'"),
@@ -128,7 +131,7 @@ def assert_refused(result: subprocess.CompletedProcess, needle: str, before: dic
     assert after == before, f"written: {sorted(set(after) - set(before))}"
 
 
-@pytest.mark.parametrize("args, needle", CASES, ids=[" ".join(a[:1] + a[-2:]) for a, _ in CASES])
+@pytest.mark.parametrize("args, needle", CASES, ids=[" ".join(a[:2] + a[-2:]) for a, _ in CASES])
 def test_bad_input_is_a_short_error_with_exit_code_2_and_nothing_written(workdir, args, needle):
     before = snapshot(workdir)
     assert_refused(omp_bench(args, workdir), needle, before, snapshot(workdir))
