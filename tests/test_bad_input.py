@@ -90,6 +90,12 @@ CASES = [
     (["experts", "report", "--episodes", "0"], "'--episodes'"),
     (["experts", "report", "--tasks", "metaworld-nope"], "unknown task 'metaworld-nope'"),
     (["experts", "report", "--doc", "adir"], "--doc adir is a folder"),
+    # config
+    (["config", "--method", "nope", "--task", "metaworld-reach"], "unknown method 'nope'"),
+    (["config", "--method", "mp1", "--task", "metaworld-reach", "--set", "eval.episodes=ten"],
+     "eval.episodes='ten': must be an integer"),
+    (["config", "--method", "dp3", "--task", "metaworld-reach", "--set", "objective.inference_steps=0"],
+     "objective.inference_steps=0: must be >= 1"),
     # show
     (["show", "--task", "metaworld-nope"], "unknown task 'metaworld-nope'"),
     (["show", "--task", "metaworld-reach", "--out", "pc.gif"], "unknown image format '.gif'"),
