@@ -19,3 +19,8 @@ def __getattr__(name: str):
 
 
 __all__ = ["load_policy", "__version__"]
+
+# Every task as `gymnasium.make("omp_bench/<task>")`; entry-point strings, so this imports no simulator.
+from omp_bench.envs.gymnasium_env import register_all as _register_gymnasium_envs  # noqa: E402
+
+_register_gymnasium_envs()

@@ -757,14 +757,16 @@ def eval_cmd(run: Path = typer.Option(..., "--run", help="Run folder."),
              checkpoint: str = typer.Option("best", help="best (the best training evaluation), last, or top5 (each "
                                             "of the top-5 checkpoints kept by train.keep_top_k)."),
              video: int = typer.Option(0, "--video", help="Write the first K episodes as MP4 beside the JSON."),
-             device: Optional[str] = typer.Option(None, help="cuda, cpu ... (default: the run's device setting).")):
+             device: Optional[str] = typer.Option(None, help="cuda, cpu ... (default: the run's device setting)."),
+             workers: Optional[int] = typer.Option(None, help="Environments stepped in parallel (gymnasium "
+                                                                "AsyncVectorEnv; default: the run's eval.workers).")):
     """Re-evaluate a run's fixed checkpoint on fresh seeds; writes RUN/reeval-<checkpoint>.json."""
     from omp_bench.run import reeval
 
     with console.status(f"re-evaluating {run} ({checkpoint}) ...") as st:
         result = reeval.reevaluate(run, episodes, checkpoint, device,
                                    progress=lambda k, n: st.update(f"re-evaluating {run}: {k}/{n} episodes"),
-                                   videos=video)
+                                   videos=video, workers=workers)
     seeds = f"{result['seeds'][0]}..{result['seeds'][-1]}"
     where = f"on {result['environment']['device_name']}; wrote {rundir.reeval_file(run, checkpoint)}"
     if checkpoint == reeval.TOP:

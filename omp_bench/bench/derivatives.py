@@ -48,4 +48,5 @@ def compare_derivative_steps(task: str, profile: str, batch: int, points: int, r
     times = interleaved.time_interleaved({label: step_with(label) for label in CONFIGURATIONS}, rounds, warmup,
                                          before=lambda name, r: torch.manual_seed(r),
                                          sync=lambda: sync(device))
-    return interleaved.summarise(times, REFERENCE)
+    clocks = ("wall",) if torch.device(device).type == "cuda" else ("wall", "cpu")
+    return interleaved.summarise(times, REFERENCE, clocks)

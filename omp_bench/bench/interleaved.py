@@ -1,7 +1,11 @@
 """Side-by-side timing on a shared, noisy machine: configurations timed in interleaved rounds, each round one call
 of every configuration in a rotated order, so that a load spike from another process falls on all of them alike.
 Reported: the median over rounds with a bootstrap interval (scipy), and each configuration's median per-round
-ratio to a reference one (paired within a round, so the machine's drift cancels)."""
+ratio to a reference one (paired within a round, so the machine's drift cancels).
+
+Both wall time and the process's CPU time are kept: with one torch thread and other processes competing for the
+cores, wall time counts the waits for a core, CPU time does not (it still feels cache and memory-bandwidth
+contention). On an idle machine the two agree; on CUDA only wall time (synchronised) means anything."""
 from __future__ import annotations
 
 import os
@@ -15,6 +19,7 @@ import numpy as np
 @dataclass
 class InterleavedTiming:
     name: str
+    clock: str  # wall | cpu
     median_s: float
     low_s: float  # 95% bootstrap interval of the median
     high_s: float
@@ -25,7 +30,7 @@ class InterleavedTiming:
 
 
 # the Markdown columns of a summary (profiling.markdown)
-COLUMNS = [("name", "configuration"), ("median_s", "median (s)"), ("low_s", "95% low"), ("high_s", "95% high"),
+COLUMNS = [("name", "configuration"), ("clock", "clock"), ("median_s", "median (s)"), ("low_s", "95% low"), ("high_s", "95% high"),
            ("ratio", "paired ratio"), ("ratio_low", "ratio low"), ("ratio_high", "ratio high"), ("rounds", "rounds")]
 
 
@@ -44,33 +49,36 @@ def median_interval(values, confidence: float = 0.95) -> tuple[float, float, flo
 
 def time_interleaved(calls: dict[str, Callable[[], None]], rounds: int, warmup: int = 1,
                      before: Callable[[str, int], None] | None = None,
-                     sync: Callable[[], None] = lambda: None) -> dict[str, np.ndarray]:
-    """Seconds per call of every configuration, `rounds` interleaved rounds after `warmup` untimed ones.
-    `before(name, round)` runs untimed before each call (e.g. to seed the RNG so every configuration sees the
-    same draws in a round); `sync` brackets each timed call (CUDA synchronisation)."""
+                     sync: Callable[[], None] = lambda: None) -> dict[str, dict[str, np.ndarray]]:
+    """{clock: {configuration: seconds per call}} for clocks wall and cpu, `rounds` interleaved rounds after
+    `warmup` untimed ones. `before(name, round)` runs untimed before each call (e.g. to seed the RNG so every
+    configuration sees the same draws in a round); `sync` brackets each timed call (CUDA synchronisation)."""
     names = list(calls)
-    out = {n: np.empty(rounds) for n in names}
+    out = {clock: {n: np.empty(rounds) for n in names} for clock in ("wall", "cpu")}
     for r in range(-warmup, rounds):
         shift = r % len(names)
         for name in names[shift:] + names[:shift]:  # rotated: no configuration always runs first
             if before is not None:
                 before(name, r)
             sync()
-            t0 = time.perf_counter()
+            t0, c0 = time.perf_counter(), time.process_time()
             calls[name]()
             sync()
             if r >= 0:
-                out[name][r] = time.perf_counter() - t0
+                out["wall"][name][r] = time.perf_counter() - t0
+                out["cpu"][name][r] = time.process_time() - c0
     return out
 
 
-def summarise(times: dict[str, np.ndarray], reference: str | None = None) -> list[InterleavedTiming]:
+def summarise(times: dict[str, dict[str, np.ndarray]], reference: str | None = None,
+              clocks: tuple[str, ...] = ("wall", "cpu")) -> list[InterleavedTiming]:
     rows = []
-    for name, t in times.items():
-        row = InterleavedTiming(name, *median_interval(t), rounds=len(t))
-        if reference is not None:
-            row.ratio, row.ratio_low, row.ratio_high = median_interval(t / times[reference])
-        rows.append(row)
+    for clock in clocks:
+        for name, t in times[clock].items():
+            row = InterleavedTiming(name, clock, *median_interval(t), rounds=len(t))
+            if reference is not None:
+                row.ratio, row.ratio_low, row.ratio_high = median_interval(t / times[clock][reference])
+            rows.append(row)
     return rows
 
 

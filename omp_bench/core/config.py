@@ -119,6 +119,8 @@ class TrainConfig:
     device: Device = "auto"  # auto: cuda when available, else cpu
     log_every: Count = 50  # steps between train.jsonl lines
     keep_top_k: NonNegativeInt = 5  # EMA checkpoints of the k best evaluations kept (checkpoints/top/); 0: none
+    amp: Flag = False  # bf16 autocast of the forward passes (CUDA or CPU); off: float32 as the references train
+    compile: Flag = False  # torch.compile of the UNet; off: eager, as the references run
 
 
 @dataclass
@@ -130,6 +132,9 @@ class EvalConfig:
     # true: new recorded seeds at every evaluation, drawn from (seed_base, run seed, epoch), as the references draw
     # fresh initial states; false: the same seeds at every evaluation (the clean protocol)
     fresh_seeds: Flag = True
+    # environments stepped in parallel (gymnasium AsyncVectorEnv, the policy batched across them); per-episode
+    # results equal one worker's (same seeds, same successes)
+    workers: Count = 1
 
 
 @dataclass

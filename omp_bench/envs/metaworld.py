@@ -6,6 +6,7 @@ of `env.seed(s)` only, so an episode is reproducible across processes from its r
 """
 from __future__ import annotations
 
+import mujoco
 import numpy as np
 
 from omp_bench.envs.base import Step
@@ -124,6 +125,10 @@ class MetaWorldEnv:
     def reset(self, seed: int) -> dict[str, np.ndarray]:
         self._env.seed(int(seed))
         self._state, _ = self._env.reset()
+        # metaworld's reset moves the goal site after its last kinematics pass, so the renderer would see the
+        # previous episode's site positions (depth off by ~1e-5): recompute them, so an observation is a function
+        # of this episode's seed alone (check_env's reset determinism; parallel evaluation equal to serial)
+        mujoco.mj_forward(self._env.model, self._env.data)
         self._t = 0
         return self.observe()
 

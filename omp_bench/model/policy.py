@@ -66,11 +66,14 @@ class Policy(nn.Module):
         return self.objective.loss(self.unet, x, cond)
 
     @torch.no_grad()
-    def predict_action(self, obs: dict, generator: torch.Generator | None = None) -> dict:
-        """obs window -> {'action': the n_action_steps to execute (B, Na, A), 'action_pred': the chunk}."""
+    def predict_action(self, obs: dict, generator: torch.Generator | None = None,
+                       noise: torch.Tensor | None = None) -> dict:
+        """obs window -> {'action': the n_action_steps to execute (B, Na, A), 'action_pred': the chunk}.
+        `noise` (B, T, A): the sampler's starting noise, e.g. each sample's from its own episode's generator."""
         cond = self.encode(obs)
         b = cond.shape[0]
-        noise = torch.randn(b, self.horizon, self.action_dim, device=cond.device, generator=generator)
+        if noise is None:
+            noise = torch.randn(b, self.horizon, self.action_dim, device=cond.device, generator=generator)
         chunk = self.norm["action"].unnormalize(self.objective.sample(self.unet, noise, cond))
         start = self.n_obs_steps - 1
         return {"action": chunk[:, start:start + self.n_action_steps], "action_pred": chunk}

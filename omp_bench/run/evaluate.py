@@ -48,6 +48,7 @@ def run_episode(env, policy, seed: int, device, recorder=None) -> dict:
     window = deque([obs] * policy.n_obs_steps, maxlen=policy.n_obs_steps)
     generator = torch.Generator(device=device).manual_seed(int(seed))
     flags: list[bool] = []
+    ret = 0.0
     if recorder:
         recorder.frame(env.color_frame(), 0, 0, False, False)
     chunk = 0
@@ -60,18 +61,46 @@ def run_episode(env, policy, seed: int, device, recorder=None) -> dict:
             step = env.step(action)
             window.append(step.obs)
             flags.append(step.success)
+            ret += step.reward
             if recorder:
                 recorder.frame(env.color_frame(), len(flags), chunk, i == 0, step.success)
-    return {"seed": int(seed), "success": float(env.episode_success(flags)), "success_steps": int(sum(flags))}
+    return {"seed": int(seed), "success": float(env.episode_success(flags)), "success_steps": int(sum(flags)),
+            "return": ret}
 
 
 class Evaluator:
-    """Holds one environment for all of a run's evaluations (building it costs a renderer and a model)."""
+    """Holds the environment(s) for all of a run's evaluations (building one costs a renderer and a model).
+    eval.workers > 1: that many environments on gymnasium's AsyncVectorEnv, the policy batched across them
+    (`vector_eval`), with per-episode results equal to one worker's."""
 
-    def __init__(self, cfg, device):
+    def __init__(self, cfg, device, workers: int | None = None):
         self.cfg = cfg
         self.device = device
-        self.env = tasks.make_env(cfg.task, cfg.env, n_points=cfg.env.points, horizon=cfg.horizon)
+        self.workers = int(workers or cfg.eval.workers)
+        if self.workers > 1:
+            from omp_bench.run import vector_eval
+
+            self.env = vector_eval.make_vector_env(cfg, self.workers)
+        else:
+            self.env = tasks.make_env(cfg.task, cfg.env, n_points=cfg.env.points, horizon=cfg.horizon)
+        self._single = None if self.workers > 1 else self.env
+
+    @property
+    def single_env(self):
+        """One environment in this process (recorded episodes need its colour frames); built on first use when the
+        episodes otherwise run on the vector env."""
+        if self._single is None:
+            self._single = tasks.make_env(self.cfg.task, self.cfg.env, n_points=self.cfg.env.points,
+                                          horizon=self.cfg.horizon)
+        return self._single
+
+    def rollouts(self, policy, seeds: list[int]) -> list[dict]:
+        """One dict per episode (seed, success, success_steps, return), in the order of `seeds`."""
+        if self.workers > 1:
+            from omp_bench.run import vector_eval
+
+            return vector_eval.run_episodes(self.env, policy, seeds, self.device)
+        return [run_episode(self.env, policy, s, self.device) for s in seeds]
 
     def evaluate(self, policy, seeds: list[int], videos: int = 0, video_path=None, label: str = "") -> dict:
         """Success over seeded episodes; the first `videos` episodes are also written as MP4 to
@@ -82,17 +111,20 @@ class Evaluator:
         policy.eval()
         t0 = time.time()
         episodes, written = [], []
-        for i, s in enumerate(seeds):
-            recorder = EpisodeRecorder(self.env.episode_length, s, label) if i < videos else None
-            episodes.append(run_episode(self.env, policy, s, self.device, recorder))
-            if recorder:
-                written.append(str(write_mp4(recorder.frames, video_path(s))))
+        for s in seeds[:videos]:  # recorded episodes run on one environment (their results equal the others')
+            recorder = EpisodeRecorder(self.single_env.episode_length, s, label)
+            episodes.append(run_episode(self.single_env, policy, s, self.device, recorder))
+            written.append(str(write_mp4(recorder.frames, video_path(s))))
+        episodes += self.rollouts(policy, seeds[videos:])
         policy.train(was_training)
         successes = [e["success"] for e in episodes]
         return {"episodes": len(episodes), "successes": float(sum(successes)),
                 "success_rate": float(np.mean(successes)) if episodes else 0.0,
                 "seeds": [e["seed"] for e in episodes], "per_episode": successes,
-                "eval_seconds": round(time.time() - t0, 2), **({"videos": written} if written else {})}
+                "eval_seconds": round(time.time() - t0, 2), "workers": self.workers,
+                **({"videos": written} if written else {})}
 
     def close(self) -> None:
         self.env.close()
+        if self._single is not None and self._single is not self.env:
+            self._single.close()

@@ -86,10 +86,12 @@ def top_files(run_dir: Path) -> list[tuple[int, Path]]:
 
 def _episodes(evaluator, policy, seeds: list[int], videos: int, video_path, label: str, progress, done: int,
               total: int) -> list[float]:
-    """Every episode's success, in blocks of 10 so that a long re-evaluation can show its progress."""
+    """Every episode's success, in blocks of about 10 (whole rounds of the parallel environments) so that a long
+    re-evaluation can show its progress."""
     per_episode: list[float] = []
-    for i in range(0, len(seeds), 10):
-        per_episode += evaluator.evaluate(policy, seeds[i:i + 10], max(0, videos - i), video_path,
+    block = max(1, 10 // evaluator.workers) * evaluator.workers
+    for i in range(0, len(seeds), block):
+        per_episode += evaluator.evaluate(policy, seeds[i:i + block], max(0, videos - i), video_path,
                                           label)["per_episode"]
         if progress:
             progress(done + len(per_episode), total)
@@ -97,7 +99,7 @@ def _episodes(evaluator, policy, seeds: list[int], videos: int, video_path, labe
 
 
 def reevaluate(run_dir: Path, episodes: int = 100, checkpoint: str = "best", device: str | None = None,
-               progress=None, videos: int = 0) -> dict:
+               progress=None, videos: int = 0, workers: int | None = None) -> dict:
     """Evaluate a run's fixed checkpoint (or each of its top-5) on `episodes` fresh seeded episodes; writes
     reeval-<checkpoint>.json, and the first `videos` episodes as reeval-<checkpoint>[-epoch<e>]-seed<s>.mp4."""
     if checkpoint not in CHECKPOINTS:
@@ -106,6 +108,8 @@ def reevaluate(run_dir: Path, episodes: int = 100, checkpoint: str = "best", dev
         raise UserError(f"--episodes must be at least 1, not {episodes}")
     if not 0 <= videos <= episodes:
         raise UserError(f"--video must be between 0 and --episodes ({episodes}), not {videos}")
+    if workers is not None and workers < 1:
+        raise UserError(f"--workers must be at least 1, not {workers}")
     run_dir = Path(run_dir)
     cfg = rundir.read_config(run_dir)  # refuses a folder without config.yaml
     import torch  # after the checks above: a bad option is refused without loading torch and the simulator
@@ -117,7 +121,7 @@ def reevaluate(run_dir: Path, episodes: int = 100, checkpoint: str = "best", dev
     device = envinfo.resolve_device(device or cfg.train.device)
     targets = top_files(run_dir) if checkpoint == TOP else [(None, rundir.checkpoint_file(run_dir, checkpoint))]
     seeds = fresh_seeds(cfg, run_dir, episodes)
-    evaluator = Evaluator(cfg, device)
+    evaluator = Evaluator(cfg, device, workers=workers)
     t0 = time.time()
     rows = []
     try:
@@ -134,7 +138,7 @@ def reevaluate(run_dir: Path, episodes: int = 100, checkpoint: str = "best", dev
         evaluator.close()
     common = {"config_hash": cfg.config_hash(), "task": cfg.task, "method": cfg.method, "seed": cfg.seed,
               "episodes": len(seeds), "seeds": seeds, "seconds": round(time.time() - t0, 2),
-              "seed_offset": SEED_OFFSET, "environment": envinfo.stack(device)}
+              "workers": evaluator.workers, "seed_offset": SEED_OFFSET, "environment": envinfo.stack(device)}
     if checkpoint == TOP:
         successes = sum(r["successes"] for r in rows)
         result = {"checkpoint": TOP, "checkpoints": rows, **common,

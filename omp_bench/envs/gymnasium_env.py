@@ -1,0 +1,97 @@
+"""Every point-cloud task as a gymnasium environment: `gymnasium.make("omp_bench/metaworld-push")`.
+
+Registered on `import omp_bench` with entry-point strings (`register_all`), so registering imports neither MuJoCo
+nor Meta-World; an environment is built only by `gymnasium.make`. Observations are a Dict of `point_cloud`
+(points x 6: xyz in the task's cloud frame, rgb in [0, 1]; zero-padded rows when fewer points survive the crop)
+and `agent_pos`; actions are the task's [-1, 1] box. An episode is `episode_length` policy decisions and then
+truncates (success never terminates it, as in the references' evaluation); `info["success"]` is the step's flag and
+the last step's `info["episode_success"]` the episode's success by the task's rule (`env.success_rule`).
+"""
+from __future__ import annotations
+
+import gymnasium
+import numpy as np
+from gymnasium import spaces
+
+NAMESPACE = "omp_bench"
+# agent_pos bound: hand positions (metres) and joint angles (radians) lie far inside it in every task
+STATE_BOUND = 10.0
+
+
+def env_id(task: str) -> str:
+    return f"{NAMESPACE}/{task}"
+
+
+def register_all() -> None:
+    """Register every task of `omp_bench.envs.tasks` (idempotent)."""
+    from omp_bench.envs import tasks
+
+    for name in tasks.registry():
+        if env_id(name) not in gymnasium.registry:
+            gymnasium.register(env_id(name), entry_point="omp_bench.envs.gymnasium_env:PointCloudTaskEnv",
+                               kwargs={"task": name}, disable_env_checker=True)
+
+
+def make(task: str, **kwargs) -> gymnasium.Env:
+    """gymnasium.make of a task by its omp-bench name; importable by name, so AsyncVectorEnv workers can use it."""
+    from omp_bench.envs import tasks
+
+    tasks.get(task)  # an unknown name: a one-line error naming the allowed ones
+    register_all()
+    return gymnasium.make(env_id(task), **kwargs)
+
+
+class PointCloudTaskEnv(gymnasium.Env):
+    metadata = {"render_modes": []}
+
+    def __init__(self, task: str, points: int = 512, episode_length: int | None = None, image_size: int | None = None,
+                 success_rule: str | None = None, action_repeat: int | None = None, pc_frame: str = "reference",
+                 n_obs_steps: int | None = None, n_action_steps: int | None = None):
+        """Settings as a run's `env` section (None: the task's defaults); n_obs_steps / n_action_steps: the
+        policy's chunking, which Meta-World's `reference` success rule reads."""
+        from types import SimpleNamespace
+
+        from omp_bench.core.config import EnvConfig
+        from omp_bench.envs import tasks
+
+        cfg = EnvConfig(episode_length=episode_length, points=points, image_size=image_size,
+                        success_rule=success_rule, action_repeat=action_repeat, pc_frame=pc_frame)
+        chunking = None if n_obs_steps is None or n_action_steps is None else \
+            SimpleNamespace(n_obs_steps=n_obs_steps, n_action_steps=n_action_steps)
+        self.task = task
+        self.env = tasks.make_env(task, cfg, n_points=points, horizon=chunking)
+        self.episode_length = self.env.episode_length  # policy decisions per episode
+        action_dim, state_dim = tasks.dims(task)
+        # xyz within the crop box (and 0, the padding), rgb in [0, 1]
+        low = np.concatenate([np.minimum(self.env.crop.low, 0.0), np.zeros(3)]).astype(np.float32)
+        high = np.concatenate([np.maximum(self.env.crop.high, 0.0), np.ones(3)]).astype(np.float32)
+        self.observation_space = spaces.Dict({
+            "point_cloud": spaces.Box(np.tile(low, (points, 1)), np.tile(high, (points, 1)), dtype=np.float32),
+            "agent_pos": spaces.Box(-STATE_BOUND, STATE_BOUND, (state_dim,), dtype=np.float32)})
+        self.action_space = spaces.Box(-1.0, 1.0, (action_dim,), dtype=np.float32)
+        self._flags: list[bool] = []
+
+    def _obs(self, raw: dict) -> dict:
+        return {"point_cloud": raw["point_cloud"], "agent_pos": raw["agent_pos"]}
+
+    def reset(self, *, seed: int | None = None, options: dict | None = None):
+        super().reset(seed=seed)
+        # the task's layout is a function of the episode seed; without one, a seed is drawn from np_random
+        episode_seed = int(seed) if seed is not None else int(self.np_random.integers(2**31 - 1))
+        self._flags = []
+        return self._obs(self.env.reset(episode_seed)), {"episode_seed": episode_seed}
+
+    def step(self, action):
+        step = self.env.step(np.asarray(action))
+        self._flags.append(step.success)
+        truncated = len(self._flags) >= self.episode_length
+        info = {"success": step.success}
+        if truncated:
+            info["episode_success"] = float(self.env.episode_success(self._flags))
+            info["success_steps"] = int(sum(self._flags))
+        return self._obs(step.obs), step.reward, False, truncated, info
+
+    def close(self):
+        if self.env is not None:
+            self.env.close()
+            self.env = None

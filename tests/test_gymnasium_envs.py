@@ -1,0 +1,82 @@
+"""Every point-cloud task as a gymnasium environment, and one evaluation's episodes on gymnasium's AsyncVectorEnv
+with the policy batched across the environments, equal to one worker's."""
+import subprocess
+import sys
+import warnings
+
+import gymnasium
+import numpy as np
+import pytest
+import torch
+
+import omp_bench  # noqa: F401  (registers the environments)
+from omp_bench.envs import tasks
+
+
+def test_import_registers_every_task_without_importing_a_simulator():
+    code = ("import sys, omp_bench, gymnasium; ids = [k for k in gymnasium.registry if k.startswith('omp_bench/')];"
+            "print(len(ids), 'torch' in sys.modules, 'mujoco' in sys.modules, 'metaworld' in sys.modules)")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60)
+    assert out.stdout.split() == [str(len(tasks.registry())), "False", "False", "False"], out.stderr
+
+
+def test_an_unknown_task_is_refused_by_name():
+    from omp_bench.core.errors import UserError
+    from omp_bench.envs import gymnasium_env
+
+    with pytest.raises(UserError, match="metaworld-pushh"):
+        gymnasium_env.make("metaworld-pushh")
+    with pytest.raises(gymnasium.error.NameNotFound):  # gymnasium's own message, with a suggestion
+        gymnasium.make("omp_bench/metaworld-pushh")
+
+
+@pytest.mark.slow
+def test_every_paper_task_passes_gymnasiums_env_checker():
+    from gymnasium.utils.env_checker import check_env
+
+    from omp_bench.sweep.suites import load_suite
+
+    for task in load_suite("paper").tasks:
+        # small clouds and short episodes: what is checked is the API, not the policy's input size
+        env = gymnasium.make(f"omp_bench/{task}", points=32, episode_length=4)
+        with warnings.catch_warnings():
+            warnings.simplefilter("error")  # check_env's warnings (bounds, determinism, dtypes) fail the test
+            check_env(env.unwrapped)
+        assert set(env.observation_space.spaces) == {"point_cloud", "agent_pos"}
+        assert env.action_space.shape == (tasks.dims(task)[0],)
+        env.close()
+
+
+@pytest.mark.slow
+def test_parallel_evaluation_equals_one_worker():
+    """Same seeds, same successes and success steps; returns equal to float rounding (a batch of one is summed by
+    a matrix-vector kernel, a batch of N by a matrix-matrix one, so actions agree to ~1e-6, not bitwise)."""
+    from omp_bench.bench.profiling import build
+    from omp_bench.core.config import resolve
+    from omp_bench.run.evaluate import Evaluator
+
+    cfg = resolve("omp-dde", "metaworld-reach", 0, "smoke", {"env": {"episode_length": 24}})
+    torch.manual_seed(0)
+    policy = build(cfg, "cpu").eval()
+    seeds = [7, 8, 9]  # 3 episodes on 2 workers: the last round is padded
+    results = {}
+    for workers in (1, 2):
+        evaluator = Evaluator(cfg, "cpu", workers=workers)
+        try:
+            results[workers] = evaluator.rollouts(policy, seeds)
+        finally:
+            evaluator.close()
+    serial, parallel = results[1], results[2]
+    for key in ("seed", "success", "success_steps"):
+        assert [e[key] for e in parallel] == [e[key] for e in serial]
+    np.testing.assert_allclose([e["return"] for e in parallel], [e["return"] for e in serial], rtol=1e-4)
+    # the three episodes differ from each other: a seed mix-up could not pass
+    assert len({round(e["return"], 3) for e in serial}) == 3
+
+
+def test_eval_workers_below_one_is_refused_before_anything_runs(tmp_path):
+    from omp_bench.core.errors import UserError
+    from omp_bench.run import reeval
+
+    with pytest.raises(UserError, match="--workers must be at least 1, not 0"):
+        reeval.reevaluate(tmp_path, episodes=2, workers=0)
