@@ -6,7 +6,7 @@ TORCH_SPEC ?= torch==2.13.0
 BIN := $(VENV)/bin
 export MUJOCO_GL ?= egl
 
-.PHONY: install sysdeps demo test test-fast test-cluster bench clean
+.PHONY: install sysdeps demo test test-fast test-cluster bench gpu-check clean
 
 install: $(VENV)/.installed
 
@@ -41,6 +41,11 @@ bench: install
 	$(BIN)/omp-bench bench train-step --profiles quick --batch 64 --points 256 --out results/bench/train_step.md
 	$(BIN)/omp-bench bench derivatives --profile quick --batch 16 --points 512 --rounds 10 \
 	  --out results/bench/derivatives.md
+
+# On a CUDA machine: paper-profile training steps per method (float32 and bf16), both profilers and the du/dt
+# comparison -> results/bench/gpu_check.md. Without CUDA it says so and exits 0.
+gpu-check: install
+	$(BIN)/python -m omp_bench.bench.gpu_check --out results/bench/gpu_check.md
 
 test: install
 	$(BIN)/python -m pytest -q

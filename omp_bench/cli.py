@@ -236,33 +236,33 @@ def profile_memory(methods_: str = typer.Option("omp-jvp,omp-dde,mp1", "--method
 def profile_latency(methods_: str = typer.Option("all", "--methods", help="Methods, or 'all'."),
                     task: str = typer.Option("metaworld-reach", help="Task whose sizes are used."),
                     profile: str = typer.Option("paper", help="Profile whose network is measured."),
-                    calls: int = typer.Option(50, min=1, help="Timed calls per method (after warm-up)."),
-                    warmup: int = typer.Option(10, min=0, help="Warm-up calls."),
+                    calls: int = typer.Option(50, min=1, help="Interleaved rounds: timed calls per method and part."),
+                    warmup: int = typer.Option(10, min=0, help="Warm-up rounds."),
                     compile_: bool = typer.Option(False, "--compile", help="torch.compile the UNet."),
                     device: str = typer.Option("auto", help="cuda, cpu, ..."),
                     out: Path = typer.Option(Path("results/bench/latency.json"), help="JSON output.")):
-    """Time to produce one action chunk at batch 1: median and p90, encoder and sampler, control frequency."""
+    """Time to produce one action chunk at batch 1 against its floor (encoder + NFE UNet forwards): every
+    method's call, encoder and bare forward in the same interleaved rounds; medians with 95% intervals."""
     from dataclasses import asdict
 
+    from omp_bench.bench import interleaved, latency, profiling
     from omp_bench.core import stack as envinfo
-    from omp_bench.bench import profiling
-    from omp_bench.envs import tasks
     from omp_bench.core.store import atomic_write_text
+    from omp_bench.envs import tasks
 
     tasks.get(task)
     preflight.file_path(out, "--out")
     dev = envinfo.resolve_device(device)
-    rows = []
-    for method in _methods_arg(methods_):
-        with console.status(f"timing {method} ..."):
-            rows.append(profiling.measure_latency(method, task, profile, dev, calls, warmup, compile_))
+    load_before = interleaved.load_average()
+    with console.status(f"{calls} interleaved rounds ({profile} network) ..."):
+        rows = latency.measure_floor_latency(_methods_arg(methods_), task, profile, dev, calls, warmup,
+                                             compile_=compile_)
     head = profiling.header(dev, batch=1, compiled=compile_)
-    head.update(profile=profile, calls=calls, warmup=warmup)
-    profiling.save_json(out, head, rows)
-    cols = [("method", "method"), ("nfe", "NFE"), ("params_m", "params (M)"), ("median_ms", "median (ms)"),
-            ("p90_ms", "p90 (ms)"), ("encoder_ms", "encoder (ms)"), ("sampler_ms", "sampler (ms)"),
-            ("single_forward_ms", "one UNet forward (ms)"), ("chunk_hz", "chunks/s"), ("actions_hz", "actions/s")]
-    md = profiling.markdown(head, [asdict(r) for r in rows], cols)
+    head.update(profile=profile, rounds=calls, warmup=warmup, clock=latency.reported_clock(dev),
+                load=f"{load_before} before, {interleaved.load_average()} after")
+    # the JSON keeps the reported clock's rows (what `plot speed-success` reads); the Markdown shows every clock
+    profiling.save_json(out, head, [r for r in rows if r.clock == head["clock"]])
+    md = profiling.markdown(head, [asdict(r) for r in rows], latency.COLUMNS)
     atomic_write_text(out.with_suffix(".md"), md)
     print(md)
 

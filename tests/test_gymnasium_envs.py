@@ -30,21 +30,27 @@ def test_an_unknown_task_is_refused_by_name():
         gymnasium.make("omp_bench/metaworld-pushh")
 
 
-@pytest.mark.slow
-def test_every_paper_task_passes_gymnasiums_env_checker():
-    from gymnasium.utils.env_checker import check_env
-
+def _paper_tasks() -> list[str]:
     from omp_bench.sweep.suites import load_suite
 
-    for task in load_suite("paper").tasks:
-        # small clouds and short episodes: what is checked is the API, not the policy's input size
-        env = gymnasium.make(f"omp_bench/{task}", points=32, episode_length=4)
-        with warnings.catch_warnings():
-            warnings.simplefilter("error")  # check_env's warnings (bounds, determinism, dtypes) fail the test
-            check_env(env.unwrapped)
-        assert set(env.observation_space.spaces) == {"point_cloud", "agent_pos"}
-        assert env.action_space.shape == (tasks.dims(task)[0],)
-        env.close()
+    return load_suite("paper").tasks
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("task", _paper_tasks())
+def test_every_paper_task_passes_gymnasiums_env_checker(task):
+    from gymnasium.utils.env_checker import check_env
+
+    # small clouds, images and episodes: what is checked is the API, not the policy's input
+    env = gymnasium.make(f"omp_bench/{task}", points=32, episode_length=4, image_size=32)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")  # check_env's warnings (bounds, determinism, dtypes) fail the test
+        # its close check builds a second environment; closing this one twice below checks the same thing
+        check_env(env.unwrapped, skip_close_check=True)
+    assert set(env.observation_space.spaces) == {"point_cloud", "agent_pos"}
+    assert env.action_space.shape == (tasks.dims(task)[0],)
+    env.close()
+    env.close()  # closing twice is allowed
 
 
 @pytest.mark.slow

@@ -3,7 +3,7 @@ difference) and MP1 (the reference code's double-backward JVP), on ONE network, 
 
 The three share the network and the optimiser (only the objective differs), and every round reseeds torch before
 each step, so all three draw the same (t, r) and move the same samples: the comparison is of the derivative alone.
-The step is `omp_bench.run.step.train_step`, the one training uses.
+The step is `omp_bench.run.step.train_step`, the one training uses (via `profiling.training_step`).
 """
 from __future__ import annotations
 
@@ -12,7 +12,7 @@ import os
 import torch
 
 from omp_bench.bench import interleaved
-from omp_bench.bench.profiling import build, sync, synthetic_batch
+from omp_bench.bench.profiling import build, sync, synthetic_batch, training_step
 from omp_bench.core.config import resolve
 
 # label -> (method, objective overrides)
@@ -27,13 +27,12 @@ REFERENCE = "omp-dde"
 def compare_derivative_steps(task: str, profile: str, batch: int, points: int, rounds: int, device: str = "cpu",
                              conv_impl: str = "auto", warmup: int = 1) -> list[interleaved.InterleavedTiming]:
     from omp_bench.methods import registry as methods
-    from omp_bench.run.step import train_step
 
     torch.set_num_threads(int(os.environ.get("OMP_BENCH_THREADS", "1")))
     cfg = resolve("omp-jvp", task, 0, profile, {"network": {"conv_impl": conv_impl}})
     policy = build(cfg, device)
-    optimizer = torch.optim.AdamW(policy.parameters(), lr=1e-4)
     b = synthetic_batch(cfg, batch, points, device)
+    step = training_step(cfg, policy, b)  # the one training step, with training's optimiser, schedule and EMA
     objectives = {}
     for label, (method, over) in CONFIGURATIONS.items():
         spec = methods.get(method)
@@ -42,11 +41,10 @@ def compare_derivative_steps(task: str, profile: str, batch: int, points: int, r
     def step_with(label):
         def call():
             policy.objective = objectives[label]
-            train_step(policy, b, optimizer)
+            step()
         return call
 
     times = interleaved.time_interleaved({label: step_with(label) for label in CONFIGURATIONS}, rounds, warmup,
                                          before=lambda name, r: torch.manual_seed(r),
                                          sync=lambda: sync(device))
-    clocks = ("wall",) if torch.device(device).type == "cuda" else ("wall", "cpu")
-    return interleaved.summarise(times, REFERENCE, clocks)
+    return interleaved.summarise(times, REFERENCE, interleaved.clocks_for(device))

@@ -82,6 +82,11 @@ def summarise(times: dict[str, dict[str, np.ndarray]], reference: str | None = N
     return rows
 
 
+def clocks_for(device) -> tuple[str, ...]:
+    """CUDA: synchronised wall time only. CPU: wall and CPU time (the latter robust to a shared machine's load)."""
+    return ("wall",) if str(device).startswith("cuda") else ("wall", "cpu")
+
+
 def load_average() -> str:
     """The 1, 5 and 15 minute load averages, recorded with every timing (the machine may be shared)."""
     return " / ".join(f"{v:.2f}" for v in os.getloadavg())

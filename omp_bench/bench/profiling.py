@@ -5,8 +5,7 @@ cannot leak into the next). On CUDA: peak allocated and reserved memory (reset b
 CPU: peak resident memory above the process's level just before the step, and, on every device, the bytes autograd
 saves for backward (counted once per storage with saved-tensor hooks), which does not depend on the device.
 
-Latency: the time to produce one action chunk from an observation window at batch 1, median and p90 over many
-calls after warm-up, with CUDA synchronisation around every timed call; split into encoder and sampler.
+Latency: omp_bench.bench.latency (every method's call, encoder and bare UNet forward in interleaved rounds).
 """
 from __future__ import annotations
 
@@ -199,45 +198,6 @@ def time_calls(fn, device, calls: int, warmup: int) -> np.ndarray:
         sync(device)
         out[i] = time.perf_counter() - t0
     return out
-
-
-@dataclass
-class LatencyResult:
-    method: str
-    nfe: int
-    params_m: float
-    median_ms: float
-    p90_ms: float
-    encoder_ms: float
-    sampler_ms: float
-    single_forward_ms: float  # one bare UNet call: the floor of a one-step policy
-    chunk_hz: float  # action chunks per second
-    actions_hz: float  # executed actions per second (chunk_hz * n_action_steps)
-
-
-def measure_latency(method: str, task: str, profile: str, device: str, calls: int = 50, warmup: int = 10,
-                    compile_: bool = False, points: int | None = None) -> LatencyResult:
-    torch.set_num_threads(int(os.environ.get("OMP_BENCH_THREADS", "1")))
-    cfg = resolve(method, task, 0, profile)
-    policy = build(cfg, device).eval()
-    if compile_:
-        policy.unet = torch.compile(policy.unet)
-    pts = points or cfg.env.points
-    obs = synthetic_batch(cfg, 1, pts, device)["obs"]
-    with torch.no_grad():
-        total = time_calls(lambda: policy.predict_action(obs), device, calls, warmup)
-        enc = time_calls(lambda: policy.encode(obs), device, calls, warmup)
-        cond = policy.encode(obs)
-        noise = torch.randn(1, policy.horizon, policy.action_dim, device=device)
-        samp = time_calls(lambda: policy.objective.sample(policy.unet, noise, cond), device, calls, warmup)
-        t = torch.ones(1, device=device)
-        fwd = time_calls(lambda: policy.unet(noise, t, cond, r=t if policy.objective.uses_r else None), device,
-                         calls, warmup)
-    med = float(np.median(total))
-    return LatencyResult(method, policy.nfe, sum(p.numel() for p in policy.parameters()) / 1e6, med * 1e3,
-                         float(np.percentile(total, 90)) * 1e3, float(np.median(enc)) * 1e3,
-                         float(np.median(samp)) * 1e3, float(np.median(fwd)) * 1e3, 1.0 / med,
-                         policy.n_action_steps / med)
 
 
 def header(device: str, dtype: str = "float32", batch: int | None = None, compiled: bool | None = None) -> dict:

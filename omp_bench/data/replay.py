@@ -29,6 +29,24 @@ def window_index(episode_ends: np.ndarray, horizon: int, pad_before: int, pad_af
     return np.asarray(rows, dtype=np.int64).reshape(-1, horizon)
 
 
+# the dataset may take this share of the accelerator's free memory (the rest: weights, optimiser, activations)
+DEVICE_SHARE = 0.25
+
+
+def placement(nbytes: int, device_type: str, free_bytes: int | None) -> str:
+    """Where a dataset of `nbytes` lives for training on `device_type`: 'device' (all of it on the accelerator),
+    'pinned' (page-locked host memory: too large for the accelerator) or 'host' (training on the CPU)."""
+    if device_type == "cpu":
+        return "host"
+    if device_type != "cuda" or nbytes <= DEVICE_SHARE * free_bytes:  # other accelerators report no free memory
+        return "device"
+    return "pinned"
+
+
+def _map(batch: dict, fn) -> dict:
+    return {k: _map(v, fn) if isinstance(v, dict) else fn(v) for k, v in batch.items()}
+
+
 def holdout_mask(n_episodes: int, ratio: float = 0.02, seed: int = 42) -> np.ndarray:
     """The references' validation split: round(ratio * n) episodes, at least one, chosen by a fixed seed.
     Returns True for training episodes."""
@@ -63,9 +81,30 @@ class SequenceDataset:
         self.episode_ends = ends
         self.n_obs_steps = n_obs_steps
         self.index = torch.from_numpy(window_index(ends, horizon, n_obs_steps - 1, n_action_steps - 1))
+        self.device, self.placement = torch.device("cpu"), "host"
 
     def __len__(self) -> int:
         return len(self.index)
+
+    def tensors(self) -> dict[str, torch.Tensor]:
+        return {"point_cloud": self.point_cloud, "state": self.state, "action": self.action, "index": self.index}
+
+    @property
+    def nbytes(self) -> int:
+        return sum(t.numel() * t.element_size() for t in self.tensors().values())
+
+    def to_device(self, device) -> str:
+        """Keep the buffer where batches are trained on: the whole of it on the accelerator when it fits
+        (`placement`), so a batch is gathered there with no host copy; pinned host memory otherwise (each batch
+        gathered on the host, copied without blocking). Returns the placement. The sampler's generator stays on
+        the CPU, so the batches are the same on every device."""
+        device = torch.device(device)
+        free = torch.cuda.mem_get_info(device)[0] if device.type == "cuda" else None
+        where = placement(self.nbytes, device.type, free)
+        for name, t in self.tensors().items():
+            setattr(self, name, t.to(device) if where == "device" else t.pin_memory() if where == "pinned" else t)
+        self.device, self.placement = device, where
+        return where
 
     @property
     def action_dim(self) -> int:
@@ -76,10 +115,13 @@ class SequenceDataset:
         return self.state.shape[-1]
 
     def batch(self, ids: torch.Tensor) -> dict:
-        rows = self.index[ids]  # (B, horizon)
+        rows = self.index[ids.to(self.index.device)]  # (B, horizon)
         obs_rows = rows[:, : self.n_obs_steps]
-        return {"obs": {"point_cloud": self.point_cloud[obs_rows], "agent_pos": self.state[obs_rows]},
-                "action": self.action[rows]}
+        out = {"obs": {"point_cloud": self.point_cloud[obs_rows], "agent_pos": self.state[obs_rows]},
+               "action": self.action[rows]}
+        if self.placement == "pinned":  # a gather from pinned memory is pageable: pin the batch, copy async
+            out = _map(out, lambda t: t.pin_memory().to(self.device, non_blocking=True))
+        return out
 
     def epoch(self, batch_size: int, generator: torch.Generator, steps: int | None = None):
         """Batches of one epoch: a full shuffled pass (dropping the last partial batch, as DP3's loader keeps it

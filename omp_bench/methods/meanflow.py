@@ -116,7 +116,8 @@ class MeanFlow(Objective):
         d = torch.zeros_like(z)
         if moving.any():  # samples with r = t have (t - r) = 0: their derivative is never used
             idx = moving.nonzero(as_tuple=True)[0]
-            d[idx] = self.dudt(net, z[idx], r[idx], t[idx], cond[idx], tangent[idx])
+            # .to: under bf16 autocast the network's output may be bf16 while z (and so d) is float32
+            d[idx] = self.dudt(net, z[idx], r[idx], t[idx], cond[idx], tangent[idx]).to(d.dtype)
         u, feats = self.u(net, z, r, t, cond, return_features=True)
         return u, (v_hat - h * d).detach(), feats
 

@@ -78,6 +78,7 @@ class UnfoldConvFunction(torch.autograd.Function):
         x, weight, bias, pad = inputs
         ctx.pad = pad
         ctx.has_bias = bias is not None
+        ctx.out_dtype = output.dtype  # the tangent's dtype (under autocast the matmul ran in bf16)
         ctx.save_for_backward(x, weight)
         ctx.save_for_forward(x, weight)
         # tangents that were never defined (the weight's and bias's under torch.func.jvp over the input) arrive as
@@ -89,6 +90,9 @@ class UnfoldConvFunction(torch.autograd.Function):
         x, weight = ctx.saved_tensors
         if grad_y is None:
             return None, None, None, None
+        # under autocast the forward ran in bf16 while x and the weight were saved as given (e.g. float32);
+        # backward runs outside autocast, so bring them to grad_y's dtype (autograd casts the returned grads back)
+        x, weight = x.to(grad_y.dtype), weight.to(grad_y.dtype)
         grad_x = _conv_input_grad(grad_y, weight, ctx.pad, x.shape[2]) if ctx.needs_input_grad[0] else None
         grad_w = _conv_weight_grad(grad_y, x, weight, ctx.pad) if ctx.needs_input_grad[1] else None
         grad_b = grad_y.sum(dim=(0, 2)) if ctx.has_bias and ctx.needs_input_grad[2] else None
@@ -100,14 +104,14 @@ class UnfoldConvFunction(torch.autograd.Function):
         x, weight = ctx.saved_tensors
         terms = []
         if dx is not None:
-            terms.append(_conv(dx, weight, ctx.pad))
+            terms.append(_conv(dx, weight.to(dx.dtype), ctx.pad))
         if dweight is not None:
-            terms.append(_conv(x, dweight, ctx.pad))
+            terms.append(_conv(x.to(dweight.dtype), dweight, ctx.pad))
         length = x.shape[2] + 2 * ctx.pad - weight.shape[2] + 1
         dy = sum(terms) if terms else x.new_zeros(x.shape[0], weight.shape[0], length)
         if dbias is not None:
             dy = dy + dbias[None, :, None]
-        return dy
+        return dy.to(ctx.out_dtype)
 
 
 class UnfoldConv1d(nn.Conv1d):

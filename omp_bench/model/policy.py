@@ -65,6 +65,11 @@ class Policy(nn.Module):
         x = self.norm["action"].normalize(batch["action"])
         return self.objective.loss(self.unet, x, cond)
 
+    def compile_unet(self) -> None:
+        """torch.compile the UNet in place (nn.Module.compile: the state-dict keys stay those of the eager UNet, so
+        checkpoints load either way)."""
+        self.unet.compile()
+
     @torch.no_grad()
     def predict_action(self, obs: dict, generator: torch.Generator | None = None,
                        noise: torch.Tensor | None = None) -> dict:

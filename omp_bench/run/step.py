@@ -18,11 +18,14 @@ class NonFiniteStep(UserError):
 
 
 def train_step(policy, batch: dict, optimizer, scheduler=None, ema=None, grad_clip: float | None = None,
-               step: int | None = None) -> dict:
+               step: int | None = None, amp: bool = False) -> dict:
     """One optimisation step on `batch`. Returns the objective's metrics plus `grad_norm` (before clipping).
 
-    grad_clip None: no clipping (the references never clip); the norm is still measured and logged."""
-    loss, metrics = policy.compute_loss(batch)
+    grad_clip None: no clipping (the references never clip); the norm is still measured and logged.
+    amp: the loss's forward passes under bf16 autocast (weights, gradients and optimiser stay float32; bf16 needs
+    no loss scaling)."""
+    with autocast(policy, amp):
+        loss, metrics = policy.compute_loss(batch)
     if not torch.isfinite(loss.detach()).all():
         raise NonFiniteStep(f"non-finite loss at step {step}: {_terms(metrics)}")
     optimizer.zero_grad(set_to_none=True)
@@ -58,6 +61,11 @@ def optimisation(cfg, policy, total_steps: int):
     optimizer = torch.optim.AdamW(policy.parameters(), lr=t.lr, betas=tuple(t.betas), weight_decay=t.weight_decay)
     scheduler = get_cosine_schedule_with_warmup(optimizer, t.warmup_steps, total_steps)
     return optimizer, scheduler, EMA(policy, t.ema_power, t.ema_max)
+
+
+def autocast(policy, enabled: bool):
+    """bf16 autocast on the policy's device type (CUDA or CPU), or a no-op context when disabled."""
+    return torch.autocast(device_type=policy.device.type, dtype=torch.bfloat16, enabled=enabled)
 
 
 def _terms(metrics: dict) -> str:

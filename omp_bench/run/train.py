@@ -92,6 +92,9 @@ def _train(cfg: RunConfig, run_dir: Path, device: str, show_progress: bool, on_e
     gen = seed_everything(cfg.seed)
     policy = build_policy(cfg, ds.action_dim, ds.state_dim, device)
     policy.fit_normalizers(ds.action, ds.state, ds.point_cloud)
+    ds.to_device(device)  # batches are gathered where they are trained on: no per-step host gather and copy
+    if cfg.train.compile:
+        policy.compile_unet()
     steps_per_epoch = cfg.train.steps_per_epoch or max(1, len(ds) // cfg.train.batch_size)
     epochs = cfg.epochs
     optimizer, scheduler, ema = optimisation(cfg, policy, schedule_steps(cfg, steps_per_epoch))
@@ -155,7 +158,8 @@ def _train(cfg: RunConfig, run_dir: Path, device: str, show_progress: bool, on_e
             steps_since_log = 0
             for batch in ds.epoch(cfg.train.batch_size, gen, cfg.train.steps_per_epoch):
                 batch = _to(batch, device)
-                metrics = train_step(policy, batch, optimizer, scheduler, ema, cfg.train.grad_clip, step)
+                metrics = train_step(policy, batch, optimizer, scheduler, ema, cfg.train.grad_clip, step,
+                                     amp=cfg.train.amp)
                 step += 1
                 steps_since_log += 1
                 if step % cfg.train.log_every == 0:

@@ -1,0 +1,66 @@
+"""The interleaved timers, the latency floor, the du/dt comparison and `make gpu-check`'s script, on real (small)
+networks."""
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+import torch
+
+from omp_bench.bench import derivatives, interleaved, latency
+
+
+def test_rounds_rotate_so_no_configuration_always_runs_first():
+    order = []
+    calls = {name: (lambda name=name: order.append(name)) for name in "abc"}
+    times = interleaved.time_interleaved(calls, rounds=3, warmup=0)
+    assert order == list("abc" "bca" "cab")
+    assert set(times) == {"wall", "cpu"} and all(len(v) == 3 for v in times["wall"].values())
+
+
+def test_median_interval_contains_the_median_and_paired_ratio_cancels_drift():
+    t = {"wall": {"ref": np.array([1.0, 2.0, 4.0, 8.0]), "x": np.array([1.5, 3.0, 6.0, 12.0])}}
+    rows = {r.name: r for r in interleaved.summarise(t, "ref", clocks=("wall",))}
+    assert rows["ref"].ratio == 1.0
+    # the machine slowed 8x over the rounds; the paired ratio still says 1.5 exactly
+    assert rows["x"].ratio == pytest.approx(1.5) and rows["x"].ratio_low == pytest.approx(1.5)
+    assert rows["x"].low_s <= rows["x"].median_s <= rows["x"].high_s
+
+
+def test_latency_floor_rows_for_every_method_and_clock():
+    rows = latency.measure_floor_latency(["omp-dde", "dp3"], "metaworld-reach", "smoke", "cpu", rounds=5, warmup=1)
+    assert [(r.method, r.clock) for r in rows] == [("omp-dde", "wall"), ("dp3", "wall"), ("omp-dde", "cpu"),
+                                                   ("dp3", "cpu")]
+    for r in rows:
+        assert r.nfe == (10 if r.method == "dp3" else 1)
+        assert r.encoder_ms > 0 and r.unet_forward_ms > 0 and r.call_low_ms <= r.call_ms <= r.call_high_ms
+        assert r.overhead > 0.5  # a call cannot take half its own encoder + forwards
+
+
+def test_derivative_comparison_times_all_three_forms_on_one_network():
+    rows = derivatives.compare_derivative_steps("metaworld-reach", "smoke", batch=4, points=32, rounds=2)
+    assert {r.name for r in rows} == set(derivatives.CONFIGURATIONS)
+    assert all(r.ratio == 1.0 for r in rows if r.name == derivatives.REFERENCE)
+    assert all(r.median_s > 0 for r in rows)
+
+
+@pytest.mark.skipif(torch.cuda.is_available(), reason="says so only without CUDA")
+def test_gpu_check_without_cuda_says_so_and_exits_0(tmp_path):
+    out = subprocess.run([sys.executable, "-m", "omp_bench.bench.gpu_check", "--out", str(tmp_path / "r.md")],
+                         capture_output=True, text=True, timeout=120)
+    assert out.returncode == 0, out.stderr
+    assert "no CUDA device" in out.stdout and not (tmp_path / "r.md").exists()
+
+
+@pytest.mark.slow
+def test_gpu_check_report_on_the_cpu_at_the_smoke_size(tmp_path):
+    from omp_bench.bench import gpu_check
+
+    out = tmp_path / "gpu_check.md"
+    assert gpu_check.main(["--device", "cpu", "--profile", "smoke", "--steps", "1", "--rounds", "3", "--batch", "4",
+                           "--points", "32", "--out", str(out)]) == 0
+    text = out.read_text()
+    for section in ("Training steps", "Training memory", "Latency", "du/dt"):
+        assert section in text
+    for method in gpu_check.METHODS:
+        assert method in text

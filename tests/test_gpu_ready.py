@@ -1,0 +1,65 @@
+"""The GPU-ready step, checked on the CPU: bf16 autocast trains (and is off by default), torch.compile is off by
+default and keeps the checkpoint keys, and the dataset sits where batches are trained on without changing them."""
+import torch
+
+from omp_bench.bench.profiling import build, synthetic_batch
+from omp_bench.core.config import resolve
+from omp_bench.data.replay import DEVICE_SHARE, placement
+from omp_bench.run.step import train_step
+
+
+def test_amp_and_compile_are_off_by_default_under_every_profile():
+    for profile in ("paper", "quick", "smoke"):
+        cfg = resolve("omp-jvp", "metaworld-reach", 0, profile)
+        assert cfg.train.amp is False and cfg.train.compile is False
+
+
+def test_bf16_autocast_trains_every_derivative_form_on_the_cpu():
+    for method, over in (("omp-jvp", {}), ("omp-dde", {}), ("mp1", {"jvp_mode": "mp1"}), ("dp3", {})):
+        cfg = resolve(method, "metaworld-reach", 0, "smoke", {"objective": over})
+        torch.manual_seed(0)
+        policy = build(cfg, "cpu")
+        opt = torch.optim.AdamW(policy.parameters(), lr=1e-3)
+        batch = synthetic_batch(cfg, 8, 64, "cpu")
+        before = {k: v.clone() for k, v in policy.state_dict().items()}
+        losses = [train_step(policy, batch, opt, grad_clip=1.0, amp=True)["loss"] for _ in range(3)]
+        assert all(torch.isfinite(torch.tensor(losses))), (method, losses)
+        # weights and their updates stay float32: autocast changes the forward's matmuls only
+        assert all(p.dtype == torch.float32 for p in policy.parameters())
+        changed = [k for k, v in policy.state_dict().items() if not torch.equal(v, before[k])]
+        assert any(k.startswith("unet.") for k in changed) and any(k.startswith("encoder.") for k in changed)
+        # the same step without autocast gives a loss of the same size (bf16 keeps about 3 significant digits)
+        torch.manual_seed(1)
+        with torch.autocast("cpu", dtype=torch.bfloat16):
+            l16 = policy.compute_loss(batch)[0].item()
+        torch.manual_seed(1)
+        l32 = policy.compute_loss(batch)[0].item()
+        assert abs(l16 - l32) <= 0.1 * abs(l32) + 1e-3, (method, l16, l32)
+
+
+def test_compile_keeps_the_unets_checkpoint_keys():
+    cfg = resolve("omp-dde", "metaworld-reach", 0, "smoke")
+    policy = build(cfg, "cpu")
+    keys = list(policy.state_dict())
+    policy.compile_unet()  # lazy: compiles at the first call, so this test compiles nothing
+    assert list(policy.state_dict()) == keys
+
+
+def test_dataset_placement_by_device_and_free_memory():
+    assert placement(10**9, "cpu", None) == "host"
+    assert placement(int(DEVICE_SHARE * 8e9), "cuda", int(8e9)) == "device"
+    assert placement(int(DEVICE_SHARE * 8e9) + 1, "cuda", int(8e9)) == "pinned"
+    assert placement(10**9, "mps", None) == "device"
+
+
+def test_batches_are_the_same_after_placing_the_dataset(smoke_dataset):
+    from omp_bench.data.replay import SequenceDataset
+
+    ds = SequenceDataset(smoke_dataset, 4, 2, 3)
+    ids = torch.tensor([0, 3, 7])
+    before = ds.batch(ids)
+    assert ds.to_device("cpu") == "host"
+    after = ds.batch(ids)
+    for key in ("point_cloud", "agent_pos"):
+        assert torch.equal(before["obs"][key], after["obs"][key])
+    assert torch.equal(before["action"], after["action"])
