@@ -20,7 +20,8 @@ def __getattr__(name: str):
 
 __all__ = ["load_policy", "__version__"]
 
-# Every task as `gymnasium.make("omp_bench/<task>")`; entry-point strings, so this imports no simulator.
-from omp_bench.envs.gymnasium_env import register_all as _register_gymnasium_envs  # noqa: E402
+# Every task as `gymnasium.make("omp_bench/<task>")` once gymnasium is imported too (entry-point strings: no
+# simulator is imported, and gymnasium itself only when the caller imports it).
+from omp_bench.envs import gymnasium_hook as _gymnasium_hook  # noqa: E402
 
-_register_gymnasium_envs()
+_gymnasium_hook.install()

@@ -13,11 +13,18 @@ import omp_bench  # noqa: F401  (registers the environments)
 from omp_bench.envs import tasks
 
 
-def test_import_registers_every_task_without_importing_a_simulator():
-    code = ("import sys, omp_bench, gymnasium; ids = [k for k in gymnasium.registry if k.startswith('omp_bench/')];"
+@pytest.mark.parametrize("order", ["omp_bench, gymnasium", "gymnasium, omp_bench"])
+def test_import_registers_every_task_without_importing_a_simulator(order):
+    code = (f"import sys; import {order}; ids = [k for k in gymnasium.registry if k.startswith('omp_bench/')];"
             "print(len(ids), 'torch' in sys.modules, 'mujoco' in sys.modules, 'metaworld' in sys.modules)")
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60)
     assert out.stdout.split() == [str(len(tasks.registry())), "False", "False", "False"], out.stderr
+
+
+def test_import_omp_bench_alone_does_not_import_gymnasium():
+    code = "import sys, omp_bench.cli; print('gymnasium' in sys.modules)"
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60)
+    assert out.stdout.split() == ["False"], out.stderr
 
 
 def test_an_unknown_task_is_refused_by_name():
@@ -86,3 +93,12 @@ def test_eval_workers_below_one_is_refused_before_anything_runs(tmp_path):
 
     with pytest.raises(UserError, match="--workers must be at least 1, not 0"):
         reeval.reevaluate(tmp_path, episodes=2, workers=0)
+
+
+def test_eval_workers_leave_the_config_hash_alone():
+    from omp_bench.core.config import resolve
+
+    base = resolve("omp-dde", "metaworld-reach", 0, "smoke")
+    assert base.eval.workers == 1
+    assert resolve("omp-dde", "metaworld-reach", 0, "smoke", {"eval": {"workers": 4}}).config_hash() == \
+        base.config_hash()

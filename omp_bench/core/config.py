@@ -201,9 +201,10 @@ class RunConfig:
         return self.train.epochs_adroit if self.family == "adroit" else self.train.epochs
 
 
-# Settings that change what a run keeps, never what it measures: outside the hash, so a run folder resumes with
-# another value (and folders written before the setting existed keep their identity).
-NOT_HASHED = {"train": ("keep_top_k",), "eval": ("video_episodes",)}
+# Settings that change what a run keeps, or how fast it runs, never what it measures: outside the hash, so a run
+# folder resumes with another value (and folders written before the setting existed keep their identity).
+# eval.workers: parallel episodes equal one worker's (tests/test_gymnasium_envs.py).
+NOT_HASHED = {"train": ("keep_top_k",), "eval": ("video_episodes", "workers")}
 
 
 def hash_of(config_dict: dict) -> str:
