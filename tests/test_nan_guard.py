@@ -43,3 +43,15 @@ def test_a_non_finite_step_fails_its_run_keeps_its_checkpoint_and_the_sweep_goes
     shown = cli("status", "--results", str(results), "--experiment", "nan", "--all", timeout=120)
     said = " ".join(shown.stdout.split())
     assert "failed" in said and "NonFiniteStep" in said, shown.stdout
+
+
+def test_train_stops_at_a_non_finite_step_with_one_line_and_exit_code_2(tmp_path, smoke_dataset):
+    run_dir = tmp_path / "run"
+    res = cli("train", "--method", "mp1", "--task", "metaworld-drawer-close", "--profile", "smoke", "--quiet",
+              "--set", "train.lr=1e6", "--set", "train.epochs=1", "--set", "eval.episodes=1", "--out", str(run_dir))
+    assert res.returncode == 2 and "Traceback" not in res.stderr, res.stderr
+    message = " ".join(res.stderr.split())
+    assert re.search(r"error: non-finite (loss|gradient.*) at step \d+: .*loss=nan; the last good checkpoint "
+                     r"\(epoch 0\) is kept", message), message
+    assert rundir.read_status(run_dir)["state"] == "failed"
+    assert rundir.checkpoint_file(run_dir, "last").exists()

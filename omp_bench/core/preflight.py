@@ -45,7 +45,7 @@ def file_path(path: Path, what: str) -> Path:
 
 def device(requested: str, what: str = "device") -> str:
     """The torch device for `requested` (auto: cuda when available, else cpu); a CUDA device that this machine
-    does not have is refused. Imports torch only when CUDA is involved."""
+    does not have is refused. Imports torch for any device but cpu."""
     requested = str(requested)
     if requested == "cpu":
         return requested

@@ -65,7 +65,10 @@ def train_run(cfg: RunConfig, run_dir: Path, show_progress: bool = True, on_even
     try:
         return _train(cfg, run_dir, device, show_progress, on_event)
     except Exception as exc:
-        rundir.write_status(run_dir, state="failed", error=failure_message(exc, run_dir), finished=time.time())
+        error = failure_message(exc, run_dir)
+        rundir.write_status(run_dir, state="failed", error=error, finished=time.time())
+        if isinstance(exc, NonFiniteStep):  # the command's one-line error names the kept checkpoint too
+            raise NonFiniteStep(error.removeprefix("NonFiniteStep: ")) from exc
         raise
 
 
