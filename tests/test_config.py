@@ -7,13 +7,14 @@ from omp_bench.core.errors import UserError
 
 # Hashes computed before the settings were typed (stdlib dataclasses). A run folder is found by its hash, so
 # these change only when a setting's value (or the set of settings) changes: then update them deliberately.
-# Updated for issue 11 (new settings lr_schedule_epochs, tf32, fresh_seeds; grad_clip null; Adroit 512 points).
+# Updated for issue 11 (new settings lr_schedule_epochs, tf32, fresh_seeds; grad_clip null; Adroit 512 points),
+# then for issue 16 (new hashed settings train.amp and train.compile).
 PINNED = [
-    ("omp-dde", "metaworld-reach", "paper", {}, "75efaccd2e039d50"),
-    ("mp1", "adroit-door", "smoke", {}, "e0fa27b8674090b9"),
-    ("omp-jvp", "metaworld-reach", "paper", {"objective": {"lambda_da": 0}}, "14ee34319d810f6f"),  # an int 0
+    ("omp-dde", "metaworld-reach", "paper", {}, "ecf33a93b5f47f48"),
+    ("mp1", "adroit-door", "smoke", {}, "8fefdd2a893214ea"),
+    ("omp-jvp", "metaworld-reach", "paper", {"objective": {"lambda_da": 0}}, "67b585a79361f9e0"),  # an int 0
     ("flowpolicy", "adroit-door", "paper", {"horizon": {"horizon": 16, "n_action_steps": 8, "n_obs_steps": 2}},
-     "0b9dbd4a1ed7d723"),
+     "6621bc07de5630a1"),
 ]
 
 
