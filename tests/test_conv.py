@@ -60,3 +60,35 @@ def test_unfold_conv_double_backward_jvp_equals_torch_conv1d():
         grads.append((tangent.detach(), gw))
     torch.testing.assert_close(grads[0][0], grads[1][0])
     torch.testing.assert_close(grads[0][1], grads[1][1])
+
+
+@pytest.mark.parametrize("transposed", [False, True])
+def test_down_and_upsampling_conv_rules_equal_torchs(transposed):
+    """The UNet's stride-2 conv and transposed conv through ConvolutionFunction: jvp, backward, double backward."""
+    from omp_bench.model.conv import ConvolutionFunction
+
+    g = torch.Generator().manual_seed(0)
+    x = torch.randn(2, 4, 6, generator=g, dtype=torch.float64)
+    shape = (4, 4, 4) if transposed else (4, 4, 3)
+    w = torch.randn(*shape, generator=g, dtype=torch.float64)
+    b = torch.randn(4, generator=g, dtype=torch.float64)
+    stride, pad = 2, 1
+
+    def ours(x_, w_, b_):
+        return ConvolutionFunction.apply(x_, w_, b_, stride, pad, transposed, 0)
+
+    def torchs(x_, w_, b_):
+        fn = F.conv_transpose1d if transposed else F.conv1d
+        return fn(x_, w_, b_, stride=stride, padding=pad)
+
+    dx, dw, db = torch.randn_like(x), torch.randn_like(w), torch.randn_like(b)
+    torch.testing.assert_close(ours(x, w, b), torchs(x, w, b))
+    for primals, tangents in (((x,), (dx,)), ((x, w, b), (dx, dw, db))):
+        def bind(fn):
+            return (lambda x_: fn(x_, w, b)) if len(primals) == 1 else fn
+
+        torch.testing.assert_close(torch.func.jvp(bind(ours), primals, tangents)[1],
+                                   torch.func.jvp(bind(torchs), primals, tangents)[1])
+    args = tuple(t.clone().requires_grad_() for t in (x, w, b))
+    assert torch.autograd.gradcheck(ours, args)
+    assert torch.autograd.gradgradcheck(ours, args)

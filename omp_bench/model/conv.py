@@ -122,6 +122,67 @@ class UnfoldConv1d(nn.Conv1d):
         return UnfoldConvFunction.apply(x, self.weight, self.bias, self.padding[0])
 
 
+class ConvolutionFunction(torch.autograd.Function):
+    """aten.convolution (strided or transposed, as the UNet's down- and up-sampling use it) with an explicit
+    forward-mode rule: the tangent is the same convolution of the tangent. Left to autograd, the tangent of these
+    two layers went through a slower convolution path than their primal (mkldnn), about 2.5x its time."""
+
+    @staticmethod
+    def forward(x, weight, bias, stride, padding, transposed, output_padding):
+        return torch.ops.aten.convolution(x, weight, bias, [stride], [padding], [1], transposed, [output_padding], 1)
+
+    @staticmethod
+    def setup_context(ctx, inputs, output):
+        x, weight, bias, stride, padding, transposed, output_padding = inputs
+        ctx.args = ([stride], [padding], [1], transposed, [output_padding], 1)
+        ctx.bias_sizes = None if bias is None else list(bias.shape)
+        ctx.out_dtype = output.dtype
+        ctx.save_for_backward(x, weight)
+        ctx.save_for_forward(x, weight)
+        ctx.set_materialize_grads(False)
+
+    @staticmethod
+    def backward(ctx, grad_y):
+        if grad_y is None:
+            return (None,) * 7
+        x, weight = ctx.saved_tensors
+        x, weight = x.to(grad_y.dtype), weight.to(grad_y.dtype)
+        mask = [ctx.needs_input_grad[0], ctx.needs_input_grad[1], ctx.bias_sizes is not None and
+                ctx.needs_input_grad[2]]
+        # convolution_backward has its own derivative, so MP1's double backward goes through it
+        gx, gw, gb = torch.ops.aten.convolution_backward(grad_y, x, weight, ctx.bias_sizes, *ctx.args, mask)
+        return gx, gw, gb, None, None, None, None
+
+    @staticmethod
+    def jvp(ctx, dx, dweight, dbias, *_):
+        x, weight = ctx.saved_tensors
+        terms = []
+        if dx is not None:
+            terms.append(torch.ops.aten.convolution(dx, weight.to(dx.dtype), None, *ctx.args))
+        if dweight is not None:
+            terms.append(torch.ops.aten.convolution(x.to(dweight.dtype), dweight, None, *ctx.args))
+        if dbias is not None:
+            terms.append(dbias[None, :, None])
+        if not terms:
+            return None
+        return sum(terms).to(ctx.out_dtype)
+
+
+class Downsample1d(nn.Conv1d):
+    """nn.Conv1d (the UNet's stride-2 down-sampling) through `ConvolutionFunction`; same parameters and keys."""
+
+    def forward(self, x):
+        return ConvolutionFunction.apply(x, self.weight, self.bias, self.stride[0], self.padding[0], False, 0)
+
+
+class Upsample1d(nn.ConvTranspose1d):
+    """nn.ConvTranspose1d (the UNet's up-sampling) through `ConvolutionFunction`; same parameters and keys."""
+
+    def forward(self, x):
+        return ConvolutionFunction.apply(x, self.weight, self.bias, self.stride[0], self.padding[0], True,
+                                         self.output_padding[0])
+
+
 def conv1d(impl: str, in_ch: int, out_ch: int, kernel: int, padding: int = 0) -> nn.Conv1d:
     """The convolution the UNet uses for its stride-1 layers, by implementation name ('torch' or 'unfold')."""
     if impl == "unfold":
@@ -129,6 +190,16 @@ def conv1d(impl: str, in_ch: int, out_ch: int, kernel: int, padding: int = 0) ->
     if impl == "torch":
         return nn.Conv1d(in_ch, out_ch, kernel, padding=padding)
     raise ValueError(f"unknown conv_impl {impl!r}; allowed: torch, unfold, auto")
+
+
+def downsample(impl: str, ch: int) -> nn.Conv1d:
+    """The UNet's stride-2 down-sampling conv (kernel 3, padding 1)."""
+    return Downsample1d(ch, ch, 3, 2, 1) if impl == "unfold" else nn.Conv1d(ch, ch, 3, 2, 1)
+
+
+def upsample(impl: str, ch: int) -> nn.ConvTranspose1d:
+    """The UNet's up-sampling transposed conv (kernel 4, stride 2, padding 1)."""
+    return Upsample1d(ch, ch, 4, 2, 1) if impl == "unfold" else nn.ConvTranspose1d(ch, ch, 4, 2, 1)
 
 
 def resolve_conv_impl(impl: str, device: str | torch.device) -> str:

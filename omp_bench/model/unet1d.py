@@ -7,7 +7,7 @@ import math
 import torch
 from torch import nn
 
-from omp_bench.model.conv import conv1d
+from omp_bench.model.conv import conv1d, downsample, upsample
 
 
 class SinusoidalPosEmb(nn.Module):
@@ -80,14 +80,14 @@ class ConditionalUnet1D(nn.Module):
         for ind, (d_in, d_out) in enumerate(in_out):
             last = ind == len(in_out) - 1
             blocks = [res(d_in, d_out)] + [res(d_out, d_out) for _ in range(blocks_per_stage - 1)]
-            down = nn.Conv1d(d_out, d_out, 3, 2, 1) if not last else nn.Identity()
+            down = downsample(conv_impl, d_out) if not last else nn.Identity()
             self.down.append(nn.ModuleList([nn.ModuleList(blocks), down]))
         mid = down_dims[-1]
         self.mid = nn.ModuleList([res(mid, mid) for _ in range(mid_blocks)])
         self.up = nn.ModuleList()
         for d_in, d_out in reversed(in_out[1:]):
             blocks = [res(d_out * 2, d_in)] + [res(d_in, d_in) for _ in range(blocks_per_stage - 1)]
-            self.up.append(nn.ModuleList([nn.ModuleList(blocks), nn.ConvTranspose1d(d_in, d_in, 4, 2, 1)]))
+            self.up.append(nn.ModuleList([nn.ModuleList(blocks), upsample(conv_impl, d_in)]))
         start = down_dims[0]
         self.final = nn.Sequential(Conv1dBlock(start, start, kernel_size, n_groups, conv_impl),
                                    conv1d(conv_impl, start, input_dim, 1))
