@@ -245,18 +245,19 @@ def profile_latency(methods_: str = typer.Option("all", "--methods", help="Metho
     method's call, encoder and bare forward in the same interleaved rounds; medians with 95% intervals."""
     from dataclasses import asdict
 
-    from omp_bench.bench import interleaved, latency, profiling
     from omp_bench.core import stack as envinfo
     from omp_bench.core.store import atomic_write_text
     from omp_bench.envs import tasks
 
     tasks.get(task)
     preflight.file_path(out, "--out")
+    chosen = _methods_arg(methods_)
     dev = envinfo.resolve_device(device)
+    from omp_bench.bench import interleaved, latency, profiling  # torch: after the checks
+
     load_before = interleaved.load_average()
     with console.status(f"{calls} interleaved rounds ({profile} network) ..."):
-        rows = latency.measure_floor_latency(_methods_arg(methods_), task, profile, dev, calls, warmup,
-                                             compile_=compile_)
+        rows = latency.measure_floor_latency(chosen, task, profile, dev, calls, warmup, compile_=compile_)
     head = profiling.header(dev, batch=1, compiled=compile_)
     head.update(profile=profile, rounds=calls, warmup=warmup, clock=latency.reported_clock(dev),
                 load=f"{load_before} before, {interleaved.load_average()} after")
@@ -277,7 +278,6 @@ def profile_train_step(method: str = typer.Option("omp-dde", help="Method."),
     """Training-step time with nn.Conv1d against the unfold form, side by side in one process."""
     from dataclasses import asdict
 
-    from omp_bench.bench import profiling
     from omp_bench.core.config import load_profile
     from omp_bench.core.store import atomic_write_text
     from omp_bench.methods import registry as methods_registry
@@ -287,6 +287,8 @@ def profile_train_step(method: str = typer.Option("omp-dde", help="Method."),
     chosen = [p.strip() for p in profiles.split(",") if p.strip()]
     for prof in chosen:
         load_profile(prof)
+    from omp_bench.bench import profiling  # torch: after the checks
+
     rows = []
     for prof in chosen:
         for impl in ("torch", "unfold"):

@@ -65,14 +65,21 @@ CASES = [
     (["reeval", "--run", "missing"], "not a run folder (no config.yaml): missing"),
     (["reeval", "--run", "missing", "--checkpoint", "middle"], "unknown checkpoint 'middle'"),
     (["eval", "--run", "missing", "--episodes", "0"], "'--episodes'"),
+    (["reeval", "--run", "missing", "--workers", "0"], "--workers must be at least 1, not 0"),
+    (["reeval", "--run", "missing", "--episodes", "2", "--video", "5"], "--video must be between 0 and --episodes"),
+    # status
+    (["status", "--results", "afile"], "results folder afile is a file; it must be a folder"),
+    (["status", "--results", "nope"], "missing results folder: nope"),
     # table
     (["table", "--score", "top0"], "unknown score 'top0'"),
     (["table", "--format", "html"], "unknown format 'html'"),
     (["table", "--out", "adir"], "--out adir is a folder"),
     (["table", "--ablation", "--epsilon"], "choose at most one of"),
+    (["table", "--results", "afile"], "results folder afile is a file"),
     # plot
     (["plot", "bars"], "unknown plot 'bars'; allowed: curves, speed-success, velocity"),
     (["plot", "curves", "--out", "afile"], "--out afile is a file"),
+    (["plot", "curves", "--results", "afile"], "results folder afile is a file"),
     # bench (and its old names, profile-*)
     (["bench", "latency", "--device", "cuda:99"], "'cuda:99'"),
     (["bench", "latency", "--calls", "0"], "'--calls'"),

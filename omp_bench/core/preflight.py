@@ -32,6 +32,16 @@ def folder_path(path: Path, what: str) -> Path:
     return path
 
 
+def existing_folder(path: Path, what: str) -> Path:
+    """`path` is a folder that exists (one to read from)."""
+    path = Path(path)
+    if not path.exists():
+        raise UserError(f"missing {what}: {path}")
+    if not path.is_dir():
+        raise UserError(f"{what} {path} is a file; it must be a folder")
+    return path
+
+
 def file_path(path: Path, what: str) -> Path:
     """`path` can be written as a file: not an existing folder, and no file above it."""
     path = Path(path)
@@ -74,10 +84,9 @@ def run_inputs(cfg, run_dir: Path) -> str:
     """What a run can refuse before its folder is made (so a refused run leaves nothing on disk): the folder path,
     the device, the dataset. Returns the torch device."""
     folder_path(run_dir, "run folder")
-    resolved = device(cfg.train.device, "train.device")
     if cfg.data.dataset is not None:
         dataset(Path(cfg.data.dataset).expanduser(), cfg.train.train_points)
-    return resolved
+    return device(cfg.train.device, "train.device")  # last: it imports torch
 
 
 def dataset(path: Path, train_points: int | None = None) -> None:

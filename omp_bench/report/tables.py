@@ -16,6 +16,7 @@ import numpy as np
 
 from omp_bench.methods import registry as methods
 from omp_bench.report import scoring
+from omp_bench.core import preflight
 from omp_bench.core import rundir
 from omp_bench.envs import tasks
 from omp_bench.core import resources
@@ -72,9 +73,7 @@ def seed_protocol_of(evals: list[dict]) -> str:
 
 def collect(results: Path, experiment: str | None = None, score: str = "top5") -> list[RunScore]:
     """Every run folder under results[/experiment] with its score."""
-    results = Path(results)
-    if not results.exists():
-        raise UserError(f"missing results folder: {results}")
+    results = preflight.existing_folder(results, "results folder")
     experiments = [results / experiment] if experiment else [p for p in sorted(results.iterdir()) if p.is_dir()]
     if experiment and not experiments[0].exists():
         raise UserError(f"unknown experiment {experiment!r} in {results}; found: "

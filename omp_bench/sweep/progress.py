@@ -165,11 +165,10 @@ def render(by_experiment: dict[str, list[RunState]], show_all: bool = False, now
 def collect(results: Path, experiment: str | None = None) -> dict[str, list[RunState]]:
     """experiment -> its runs' states: the runs its sweep.json planned (so queued ones count) and any other run
     folder in it (e.g. runs made by `omp-bench train --out`)."""
+    from omp_bench.core import preflight
     from omp_bench.core.errors import UserError
 
-    results = Path(results)
-    if not results.is_dir():
-        raise UserError(f"missing results folder: {results}")
+    results = preflight.existing_folder(results, "results folder")
     found = sorted(p.name for p in results.iterdir() if p.is_dir())
     if experiment and experiment not in found:
         raise UserError(f"unknown experiment {experiment!r} in {results}; found: {', '.join(found) or 'none'}")
