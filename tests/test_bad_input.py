@@ -48,6 +48,8 @@ CASES = [
     (RUN + ["--seeds", "-1"], "seed -1: seeds must be >= 0"),
     (RUN + ["--seeds", "a,b"], "expected a comma-separated list of integers, got 'a,b'"),
     (RUN + ["--grid", "nope"], "unknown grid 'nope'"),
+    (RUN + ["--grid", "bad-grid.yaml"], "grid 'bad-grid' variant 'b': objective.lambda_disp=-1: must be >= 0"),
+    (RUN[:-3] + ["--profile", "bad-profile.yaml", "--dry-run"], "train.batch_size='8': must be an integer"),
     (RUN + ["--results", "afile"], "afile is a file"),
     (RUN + ["--set", "train.device=cuda:99"], "'cuda:99'"),
     (RUN + ["--set", "objective.flow_ratio=2"], "objective.flow_ratio=2: must be <= 1"),
@@ -127,6 +129,8 @@ def workdir(tmp_path):
     """A fresh folder holding a file and a folder, for the options that need the other kind."""
     (tmp_path / "afile").write_text("not a folder\n")
     (tmp_path / "adir").mkdir()
+    (tmp_path / "bad-grid.yaml").write_text("variants:\n  a: {}\n  b: {objective: {lambda_disp: -1}}\n")
+    (tmp_path / "bad-profile.yaml").write_text("train: {batch_size: '8'}\n")  # a string where a number belongs
     rng = np.random.default_rng(0)
     arrays = {"point_cloud": rng.normal(size=(30, 256, 6)), "state": rng.normal(size=(30, 39)),
               "action": rng.normal(size=(30, 4))}

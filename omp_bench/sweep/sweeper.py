@@ -168,7 +168,13 @@ def plan(spec: SweepSpec) -> list[PlannedRun]:
         for vname, vover in variants.items():
             overrides = config.deep_update(spec.overrides, vover)
             for task in task_names:
-                template, as_dict = _template(method, task, spec.profile, overrides)
+                try:
+                    template, as_dict = _template(method, task, spec.profile, overrides)
+                except UserError as exc:
+                    if not vname:
+                        raise
+                    raise UserError("\n".join(f"grid {grid.name!r} variant {vname!r}: {line}"
+                                               for line in str(exc).splitlines())) from None
                 for seed in seeds:
                     run_dir = rundir.RunKey(method, vname, task, seed).path(root)
                     h = config.hash_of({**as_dict, "task": task, "seed": seed})
