@@ -89,7 +89,7 @@ class DP3(Objective):
         z = noise
         for k in sched.timesteps:
             pred = net(z, k.to(z.device).expand(z.shape[0]), cond)
-            z = legacy_ddim_step(sched, pred, int(k)) if self.s.legacy_ddim else sched.step(pred, k, z).prev_sample
+            z = legacy_ddim_step(sched, pred, int(k)) if self.settings.legacy_ddim else sched.step(pred, k, z).prev_sample
         return z
 
 

@@ -203,7 +203,7 @@ class RunConfig:
 
 # Settings that change what a run keeps, or how fast it runs, never what it measures: outside the hash, so a run
 # folder resumes with another value (and folders written before the setting existed keep their identity).
-# eval.workers: parallel episodes equal one worker's (tests/test_gymnasium_envs.py).
+# eval.workers: parallel episodes equal one worker's (tests/envs/test_gymnasium_envs.py).
 NOT_HASHED = {"train": ("keep_top_k",), "eval": ("video_episodes", "workers")}
 
 

@@ -6,6 +6,7 @@ the last good state (and checkpoint) survives.
 """
 from __future__ import annotations
 
+import contextlib
 import math
 
 import torch
@@ -64,8 +65,11 @@ def optimisation(cfg, policy, total_steps: int):
 
 
 def autocast(policy, enabled: bool):
-    """bf16 autocast on the policy's device type (CUDA or CPU), or a no-op context when disabled."""
-    return torch.autocast(device_type=policy.device.type, dtype=torch.bfloat16, enabled=enabled)
+    """bf16 autocast on the device type of the policy's weights (CUDA or CPU), or a no-op context when disabled
+    (then the step asks nothing of `policy` beyond compute_loss and parameters: the toys train any nn.Module)."""
+    if not enabled:
+        return contextlib.nullcontext()
+    return torch.autocast(device_type=next(policy.parameters()).device.type, dtype=torch.bfloat16)
 
 
 def _terms(metrics: dict) -> str:

@@ -1,6 +1,3 @@
-import subprocess
-import sys
-
 import pytest
 
 from omp_bench.core import rundir, store
@@ -70,11 +67,6 @@ def test_corrupt_checkpoint_is_a_clear_error(tmp_path):
         train.load_checkpoint(bad)
 
 
-def cli(*args):
-    return subprocess.run([sys.executable, "-m", "omp_bench.cli", *args], capture_output=True, text=True,
-                          timeout=120)
-
-
 @pytest.mark.parametrize("args, needle", [
     (["train", "--method", "omp-xyz", "--task", "metaworld-reach"], "unknown method 'omp-xyz'"),
     (["train", "--method", "omp-dde", "--task", "metaworld-nope"], "unknown task 'metaworld-nope'"),
@@ -88,7 +80,7 @@ def cli(*args):
     (["train", "--method", "omp-dde", "--task", "metaworld-reach", "--dataset", "/nonexistent.zarr"],
      "missing dataset"),
 ])
-def test_bad_input_is_one_line_exit_2(tmp_path, args, needle):
+def test_bad_input_is_one_line_exit_2(cli, tmp_path, args, needle):
     res = cli(*args, "--out", str(tmp_path / "run"))
     assert res.returncode == 2, res.stderr
     err = res.stderr.strip()

@@ -10,7 +10,6 @@ import torch
 from omp_bench.methods import registry as methods
 from omp_bench.core.config import available_profiles, resolve
 from omp_bench.core.errors import UserError
-from omp_bench.model.unet1d import ConditionalUnet1D
 from omp_bench.run.step import train_step
 
 # -- a synthetic conditional, two-mode action distribution ------------------------------------------------------
@@ -33,21 +32,15 @@ def two_mode_batch(b: int, gen: torch.Generator):
     return step[:, None, :].expand(b, T, A).contiguous(), torch.stack([c, -c], dim=-1), c
 
 
-def tiny_unet(uses_r: bool) -> ConditionalUnet1D:
-    torch.manual_seed(0)
-    return ConditionalUnet1D(A, 2, (16, 32), kernel_size=3, n_groups=4, step_embed_dim=16, blocks_per_stage=1,
-                             mid_blocks=1, use_r_embedding=uses_r, conv_impl="unfold")
-
-
 @functools.lru_cache(maxsize=None)
-def trained_samples(method: str, overrides: tuple = ()):
+def trained_samples(method: str, overrides: tuple, tiny_unet):
     """Train the method's objective (its registered settings + overrides) on the two-mode data; sample EVAL
     chunks. Returns (samples, c). AdamW with a linear decay to 0 and MP1's grad-clip 1.0."""
     torch.set_num_threads(1)
     steps, lr = BUDGET.get(method, MEANFLOW_BUDGET)
     spec = methods.get(method)
     objective = spec.build(spec.objective_settings(dict(overrides)))
-    model = ObjectiveOnNet(objective, tiny_unet(objective.uses_r))
+    model = ObjectiveOnNet(objective, tiny_unet(uses_r=objective.uses_r, conv_impl="unfold"))
     opt = torch.optim.AdamW(model.parameters(), lr=lr, weight_decay=0.0)
     sched = torch.optim.lr_scheduler.LambdaLR(opt, lambda i: 1.0 - i / steps)
     gen = torch.Generator().manual_seed(0)
@@ -98,8 +91,8 @@ DEFAULT_BARS = {"follows": 0.95, "off_middle": 0.85, "on_mode": 0.6}
 
 @pytest.mark.slow
 @pytest.mark.parametrize("method", methods.names())
-def test_samples_land_on_the_modes_and_follow_the_condition(method):
-    stats = mode_stats(*trained_samples(method, OBJECTIVE_OVERRIDES.get(method, ())))
+def test_samples_land_on_the_modes_and_follow_the_condition(tiny_unet, method):
+    stats = mode_stats(*trained_samples(method, OBJECTIVE_OVERRIDES.get(method, ()), tiny_unet))
     bars = BARS.get(method, DEFAULT_BARS)
     for key, bar in bars.items():
         assert stats[key] > bar, (key, stats)
@@ -107,22 +100,22 @@ def test_samples_land_on_the_modes_and_follow_the_condition(method):
 
 
 @pytest.mark.slow
-def test_flowpolicy_gradient_through_v_r_pulls_samples_between_the_modes():
+def test_flowpolicy_gradient_through_v_r_pulls_samples_between_the_modes(tiny_unet):
     """FlowPolicy's own setting (stopgrad_vr false) learns the condition but averages the modes, unlike
     Consistency-FM's stop-gradient; a regression test that the faithful quirk is what the benchmark runs."""
-    faithful = mode_stats(*trained_samples("flowpolicy"))
-    stopped = mode_stats(*trained_samples("flowpolicy", OBJECTIVE_OVERRIDES["flowpolicy"]))
+    faithful = mode_stats(*trained_samples("flowpolicy", (), tiny_unet))
+    stopped = mode_stats(*trained_samples("flowpolicy", OBJECTIVE_OVERRIDES["flowpolicy"], tiny_unet))
     assert faithful["follows"] > 0.9, faithful
     assert faithful["off_middle"] < stopped["off_middle"] - 0.3, (faithful, stopped)
 
 
-def test_flowpolicy_stopgrad_vr_changes_the_gradient_not_the_loss():
+def test_flowpolicy_stopgrad_vr_changes_the_gradient_not_the_loss(tiny_unet):
     from baselines.flowpolicy import FlowPolicy, FlowPolicySettings
 
     x, cond, _ = two_mode_batch(16, torch.Generator().manual_seed(1))
     losses, grads = {}, {}
     for stop in (False, True):
-        net = tiny_unet(False)
+        net = tiny_unet(uses_r=False, conv_impl="unfold")
         torch.manual_seed(2)
         loss, _ = FlowPolicy(FlowPolicySettings(stopgrad_vr=stop)).loss(net, x, cond)
         loss.backward()
@@ -255,9 +248,9 @@ def test_omp_jvp_without_directional_alignment_is_mp1():
 
 
 # -- MP1: forward-mode JVP and the reference's double-backward JVP give the same target -------------------------
-def test_mp1_forward_and_double_backward_jvp_give_the_same_target():
+def test_mp1_forward_and_double_backward_jvp_give_the_same_target(tiny_unet):
     spec = methods.get("mp1")
-    net = tiny_unet(True)
+    net = tiny_unet(uses_r=True, conv_impl="unfold")
     gen = torch.Generator().manual_seed(3)
     b = 8
     z, v = torch.randn(b, T, A, generator=gen), torch.randn(b, T, A, generator=gen)

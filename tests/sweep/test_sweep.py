@@ -18,11 +18,6 @@ from omp_bench.sweep import sweeper as sweep
 from omp_bench.core.errors import UserError
 
 
-def cli(*args, timeout=120):
-    return subprocess.run([sys.executable, "-m", "omp_bench.cli", *args], capture_output=True, text=True,
-                          timeout=timeout)
-
-
 def spec(tmp_path, **kw):
     base = dict(methods=["omp-dde", "mp1"], seeds=[0, 10], tasks=["metaworld-drawer-close"], profile="smoke",
                 results=tmp_path / "runs", experiment="exp")
@@ -113,7 +108,7 @@ def test_bad_grid_files_are_user_errors(tmp_path):
             sweep.load_grid(str(tmp_path / f"{name}.yaml"))
 
 
-def test_dry_run_of_the_full_paper_sweep_is_cheap(tmp_path):
+def test_dry_run_of_the_full_paper_sweep_is_cheap(cli, tmp_path):
     """37 tasks x 6 methods x 3 seeds planned without torch or a simulator, in well under 2 s."""
     args = ["run", "--suite", "paper", "--methods", "all", "--seeds", "0,10,20", "--dry-run", "--results",
             str(tmp_path / "runs")]
@@ -167,7 +162,7 @@ def test_written_config_is_the_one_train_reads_and_accepts(tmp_path):
     train.prepare_run_dir(run.cfg, run.dir)  # the worker's check: same config, no error
 
 
-def test_status_lists_planned_runs_and_refuses_unknown_experiments(tmp_path):
+def test_status_lists_planned_runs_and_refuses_unknown_experiments(cli, tmp_path):
     runs = sweep.plan(spec(tmp_path))
     s = spec(tmp_path)
     sweep.write_ledger(tmp_path / "runs" / "exp", runs, {runs[3].rel: "holds a different config"}, s)
@@ -231,7 +226,7 @@ def test_tensorboard_logging_writes_event_files(tmp_path):
     assert list((tmp_path / "tensorboard").glob("events.out.tfevents.*"))
 
 
-def test_tensorboard_without_the_package_is_a_clear_error(tmp_path):
+def test_tensorboard_without_the_package_is_a_clear_error(cli, tmp_path):
     import importlib.util
 
     if importlib.util.find_spec("tensorboard") is not None:
@@ -276,7 +271,7 @@ def epochs_of(run_dir: Path) -> list[int]:
 
 
 @pytest.mark.slow
-def test_smoke_sweep_stopped_and_killed_then_rerun_does_only_the_missing_work(tmp_path, smoke_dataset):
+def test_smoke_sweep_stopped_and_killed_then_rerun_does_only_the_missing_work(cli, tmp_path, smoke_dataset):
     results = tmp_path / "runs"
     exp = results / "smoke"
     args = ["run", *SMOKE, "--results", str(results)]
@@ -338,7 +333,7 @@ def test_smoke_sweep_stopped_and_killed_then_rerun_does_only_the_missing_work(tm
 
 
 @pytest.mark.slow
-def test_failed_runs_are_recorded_and_do_not_stop_the_sweep(tmp_path):
+def test_failed_runs_are_recorded_and_do_not_stop_the_sweep(cli, tmp_path):
     results = tmp_path / "runs"
     res = cli("run", "--tasks", "metaworld-drawer-close,metaworld-reach", "--methods", "mp1", "--seeds", "0",
               "--profile", "smoke", "--set", f"data.dataset={tmp_path}/missing.zarr", "--workers", "1",
@@ -351,7 +346,7 @@ def test_failed_runs_are_recorded_and_do_not_stop_the_sweep(tmp_path):
 
 
 @pytest.mark.slow
-def test_reevaluation_of_best_and_last_checkpoints_on_fresh_seeds(tmp_path, smoke_dataset):
+def test_reevaluation_of_best_and_last_checkpoints_on_fresh_seeds(cli, tmp_path, smoke_dataset):
     from omp_bench.run import reeval
     from omp_bench.run import train
 

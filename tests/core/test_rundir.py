@@ -77,4 +77,4 @@ def test_reading_results_imports_no_torch(tmp_path):
     """report/ and `omp-bench status` read run folders through rundir, which must not pull in the training stack."""
     code = ("import sys; from omp_bench.core import rundir; from omp_bench.report import tables, scoring; "
             "from omp_bench.sweep import progress; sys.exit('torch' in sys.modules)")
-    assert subprocess.run([sys.executable, "-c", code], cwd=Path(__file__).resolve().parents[1]).returncode == 0
+    assert subprocess.run([sys.executable, "-c", code], cwd=Path(__file__).resolve().parents[2]).returncode == 0

@@ -1,7 +1,5 @@
 """Where suites, profiles, grids and the paper's tables come from: the shipped folders, the user's own folders
 ($OMP_BENCH_SUITES) and files named by path (the packaging that ships them: test_wheel.py)."""
-import subprocess
-import sys
 from pathlib import Path
 
 import pytest
@@ -12,12 +10,7 @@ from omp_bench.report import tables
 from omp_bench.sweep import suites
 from omp_bench.sweep import sweeper as sweep
 
-ROOT = Path(__file__).resolve().parents[1]
-
-
-def cli(*args, env=None):
-    return subprocess.run([sys.executable, "-m", "omp_bench.cli", *args], capture_output=True, text=True,
-                          timeout=120, env=env)
+ROOT = Path(__file__).resolve().parents[2]
 
 
 def test_the_checkout_folders_are_read_from_a_checkout():
@@ -30,7 +23,7 @@ def test_the_checkout_folders_are_read_from_a_checkout():
     assert tables.read_paper_csv("main_results.csv")
 
 
-def test_a_users_folder_adds_suites_profiles_and_grids_and_wins_over_the_shipped(tmp_path, monkeypatch):
+def test_a_users_folder_adds_suites_profiles_and_grids_and_wins_over_the_shipped(cli, tmp_path, monkeypatch):
     mine = tmp_path / "mine"
     (mine / "profiles").mkdir(parents=True)
     (mine / "ablations").mkdir()
@@ -53,7 +46,7 @@ def test_a_users_folder_adds_suites_profiles_and_grids_and_wins_over_the_shipped
     assert out.returncode == 0 and "tiny" in out.stdout and "shipped" in out.stdout
 
 
-def test_a_missing_user_folder_or_file_is_a_one_line_error(tmp_path, monkeypatch):
+def test_a_missing_user_folder_or_file_is_a_one_line_error(cli, tmp_path, monkeypatch):
     monkeypatch.setenv(resources.USER_FOLDERS_ENV, str(tmp_path / "nowhere"))
     with pytest.raises(UserError, match="OMP_BENCH_SUITES names .*nowhere.*not a folder"):
         suites.available_suites()

@@ -3,17 +3,10 @@ import torch
 from omp_bench.methods import registry as methods
 from omp_bench.methods.losses import adaptive_l2, directional_alignment
 from omp_bench.methods.meanflow import MeanFlow, MeanFlowSettings
-from omp_bench.model.unet1d import ConditionalUnet1D
 
 
-def small_unet(**kw):
-    torch.manual_seed(0)
-    return ConditionalUnet1D(4, 16, (16, 32, 64), kernel_size=3, n_groups=4, step_embed_dim=16, blocks_per_stage=1,
-                             mid_blocks=1, use_r_embedding=True, **kw)
-
-
-def test_jvp_and_dde_targets_agree():
-    net = small_unet()
+def test_jvp_and_dde_targets_agree(tiny_unet):
+    net = tiny_unet(cond_dim=16, down_dims=(16, 32, 64))
     torch.manual_seed(1)
     b = 16
     z, v, cond = torch.randn(b, 4, 4), torch.randn(b, 4, 4), torch.randn(b, 16)
@@ -30,8 +23,8 @@ def test_jvp_and_dde_targets_agree():
     assert (targets["jvp"] - v).norm() / v.norm() > 1e-2
 
 
-def test_forward_and_mp1_double_backward_jvp_give_the_same_target():
-    net = small_unet()
+def test_forward_and_mp1_double_backward_jvp_give_the_same_target(tiny_unet):
+    net = tiny_unet(cond_dim=16, down_dims=(16, 32, 64))
     torch.manual_seed(2)
     b = 8
     z, v, cond = torch.randn(b, 4, 4), torch.randn(b, 4, 4), torch.randn(b, 16)
@@ -81,8 +74,8 @@ def test_unknown_objective_setting_is_refused():
         methods.get("omp-dde").objective_settings({"lambda_daa": 1.0})
 
 
-def test_one_step_sample_calls_the_network_nfe_times():
-    net = small_unet()
+def test_one_step_sample_calls_the_network_nfe_times(tiny_unet):
+    net = tiny_unet(cond_dim=16, down_dims=(16, 32, 64))
     calls = []
     net.register_forward_hook(lambda *a: calls.append(1))
     obj = MeanFlow(MeanFlowSettings())
