@@ -16,6 +16,7 @@ from pydantic_core import PydanticCustomError
 
 from omp_bench.core.errors import UserError
 
+
 def _real(value):
     """An int or a float, kept as given (so a config written `lambda_da: 0` hashes as it always did); finite."""
     if isinstance(value, bool) or not isinstance(value, (int, float)):
