@@ -28,7 +28,7 @@ def training_curves(results: Path, out: Path, experiment: str | None = None) -> 
         for r in runs:
             if r.task != task:
                 continue
-            label = methods.display_names().get(r.method, r.method) + (f" {r.variant}" if r.variant else "")
+            label = tables.METHOD_DISPLAY.get(r.method, r.method) + (f" {r.variant}" if r.variant else "")
             curve = {e["epoch"]: 100 * e["success_rate"] for e in rundir.evaluations(r.path)}
             by_key.setdefault(label, []).append(curve)
         for label, curves in sorted(by_key.items()):

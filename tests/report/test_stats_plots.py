@@ -29,3 +29,11 @@ def test_speed_success_has_one_legend_entry_per_method_and_notes_short_top5(resu
     assert len(labels) == 2 and labels[0].startswith("MP1 (NFE 1") and labels[1].startswith("OMP-DDE (NFE 1")
     assert "n=3" in labels[0]
     assert "fewer than 5 evaluations" in ax.get_title()  # two evaluations each: top5 averages epoch 0 in
+
+
+def test_training_curves_name_each_method_with_its_seeds(results, tmp_path, monkeypatch):
+    seen = {}
+    monkeypatch.setattr(figures, "save_figure", lambda fig, stem: seen.update(fig=fig) or [stem])
+    figures.training_curves(results, tmp_path, "exp")
+    labels = {t.get_text() for ax in seen["fig"].axes if ax.get_legend() for t in ax.get_legend().get_texts()}
+    assert {"MP1 (3 seeds)", "OMP-DDE (3 seeds)", "DP3 (1 seeds)"} <= labels
