@@ -3,7 +3,7 @@
     <results>/<experiment>/sweep.json                     the ledger: every run planned into the experiment
     <results>/<experiment>/<method>[/<variant>]/<task>/seed<k>/
         config.yaml          {"config_hash": ..., "config": RunConfig.to_dict()}; the hash is the first line
-        status.json          state (running, done, failed, stopped), epoch, best_success, error, pid, host, ...
+        status.json          state (running, done, failed, stopped), epoch, best_success, error, nfe, pid, ...
         environment.json     the software stack and device the run used
         eval.jsonl           one line per evaluation (epoch, success_rate, seeds, per_episode, ...)
         train.jsonl          one line per `train.log_every` steps (loss, lr, seconds_per_step, ...)

@@ -299,6 +299,11 @@ def mark_protocols(rows: list[Row]) -> str:
 
 
 def _nfe_of_runs(runs: list[RunScore]) -> int:
+    """The NFE the run recorded in its status.json when it started training; a folder from before it did is
+    asked of its objective, which imports the method's code (and torch)."""
+    recorded = rundir.read_status(runs[0].path).get("nfe")
+    if recorded is not None:
+        return int(recorded)
     cfg = rundir.read_config_dict(runs[0].path)
     return methods.get(cfg["method"]).build(cfg["objective"]).nfe
 

@@ -95,6 +95,7 @@ def _train(cfg: RunConfig, run_dir: Path, device: str, show_progress: bool, on_e
     gen = seed_everything(cfg.seed)
     policy = build_policy(cfg, ds.action_dim, ds.state_dim, device)
     policy.fit_normalizers(ds.action, ds.state, ds.point_cloud)
+    rundir.write_status(run_dir, nfe=policy.nfe)  # so reading results never builds an objective (torch)
     ds.to_device(device)  # batches are gathered where they are trained on: no per-step host gather and copy
     if cfg.train.compile:
         policy.compile_unet()

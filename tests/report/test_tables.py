@@ -116,3 +116,19 @@ def test_per_task_table_names_the_seed_protocol_of_its_runs(tmp_path):
     with open(run / "eval.jsonl", "w") as f:
         f.write(json.dumps({"epoch": 0, "success_rate": 1.0, "episodes": 20, "seed_protocol": "fresh"}) + "\n")
     assert "Evaluation seeds: fresh seeds at every evaluation" in tables.per_task_table(tmp_path, experiment="exp")
+
+
+def test_a_table_of_runs_that_recorded_their_nfe_imports_no_torch(tmp_path):
+    """Reading results is plain files: with the NFE in status.json (train_run writes it), `table` needs no objective."""
+    import subprocess
+    import sys
+
+    from omp_bench.core import rundir
+
+    for seed in (0, 10):
+        rundir.write_status(make_run(tmp_path, "omp-dde", "metaworld-reach", seed, [0.5] * 6), nfe=7)
+    code = ("import sys; from omp_bench.report import tables; "
+            f"out = tables.make_table({str(tmp_path)!r}, 'main', 'csv'); "
+            "print(out.splitlines()[1].split(',')[2], 'torch' in sys.modules)")
+    res = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
+    assert res.stdout.split() == ["7", "False"], res.stderr[-2000:]

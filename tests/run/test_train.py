@@ -31,7 +31,7 @@ def test_run_stopped_after_first_evaluation_resumes_without_repeating_or_losing(
     evals = store.read_jsonl(run_dir / "eval.jsonl")
     assert [r["epoch"] for r in evals] == [0, 1, 2, 3]
     assert [r["step"] for r in evals] == [0, 5, 10, 15]  # training continued from its step count
-    assert status["state"] == "done"
+    assert status["state"] == "done" and status["nfe"] == 1  # recorded for the tables (OMP-DDE: one step)
     assert all(len(r["seeds"]) == r["episodes"] == 2 for r in evals)
     # fresh seeds (the smoke profile keeps the paper's default): new at every evaluation, recorded, replayable
     from omp_bench.run.evaluate import evaluation_seeds
