@@ -333,15 +333,18 @@ def test_smoke_sweep_stopped_and_killed_then_rerun_does_only_the_missing_work(cl
 
 
 @pytest.mark.slow
-def test_failed_runs_are_recorded_and_do_not_stop_the_sweep(cli, tmp_path):
+def test_failed_runs_are_recorded_and_do_not_stop_the_sweep(cli, tmp_path, smoke_dataset):
+    """Runs that fail while they train (here: a learning rate of 1e6 makes the loss non-finite) are recorded as
+    failed with their error and traceback, and the sweep still finishes the others. (A missing dataset no longer
+    gets that far: it is refused at planning.)"""
     results = tmp_path / "runs"
-    res = cli("run", "--tasks", "metaworld-drawer-close,metaworld-reach", "--methods", "mp1", "--seeds", "0",
-              "--profile", "smoke", "--set", f"data.dataset={tmp_path}/missing.zarr", "--workers", "1",
-              "--results", str(results), "--experiment", "broken", timeout=150)
+    res = cli("run", "--tasks", "metaworld-drawer-close", "--methods", "mp1", "--seeds", "0,1", "--profile", "smoke",
+              "--set", "train.lr=1e6", "--set", "train.epochs=1", "--set", "eval.episodes=1", "--workers", "1",
+              "--results", str(results), "--experiment", "broken", timeout=300)
     assert res.returncode == 1, res.stdout + res.stderr
     st = statuses(results / "broken")
-    assert len(st) == 2 and all(s["state"] == "failed" and "missing dataset" in s["error"] for s in st.values())
-    assert "Traceback" in (results / "broken/mp1/metaworld-reach/seed0/error.log").read_text()
+    assert len(st) == 2 and all(s["state"] == "failed" and "NonFiniteStep" in s["error"] for s in st.values()), st
+    assert "Traceback" in (results / "broken/mp1/metaworld-drawer-close/seed1/error.log").read_text()
     assert "0 done, 2 failed" in " ".join(res.stdout.split())
 
 
