@@ -38,6 +38,19 @@ def _conv(x: torch.Tensor, weight: torch.Tensor, pad: int) -> torch.Tensor:
     return y.unflatten(1, (b, -1)).transpose(0, 1)
 
 
+def _conv_batched(x: torch.Tensor, weight: torch.Tensor, pad: int) -> torch.Tensor:
+    """The same convolution as a (C_out, C_in * k) @ (B, C_in * k, L_out) matmul, for plain autograd: its backward
+    and double backward measured about 10% faster than `_conv`'s (MP1's step 5.5 against 6.2 s at the paper size);
+    under forward AD it expands the weight over the batch, hence `UnfoldConvFunction` there."""
+    out_ch, _, k = weight.shape
+    if k == 1:
+        return torch.matmul(weight[:, :, 0], x)
+    xp = F.pad(x, (pad, pad))
+    length = xp.shape[2] - k + 1
+    cols = torch.stack([xp[:, :, i:i + length] for i in range(k)], dim=2).flatten(1, 2)
+    return torch.matmul(weight.reshape(out_ch, -1), cols)
+
+
 def _channels_first(grad_y: torch.Tensor) -> torch.Tensor:
     """(B, C_out, L_out) -> (C_out, B * L_out), the layout `_conv`'s matmul produced."""
     return grad_y.transpose(0, 1).flatten(1, 2)
@@ -114,12 +127,23 @@ class UnfoldConvFunction(torch.autograd.Function):
         return dy.to(ctx.out_dtype)
 
 
+def under_transform() -> bool:
+    """Inside a torch.func transform (torch.func.jvp: MeanFlow's forward-mode du/dt). Outside one, autograd's own
+    rules for the batched-matmul form measured faster in backward and double backward (OMP-DDE, MP1), so the
+    explicit Functions are used only where their forward-mode rule matters."""
+    level = getattr(torch._C._functorch, "maybe_current_level", None)
+    return True if level is None else level() is not None
+
+
 class UnfoldConv1d(nn.Conv1d):
     """Drop-in nn.Conv1d (stride 1, dilation 1, groups 1, zero padding) computed as one matmul over the unfolded
-    input, by `UnfoldConvFunction`."""
+    input: by `UnfoldConvFunction` under torch.func.jvp, by the same matmul under plain autograd otherwise."""
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:  # x: (B, C_in, L)
-        return UnfoldConvFunction.apply(x, self.weight, self.bias, self.padding[0])
+        if under_transform():
+            return UnfoldConvFunction.apply(x, self.weight, self.bias, self.padding[0])
+        y = _conv_batched(x, self.weight, self.padding[0])
+        return y if self.bias is None else y + self.bias[None, :, None]
 
 
 class ConvolutionFunction(torch.autograd.Function):
@@ -172,13 +196,17 @@ class Downsample1d(nn.Conv1d):
     """nn.Conv1d (the UNet's stride-2 down-sampling) through `ConvolutionFunction`; same parameters and keys."""
 
     def forward(self, x):
+        if not under_transform():
+            return super().forward(x)
         return ConvolutionFunction.apply(x, self.weight, self.bias, self.stride[0], self.padding[0], False, 0)
 
 
 class Upsample1d(nn.ConvTranspose1d):
     """nn.ConvTranspose1d (the UNet's up-sampling) through `ConvolutionFunction`; same parameters and keys."""
 
-    def forward(self, x):
+    def forward(self, x, output_size=None):
+        if not under_transform():
+            return super().forward(x, output_size)
         return ConvolutionFunction.apply(x, self.weight, self.bias, self.stride[0], self.padding[0], True,
                                          self.output_padding[0])
 

@@ -92,3 +92,18 @@ def test_down_and_upsampling_conv_rules_equal_torchs(transposed):
     args = tuple(t.clone().requires_grad_() for t in (x, w, b))
     assert torch.autograd.gradcheck(ours, args)
     assert torch.autograd.gradgradcheck(ours, args)
+
+
+def test_unet_convs_under_torch_func_jvp_use_their_rule_and_equal_torchs():
+    """The modules pick the explicit Functions inside torch.func.jvp and plain autograd outside; both agree."""
+    from omp_bench.model.conv import Downsample1d, UnfoldConv1d, Upsample1d
+
+    torch.manual_seed(0)
+    x, dx = torch.randn(2, 8, 8, dtype=torch.float64), torch.randn(2, 8, 8, dtype=torch.float64)
+    for ours, ref in ((UnfoldConv1d(8, 6, 5, padding=2), torch.nn.Conv1d(8, 6, 5, padding=2)),
+                      (Downsample1d(8, 8, 3, 2, 1), torch.nn.Conv1d(8, 8, 3, 2, 1)),
+                      (Upsample1d(8, 8, 4, 2, 1), torch.nn.ConvTranspose1d(8, 8, 4, 2, 1))):
+        ours, ref = ours.double(), ref.double()
+        ref.load_state_dict(ours.state_dict())
+        torch.testing.assert_close(ours(x), ref(x))
+        torch.testing.assert_close(torch.func.jvp(ours, (x,), (dx,))[1], torch.func.jvp(ref, (x,), (dx,))[1])
