@@ -36,5 +36,5 @@ def effective(device: str) -> dict[str, str]:
 def describe(record: dict | None) -> str:
     """One line for a table's caption from an environment.json `precision` record."""
     if not record:
-        return "float32 precision not recorded"
+        return "precision not recorded"
     return f"matmul {record.get('matmul')}, conv {record.get('conv')}"

@@ -214,7 +214,21 @@ def read_config_dict(run_dir: Path) -> dict:
     data = store.load_yaml_safe(path)
     if not isinstance(data.get("config"), dict):
         raise UserError(f"corrupt {path}: no 'config' mapping")
-    return data["config"]
+    return _renamed_settings(data["config"])
+
+
+# Settings renamed since a run folder may have been written: (section, old name) -> new name. The value keeps
+# its meaning (objective.adaptive_gamma always held MeanFlow's exponent p; methods/meanflow.py refuses the old
+# name as input), so an old folder stays readable by table, reeval and status.
+STORED_RENAMES = {("objective", "adaptive_gamma"): "adaptive_p"}
+
+
+def _renamed_settings(cfg: dict) -> dict:
+    for (section, old), new in STORED_RENAMES.items():
+        values = cfg.get(section)
+        if isinstance(values, dict) and old in values and new not in values:
+            cfg = {**cfg, section: {(new if k == old else k): v for k, v in values.items()}}
+    return cfg
 
 
 def read_config(run_dir: Path):

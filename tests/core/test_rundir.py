@@ -34,6 +34,20 @@ def test_config_is_claimed_once_and_a_different_one_refused(tmp_path):
     assert rundir.config_hash_of(run_dir) == "abc123"  # nothing already written is lost
 
 
+def test_a_folder_written_before_a_rename_stays_readable(tmp_path):
+    """objective.adaptive_gamma (before issue 11) is read as adaptive_p, with its value, so table and reeval
+    still load old runs; the stored file itself is not rewritten."""
+    from omp_bench.core.config import resolve
+
+    cfg = resolve("mp1", "metaworld-reach", 0, "smoke").to_dict()
+    p = cfg["objective"].pop("adaptive_p")
+    cfg["objective"]["adaptive_gamma"] = p
+    run_dir = tmp_path / "old"
+    rundir.claim(run_dir, "0ld", cfg)
+    assert rundir.read_config(run_dir).objective["adaptive_p"] == p
+    assert "adaptive_gamma" in rundir.config_file(run_dir).read_text()
+
+
 def test_a_folder_without_config_is_refused(tmp_path):
     with pytest.raises(UserError, match="not a run folder"):
         rundir.read_config(tmp_path)
