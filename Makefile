@@ -41,6 +41,8 @@ bench: install
 	$(BIN)/omp-bench bench train-step --profiles quick --batch 64 --points 256 --out results/bench/train_step.md
 	$(BIN)/omp-bench bench derivatives --profile quick --batch 16 --points 512 --rounds 10 \
 	  --out results/bench/derivatives.md
+	$(BIN)/omp-bench bench eval-workers --profile quick --workers 2 --episodes 4 --rounds 3 \
+	  --out results/bench/eval_workers.md
 
 # On a CUDA machine: paper-profile training steps per method (float32 and bf16), both profilers and the du/dt
 # comparison -> results/bench/gpu_check.md. Without CUDA it says so and exits 0.

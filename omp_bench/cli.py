@@ -336,6 +336,42 @@ def profile_derivatives(task: str = typer.Option("adroit-hammer", help="Task who
     print(md)
 
 
+@bench_app.command("eval-workers")
+def bench_eval_workers(method: str = typer.Option("omp-dde", help="Method whose (untrained) policy acts."),
+                       task: str = typer.Option("metaworld-reach", help="Task whose episodes are rolled out."),
+                       profile: str = typer.Option("quick", help="Profile whose network and env settings are used."),
+                       workers: int = typer.Option(2, min=2, help="Parallel environments to compare with one."),
+                       episodes: int = typer.Option(4, min=1, help="Seeded episodes per evaluation."),
+                       length: int = typer.Option(200, min=1, help="Steps per episode."),
+                       rounds: int = typer.Option(3, min=1, help="Interleaved rounds (one evaluation of each)."),
+                       out: Path = typer.Option(Path("results/bench/eval_workers.md"), help="Markdown output.")):
+    """One evaluation on N parallel environments (gymnasium AsyncVectorEnv) against one, interleaved, with the
+    paired wall-time ratio and whether the per-episode results agree."""
+    from omp_bench.core.config import load_profile
+    from omp_bench.core.store import atomic_write_text
+    from omp_bench.envs import tasks
+    from omp_bench.methods import registry as methods_registry
+
+    methods_registry.get(method)
+    tasks.get(task)
+    load_profile(profile)
+    preflight.file_path(out, "--out")
+    from dataclasses import asdict
+
+    from omp_bench.bench import eval_workers, interleaved, profiling  # torch and the simulators: after the checks
+
+    load_before = interleaved.load_average()
+    with console.status(f"{rounds} interleaved rounds of {episodes} episodes on 1 and {workers} workers ..."):
+        rows, same = eval_workers.compare_eval_workers(method, task, profile, workers, episodes, length, rounds)
+    head = profiling.header("cpu", batch=1)
+    head.update(method=method, task=task, profile=profile, episodes=episodes, episode_length=length, rounds=rounds,
+                load=f"{load_before} before, {interleaved.load_average()} after",
+                same_per_episode_results="yes" if same else "NO")
+    md = profiling.markdown(head, [asdict(r) for r in rows], interleaved.COLUMNS)
+    atomic_write_text(out, md)
+    print(md)
+
+
 # the names before `bench` (the word "profile" now means the protocol profile only); hidden, still working
 for _old, _command in {"profile-memory": profile_memory, "profile-latency": profile_latency,
                        "profile-train-step": profile_train_step, "profile-derivatives": profile_derivatives}.items():

@@ -64,3 +64,17 @@ def test_gpu_check_report_on_the_cpu_at_the_smoke_size(tmp_path):
         assert section in text
     for method in gpu_check.METHODS:
         assert method in text
+
+
+@pytest.mark.slow
+def test_eval_workers_compares_two_workers_with_one_on_the_same_episodes(cli, tmp_path):
+    """`bench eval-workers` on real Meta-World episodes: both configurations timed, the ratio paired to one
+    worker, and the per-episode results of the vector env equal to one environment's."""
+    out = tmp_path / "eval_workers.md"
+    res = cli("bench", "eval-workers", "--profile", "smoke", "--episodes", "2", "--length", "15", "--rounds", "1",
+              "--out", str(out), timeout=600)
+    assert res.returncode == 0, res.stderr
+    md = out.read_text()
+    assert "same_per_episode_results: yes" in md
+    rows = [line for line in md.splitlines() if line.startswith("| 1 worker") or line.startswith("| 2 workers")]
+    assert len(rows) == 2 and rows[0].split("|")[6].strip() == "1.00"  # the reference's ratio to itself

@@ -83,7 +83,7 @@ def start_sweep(args, log_path: Path) -> subprocess.Popen:
                             stderr=subprocess.STDOUT, env=dict(os.environ, COLUMNS="200"))
 
 
-@pytest.mark.timeout(1800)  # about 3 minutes on an idle 2-core machine; each attempt gets less done under load
+@pytest.mark.timeout(1800)  # about 4 minutes on an idle 2-core machine; each attempt gets less done under load
 def test_time_limit_and_scontrol_requeue_resume_with_every_evaluation_once(tmp_path, slurm):
     """Two sweeps at once. "limit": one run with a 2-minute limit and more work than fits in one attempt; submitit
     signals it before the limit, it checkpoints and requeues itself (maybe more than once). "requeue": one run
@@ -92,7 +92,9 @@ def test_time_limit_and_scontrol_requeue_resume_with_every_evaluation_once(tmp_p
     import time
 
     results = tmp_path / "runs"
-    plans = {"limit": (80, 20, 2), "requeue": (20, 10, 5)}  # experiment: epochs, eval_every, --time
+    # experiment: epochs, eval_every, --time. "limit" must outlast one attempt on an idle machine too: its USR2
+    # comes 60-90 s into a 2-minute job, and 80 smoke epochs took 45 s there (done before any signal), 240 take ~2 min
+    plans = {"limit": (240, 40, 2), "requeue": (20, 10, 5)}
     sweeps = {}
     try:
         for exp, (epochs, every, limit) in plans.items():
