@@ -37,11 +37,6 @@ class Objective(abc.ABC):
     def __init__(self, settings):
         self.settings = settings  # an instance of Settings
 
-    @property
-    def s(self):
-        """The name `settings` had before; kept so that code written against it still runs."""
-        return self.settings
-
     @classmethod
     def make_settings(cls, overrides: dict[str, Any] | None = None):
         """A validated Settings from overrides of its defaults (an unknown key is refused, naming the allowed)."""

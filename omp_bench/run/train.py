@@ -183,9 +183,6 @@ def _train(cfg: RunConfig, run_dir: Path, device: str, show_progress: bool, on_e
     return rundir.read_status(run_dir)
 
 
-run = train_run  # the name before it said which of the eight things called "run" it is
-
-
 def _to(batch: dict, device) -> dict:
     return {k: _to(v, device) if isinstance(v, dict) else v.to(device, non_blocking=True) for k, v in batch.items()}
 

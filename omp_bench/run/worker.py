@@ -160,7 +160,7 @@ def run_job(run_dir: str | Path, tensorboard: bool = False) -> int:
             return EXIT_STOPPED
         rundir.error_log(run_dir).write_text(traceback.format_exc())
         status = rundir.read_status(run_dir)
-        if status.get("state") == "failed" and status.get("error"):  # train.run recorded it (a NaN step, say)
+        if status.get("state") == "failed" and status.get("error"):  # train_run recorded it (a NaN step, say)
             error = status["error"]
         else:
             error = f"{type(exc).__name__}: {str(exc).splitlines()[0][:300] if str(exc) else ''}"

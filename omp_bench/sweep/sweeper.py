@@ -128,9 +128,6 @@ class PlannedRun:
         return self.template.epochs  # the template has the run's family
 
 
-Run = PlannedRun  # the name before it said what it is
-
-
 def plan(spec: SweepSpec) -> list[PlannedRun]:
     """Every run of the sweep, with its resolved config and folder (nothing is written)."""
     from omp_bench.methods import registry as methods_mod
@@ -182,7 +179,7 @@ def plan(spec: SweepSpec) -> list[PlannedRun]:
     return runs
 
 
-def check_inputs(runs: list[Run], local: bool) -> None:
+def check_inputs(runs: list[PlannedRun], local: bool) -> None:
     """At planning: every dataset the runs are given (data.dataset) is valid, and, when they run here (`local`),
     the device each asks for exists on this machine (a CUDA device where there is none is refused). Torch is
     imported only when a run asks for a device other than cpu or auto."""
