@@ -736,7 +736,7 @@ def run_sweep(suite: Optional[str] = typer.Option(None, help="Task suite (omp-be
     summary = launcher.execute(runs, spec, exe, progress.LiveProgress(spec.experiment_name(), console),
                                wait=not no_wait)
     if no_wait:
-        console.print(f"submitted {len(exe.jobs)} jobs ({', '.join(exe.job_ids[:3])}...); "
+        console.print(f"submitted {len(summary.job_ids)} jobs ({', '.join(summary.job_ids[:3])}...); "
                       f"follow with: omp-bench status --results {results} --experiment {spec.experiment_name()}")
         return
     for rel, message in {**summary.errors, **summary.conflicts}.items():

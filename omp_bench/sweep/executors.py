@@ -1,14 +1,15 @@
 """Where a sweep's runs execute, behind one small interface: a local process pool, Slurm (submitit), or Ray.
 
 Every backend runs the same thing, `omp_bench.run.worker` on one run folder in a fresh process, so a run behaves the
-same wherever it lands. The sweep drives an executor with
+same wherever it lands. The launcher (omp_bench.sweep.launcher) drives an executor with
 
-    submit(run_dirs)   queue the runs (an executor starts at most `workers` at once)
-    poll()             advance, and return the runs that ended since the last call: [(run_dir, exit_code)]
-    active()           the runs started and not yet ended
-    stop()             end every started run (the workers record `stopped`) and drop the queue
+    submit(run_dirs)   start these runs now; returns one handle per run (omp_bench.sweep.handles.RunHandle)
+    max_in_flight      how many runs the launcher keeps submitted at once (`workers`); None: all at once, for a
+                       backend that throttles them itself (a Slurm job array's %N parallelism)
+    poll_interval      seconds between the launcher's looks at the handles
     close()            release the backend
 
+and everything else (waiting, stopping, reading exit codes) goes through the handles.
 submitit and ray are optional: imported only when chosen, with a clear UserError when missing.
 """
 from __future__ import annotations
@@ -18,30 +19,25 @@ import signal
 import subprocess
 import sys
 import time
-from collections import deque
 from pathlib import Path
 
 from omp_bench.core import rundir
 from omp_bench.core.errors import UserError, unknown
+from omp_bench.sweep.handles import STOP_GRACE_S, ProcessHandle, RayHandle, RunHandle, SubmititHandle
 
 NAMES = ("local", "slurm", "ray")
-STOP_GRACE_S = 30.0  # a stopped worker gets this long to write its status before it is killed
 
 
 class Executor:
     poll_interval = 1.0
+    workers = 1
 
-    def submit(self, run_dirs: list[Path]) -> None:
+    def submit(self, run_dirs: list[Path]) -> list[RunHandle]:
         raise NotImplementedError
 
-    def poll(self) -> list[tuple[Path, int | None]]:
-        raise NotImplementedError
-
-    def active(self) -> set[Path]:
-        raise NotImplementedError
-
-    def stop(self) -> None:
-        raise NotImplementedError
+    @property
+    def max_in_flight(self) -> int | None:
+        return self.workers
 
     def close(self) -> None:
         pass
@@ -83,8 +79,9 @@ def visible_gpus() -> list[str]:
 
 # -- local ----------------------------------------------------------------------------------------------------
 class LocalExecutor(Executor):
-    """A pool of `workers` slots, each running one worker process at a time. With GPUs, slot i uses GPU
-    i mod n_gpus (one slot per GPU by default). A worker's output goes to RUN_DIR/worker.log."""
+    """Worker processes on this machine, `workers` at once (the launcher keeps to that). With GPUs each run gets
+    the GPU that the fewest of this sweep's live runs use (one run per GPU by default; more workers than GPUs
+    share them evenly). A worker's output goes to RUN_DIR/worker.log."""
 
     poll_interval = 0.5
 
@@ -95,52 +92,28 @@ class LocalExecutor(Executor):
         self.gpus = visible_gpus() if gpus is None else list(gpus)
         self.workers = workers or max(1, len(self.gpus))
         self.command = command or (lambda run_dir: worker_command(run_dir, tensorboard))  # run_dir -> argv
-        self.queue: deque[Path] = deque()
-        self.slots: dict[int, tuple[Path, subprocess.Popen]] = {}
+        self.live: list[ProcessHandle] = []  # what this executor started and has not seen end, for the GPUs
 
-    def submit(self, run_dirs: list[Path]) -> None:
-        self.queue.extend(Path(d) for d in run_dirs)
+    def submit(self, run_dirs: list[Path]) -> list[ProcessHandle]:
+        return [self._start(Path(d)) for d in run_dirs]
 
-    def _start(self, slot: int, run_dir: Path) -> None:
-        gpu = self.gpus[slot % len(self.gpus)] if self.gpus else None
+    def _start(self, run_dir: Path) -> ProcessHandle:
+        gpu = self._least_used_gpu()
         with open(run_dir / "worker.log", "ab") as log:
             # a session of its own: a terminal's Ctrl-C reaches the sweep, which stops each worker exactly once
             proc = subprocess.Popen(self.command(run_dir), env=worker_env(gpu), stdout=log,
                                     stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL, start_new_session=True,
                                     preexec_fn=default_stop_signals)
-        self.slots[slot] = (run_dir, proc)
+        handle = ProcessHandle(run_dir, proc, gpu)
+        self.live.append(handle)
+        return handle
 
-    def poll(self) -> list[tuple[Path, int | None]]:
-        ended = []
-        for slot, (run_dir, proc) in list(self.slots.items()):
-            if proc.poll() is not None:
-                ended.append((run_dir, proc.returncode))
-                del self.slots[slot]
-        for slot in range(self.workers):
-            if slot not in self.slots and self.queue:
-                self._start(slot, self.queue.popleft())
-        return ended
-
-    def active(self) -> set[Path]:
-        return {run_dir for run_dir, _ in self.slots.values()}
-
-    def pids(self) -> dict[Path, int]:
-        return {run_dir: proc.pid for run_dir, proc in self.slots.values()}
-
-    def stop(self) -> None:
-        self.queue.clear()
-        procs = [proc for _, proc in self.slots.values()]
-        for proc in procs:
-            if proc.poll() is None:
-                proc.send_signal(signal.SIGINT)
-        deadline = time.time() + STOP_GRACE_S
-        for proc in procs:
-            try:
-                proc.wait(timeout=max(0.0, deadline - time.time()))
-            except subprocess.TimeoutExpired:
-                proc.kill()
-                proc.wait()
-        self.slots.clear()
+    def _least_used_gpu(self) -> str | None:
+        if not self.gpus:
+            return None
+        self.live = [h for h in self.live if not h.done()]
+        in_use = [h.gpu for h in self.live]
+        return min(self.gpus, key=in_use.count)  # ties: the first, so the runs fill the GPUs in order
 
 
 # -- Slurm (submitit) -----------------------------------------------------------------------------------------
@@ -186,6 +159,7 @@ class SubmititExecutor(Executor):
 
     poll_interval = 5.0
     prepares_datasets = True  # the jobs only read the demos the sweep made before submitting
+    max_in_flight = None  # all the runs in one job array: its %N parallelism (`workers`) throttles them on Slurm
 
     def __init__(self, folder: Path, workers: int | None = None, partition: str | None = None,
                  time_min: int = 24 * 60, gpus: int = 1, cpus: int = 2, mem_gb: int | None = None,
@@ -212,14 +186,15 @@ class SubmititExecutor(Executor):
         if self.executor.cluster != "slurm":
             self.poll_interval = 0.5
         self.tensorboard = tensorboard
-        self.jobs: dict[Path, object] = {}
+        # asked by every handle whose job has a result: one squeue per poll, not one per job
+        self.queue = SlurmQueueView(max_age_s=1.0) if self.executor.cluster == "slurm" else None
 
-    def submit(self, run_dirs: list[Path]) -> None:
+    def submit(self, run_dirs: list[Path]) -> list[SubmititHandle]:
         from omp_bench.sweep.slurm_job import RunJob
 
         run_dirs = [Path(d) for d in run_dirs]
         if not run_dirs:
-            return
+            return []
         try:
             jobs = self.executor.map_array(RunJob(), [str(d) for d in run_dirs],
                                            [self.tensorboard] * len(run_dirs))
@@ -229,40 +204,34 @@ class SubmititExecutor(Executor):
                           lines[-1] if lines else type(exc).__name__)
             raise UserError(f"sbatch refused the job array of {len(run_dirs)} runs: {reason.strip()[:300]} "
                             f"(log: {self.executor.folder})") from None
-        self.jobs.update(zip(run_dirs, jobs))
         for run_dir, job in zip(run_dirs, jobs):
             rundir.write_scheduler(run_dir, executor="slurm", job_id=job.job_id, submitted=time.time(),
                                    stdout=str(job.paths.stdout.resolve()))
+        if self.queue is not None:
+            self.queue.track(job.job_id for job in jobs)
+        still_queued = self.queue.holds if self.queue is not None else None
+        return [SubmititHandle(d, job, still_queued) for d, job in zip(run_dirs, jobs)]
 
-    @property
-    def job_ids(self) -> list[str]:
-        return [job.job_id for job in self.jobs.values()]
 
-    def poll(self) -> list[tuple[Path, int | None]]:
-        ended = []
-        finished = [(run_dir, job) for run_dir, job in self.jobs.items() if job.done()]
-        if finished and self.executor.cluster == "slurm":
-            # a result file alone is not the end: a job that requeued itself may have left one (submitit's in-job
-            # `scontrol requeue` can be killed by the requeue's own SIGTERM) and then runs again. Ask squeue, not
-            # submitit's cached sacct state, which can stay stale for a requeued job.
-            queue = slurm_queue([job.job_id for _, job in finished])
-            finished = [(d, job) for d, job in finished if not _still_queued(job.job_id, queue)]
-        for run_dir, job in finished:
-            try:
-                code = job.result()
-            except Exception:  # the job itself died (node failure, out of memory): the worker could not say
-                code = None
-            ended.append((run_dir, code))
-            del self.jobs[run_dir]
-        return ended
+class SlurmQueueView:
+    """Slurm's queue as far as this sweep's job arrays go, read again once it is older than `max_age_s`: every
+    handle asks it in the same poll, and a login node's squeue is shared by everyone on it."""
 
-    def active(self) -> set[Path]:
-        return {d for d, job in self.jobs.items() if job.state in ("RUNNING", "COMPLETING")}
+    def __init__(self, max_age_s: float):
+        self.max_age_s = max_age_s
+        self.job_ids: list[str] = []
+        self.queue: dict[str, tuple[str, str]] = {}
+        self.read_at = float("-inf")
 
-    def stop(self) -> None:
-        for job in self.jobs.values():
-            job.cancel(check=False)
-        self.jobs.clear()
+    def track(self, job_ids) -> None:
+        self.job_ids.extend(job_ids)
+        self.read_at = float("-inf")  # new arrays: the last reading does not cover them
+
+    def holds(self, job_id: str) -> bool:
+        if time.time() - self.read_at > self.max_age_s:
+            self.queue = slurm_queue(self.job_ids)
+            self.read_at = time.time()
+        return _still_queued(job_id, self.queue)
 
 
 def _still_queued(job_id: str, queue: dict) -> bool:
@@ -333,7 +302,7 @@ RUN_ENV = ("OMP_BENCH_CACHE", "MUJOCO_GL", "PYTHONPATH")  # the environment a ru
 
 class RayExecutor(Executor):
     """Ray tasks (one CPU and `gpus` GPUs each), on a cluster at `address` or on a local Ray started here.
-    At most `workers` tasks are in flight at once."""
+    The launcher keeps at most `workers` tasks in flight (default: as many as the cluster's CPUs hold)."""
 
     poll_interval = 1.0
 
@@ -367,42 +336,9 @@ class RayExecutor(Executor):
         self.resources = {"num_cpus": cpus, "num_gpus": gpus}  # what each run asks the cluster for
         self.remote = ray.remote(**self.resources, max_retries=0)(_ray_task)
         self.tensorboard = tensorboard
-        self.queue: deque[Path] = deque()
-        self.refs: dict[object, Path] = {}
 
-    def submit(self, run_dirs: list[Path]) -> None:
-        self.queue.extend(Path(d) for d in run_dirs)
-
-    def poll(self) -> list[tuple[Path, int | None]]:
-        ended = []
-        if self.refs:
-            ready, _ = self.ray.wait(list(self.refs), num_returns=len(self.refs), timeout=0)
-            for ref in ready:
-                run_dir = self.refs.pop(ref)
-                try:
-                    code = self.ray.get(ref)
-                except Exception:  # the task died (its node, or a cancel)
-                    code = None
-                ended.append((run_dir, code))
-        while self.queue and len(self.refs) < self.workers:
-            run_dir = self.queue.popleft()
-            self.refs[self.remote.remote(str(run_dir), self.tensorboard)] = run_dir
-        return ended
-
-    def active(self) -> set[Path]:
-        return set(self.refs.values())
-
-    def stop(self) -> None:
-        self.queue.clear()
-        for ref in list(self.refs):
-            self.ray.cancel(ref)  # KeyboardInterrupt in the task: it stops its worker, which records `stopped`
-        deadline = time.time() + STOP_GRACE_S
-        pending = list(self.refs)
-        while pending and time.time() < deadline:
-            _, pending = self.ray.wait(pending, num_returns=len(pending), timeout=1.0)
-        for ref in pending:
-            self.ray.cancel(ref, force=True)
-        self.refs.clear()
+    def submit(self, run_dirs: list[Path]) -> list[RayHandle]:
+        return [RayHandle(Path(d), self.remote.remote(str(d), self.tensorboard), self.ray) for d in run_dirs]
 
     def close(self) -> None:
         if self.started_here and self.ray.is_initialized():

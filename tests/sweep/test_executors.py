@@ -9,65 +9,102 @@ import pytest
 
 from omp_bench.sweep import executors
 from omp_bench.core import rundir, store
+from omp_bench.run import worker
 from omp_bench.sweep import launcher
 from omp_bench.sweep import sweeper as sweep
 from omp_bench.core.errors import UserError
 
 
-def drain(exe, timeout=60):
-    """Poll an executor until every submitted run ended; returns {run_dir: exit code}."""
-    codes, deadline = {}, time.time() + timeout
-    while time.time() < deadline:
-        codes.update(exe.poll())
-        if not exe.active() and not getattr(exe, "queue", None) and not getattr(exe, "jobs", None):
-            return codes
-        time.sleep(0.1)
-    pytest.fail(f"runs still active after {timeout} s: {exe.active()}")
+class Recorder(launcher.Callback):
+    """The launcher's callback, noting how many runs were running at each poll."""
+
+    def __init__(self):
+        self.running = []
+
+    def on_poll(self, active, ended):
+        self.running.append(len(active))
 
 
 def write_env(run_dir: Path) -> list[str]:
-    """A tiny real worker: records the environment the pool gave it (instead of training)."""
-    code = ("import json, os, sys, time; time.sleep(0.3); json.dump({k: os.environ.get(k) for k in "
-            "('CUDA_VISIBLE_DEVICES', 'MUJOCO_EGL_DEVICE_ID', 'OMP_NUM_THREADS')}, open(sys.argv[1] + '/env.json', "
-            "'w'))")
+    """A tiny real worker: records the environment the pool gave it (instead of training), and that it is done."""
+    code = ("import json, os, sys, time; from omp_bench.core import rundir; time.sleep(0.3); json.dump({k: "
+            "os.environ.get(k) for k in ('CUDA_VISIBLE_DEVICES', 'MUJOCO_EGL_DEVICE_ID', 'OMP_NUM_THREADS')}, "
+            "open(sys.argv[1] + '/env.json', 'w')); rundir.write_status(sys.argv[1], state='done')")
     return [sys.executable, "-c", code, str(run_dir)]
 
 
-def test_local_pool_gives_each_slot_its_own_gpu_and_one_thread(tmp_path):
-    dirs = [tmp_path / f"r{i}" for i in range(4)]
+def folders(tmp_path, n):
+    dirs = [tmp_path / f"r{i}" for i in range(n)]
     for d in dirs:
         d.mkdir()
+    return dirs
+
+
+def test_the_launcher_keeps_to_workers_and_each_run_gets_a_gpu_and_one_thread(tmp_path):
+    dirs = folders(tmp_path, 4)
     exe = executors.LocalExecutor(workers=2, gpus=["3", "5"], command=write_env)
-    exe.submit(dirs)
-    exe.poll()
-    assert len(exe.active()) == 2  # never more than `workers` at once
-    codes = drain(exe)
-    assert codes == {d: 0 for d in dirs}
+    watch, states = Recorder(), {}
+    launcher.drive(launcher.InFlight(exe, dirs), watch, states)
+    assert max(watch.running) == 2  # never more than `workers` at once, and as many as that
+    assert states == {d: "done" for d in dirs}  # the worker's exit code read by worker.outcome
     envs = [json.loads((d / "env.json").read_text()) for d in dirs]
     assert {e["CUDA_VISIBLE_DEVICES"] for e in envs} == {"3", "5"}
     assert all(e["MUJOCO_EGL_DEVICE_ID"] == e["CUDA_VISIBLE_DEVICES"] and e["OMP_NUM_THREADS"] == "1" for e in envs)
     cpu = executors.LocalExecutor(gpus=[], command=write_env)
-    assert cpu.workers == 1  # no GPU: one slot unless --workers says otherwise
-    cpu.submit([dirs[0]])
-    drain(cpu)
+    assert cpu.workers == cpu.max_in_flight == 1  # no GPU: one at a time unless --workers says otherwise
+    [handle] = cpu.submit([dirs[0]])
+    wait_until(handle.done, 60)
+    assert handle.exit_code() == 0
     assert json.loads((dirs[0] / "env.json").read_text())["CUDA_VISIBLE_DEVICES"] == \
         os.environ.get("CUDA_VISIBLE_DEVICES")  # left as it was
-    assert executors.LocalExecutor(gpus=["0", "1", "2"]).workers == 3  # one slot per GPU by default
+    assert executors.LocalExecutor(gpus=["0", "1", "2"]).workers == 3  # one per GPU by default
 
 
-def test_local_stop_ends_running_workers_and_drops_the_queue(tmp_path):
-    dirs = [tmp_path / f"r{i}" for i in range(3)]
-    for d in dirs:
-        d.mkdir()
+def wait_until(predicate, timeout):
+    deadline = time.time() + timeout
+    while not predicate():
+        if time.time() > deadline:
+            pytest.fail(f"not true after {timeout} s: {predicate}")
+        time.sleep(0.1)
+
+
+def test_a_stop_cancels_the_running_workers_at_once_and_submits_nothing_more(tmp_path):
+    dirs = folders(tmp_path, 3)
     exe = executors.LocalExecutor(workers=2, gpus=[], command=lambda d: [sys.executable, "-c",
                                                                           "import time; time.sleep(60)"])
-    exe.submit(dirs)
-    exe.poll()
+    flight = launcher.InFlight(exe, dirs)
+    flight.top_up()
+    assert [h.run_dir for h in flight.live] == dirs[:2] and flight.running() == set(dirs[:2])
     t0 = time.time()
-    exe.stop()
-    assert time.time() - t0 < 10  # SIGINT, not the 30 s grace and a kill
-    assert not exe.active() and not exe.queue and exe.poll() == []
-    assert not (dirs[2] / "worker.log").exists()  # the queued run never started
+    stopped = flight.stop()
+    assert time.time() - t0 < 10  # SIGINT to both, one shared grace: not 30 s and a kill, nor 2 x 30 s
+    assert set(stopped) == set(dirs[:2]) and not flight
+    assert not (dirs[2] / "worker.log").exists()  # the waiting run never started
+
+
+@pytest.mark.slow
+def test_a_local_handle_on_a_real_run_cancelled_and_failed(tmp_path, smoke_dataset):
+    """The handle contract on real workers: its pid and folder, no exit code while it runs, cancel() records
+    `stopped` on disk (exit 130), and a run that fails (a corrupt checkpoint to resume from) exits 1."""
+    spec, runs = smoke_runs(tmp_path, [0, 1], "handles", epochs=1000)
+    sweep.prepare(runs, spec)
+    broken = runs[1].dir / "checkpoints" / "latest.pt"
+    broken.parent.mkdir(parents=True)
+    broken.write_bytes(b"not a checkpoint")
+    exe = executors.LocalExecutor(gpus=[])
+    running, failing = exe.submit([r.dir for r in runs])
+    assert running.run_dir == runs[0].dir and running.job_id == str(running.pid) and running.pid > 0
+    assert running.exit_code() is None and not running.done() and running.running()
+    wait_until(lambda: rundir.read_status(runs[0].dir).get("state") == "running", 60)
+    assert running.exit_code() is None
+    running.cancel()
+    assert running.done() and running.exit_code() == worker.EXIT_STOPPED
+    assert rundir.read_status(runs[0].dir)["state"] == "stopped"
+    assert rundir.read_status(runs[0].dir)["error"] == "stopped by SIGINT"  # the worker said so, not outcome()
+    wait_until(failing.done, 120)
+    assert failing.exit_code() == worker.EXIT_FAILED
+    assert rundir.read_status(runs[1].dir)["state"] == "failed"
+    assert worker.outcome(runs[1].dir, failing.exit_code()) == "failed"
 
 
 @pytest.mark.parametrize("name, module", [("slurm", "submitit"), ("ray", "ray")])
@@ -86,9 +123,9 @@ def test_unknown_executor_and_bad_workers_are_user_errors(tmp_path):
 
 
 # -- the same smoke sweep through submitit and Ray ------------------------------------------------------------
-def smoke_runs(tmp_path, seeds, experiment):
+def smoke_runs(tmp_path, seeds, experiment, epochs=1):
     spec = sweep.SweepSpec(methods=["mp1"], seeds=seeds, tasks=["metaworld-drawer-close"], profile="smoke",
-                           overrides={"train": {"epochs": 1}, "eval": {"episodes": 1}}, results=tmp_path / "runs",
+                           overrides={"train": {"epochs": epochs}, "eval": {"episodes": 1}}, results=tmp_path / "runs",
                            experiment=experiment)
     return spec, sweep.plan(spec)
 
