@@ -312,9 +312,8 @@ def profile_derivatives(task: str = typer.Option("adroit-hammer", help="Task who
                         device: str = typer.Option("auto", help="cuda, cpu, ..."),
                         out: Path = typer.Option(Path("results/bench/derivatives.md"), help="Markdown output.")):
     """What du/dt costs: OMP-JVP (forward JVP), OMP-DDE and MP1 (double-backward JVP) training steps on one
-    network, interleaved, with medians, intervals and each one's paired ratio to OMP-DDE."""
-    from dataclasses import asdict
-
+    network, interleaved, with medians, intervals, each one's paired ratio to OMP-DDE and the OMP-JVP goals
+    (<= 1.15x OMP-DDE, <= 0.9x MP1)."""
     from omp_bench.core import stack as envinfo
     from omp_bench.core.store import atomic_write_text
     from omp_bench.envs import tasks
@@ -327,11 +326,11 @@ def profile_derivatives(task: str = typer.Option("adroit-hammer", help="Task who
     from omp_bench.bench import derivatives, interleaved, profiling  # torch: after the checks
     load_before = interleaved.load_average()
     with console.status(f"{rounds} interleaved rounds of 3 training steps ({profile} network) ..."):
-        rows = derivatives.compare_derivative_steps(task, profile, batch, points, rounds, dev)
+        rows, goals = derivatives.compare_derivative_steps(task, profile, batch, points, rounds, dev)
     head = profiling.header(dev, batch=batch)
     head.update(profile=profile, task=task, points=points, rounds=rounds,
                 load=f"{load_before} before, {interleaved.load_average()} after")
-    md = profiling.markdown(head, [asdict(r) for r in rows], interleaved.COLUMNS)
+    md = derivatives.markdown(head, rows, goals)
     atomic_write_text(out, md)
     print(md)
 

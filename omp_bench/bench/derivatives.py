@@ -8,24 +8,46 @@ The step is `omp_bench.run.step.train_step`, the one training uses (via `profili
 from __future__ import annotations
 
 import os
+from dataclasses import asdict, dataclass
 
 import torch
 
 from omp_bench.bench import interleaved
 from omp_bench.bench.profiling import build, sync, synthetic_batch, training_step
+from omp_bench.bench.profiling import markdown as profiling_markdown
 from omp_bench.core.config import resolve
 
 # label -> (method, objective overrides)
+JVP, DDE, MP1 = "omp-jvp (forward JVP)", "omp-dde", "mp1 (double-backward JVP)"
 CONFIGURATIONS = {
-    "omp-jvp (forward JVP)": ("omp-jvp", {"jvp_mode": "forward"}),
-    "omp-dde": ("omp-dde", {}),
-    "mp1 (double-backward JVP)": ("mp1", {"jvp_mode": "mp1"}),
+    JVP: ("omp-jvp", {"jvp_mode": "forward"}),
+    DDE: ("omp-dde", {}),
+    MP1: ("mp1", {"jvp_mode": "mp1"}),
 }
-REFERENCE = "omp-dde"
+REFERENCE = DDE
+# issue 16's targets: (configuration, reference, largest paired ratio)
+GOALS = [(JVP, DDE, 1.15), (JVP, MP1, 0.90)]
+
+
+@dataclass
+class RatioGoal:
+    name: str
+    reference: str
+    clock: str
+    ratio: float  # median over rounds of the paired ratio
+    low: float  # its 95% bootstrap interval
+    high: float
+    at_most: float
+
+    @property
+    def met(self) -> bool:
+        return self.ratio <= self.at_most
 
 
 def compare_derivative_steps(task: str, profile: str, batch: int, points: int, rounds: int, device: str = "cpu",
-                             conv_impl: str = "auto", warmup: int = 1) -> list[interleaved.InterleavedTiming]:
+                             conv_impl: str = "auto", warmup: int = 1
+                             ) -> tuple[list[interleaved.InterleavedTiming], list[RatioGoal]]:
+    """Every configuration's step time (with its paired ratio to OMP-DDE) and the goals' paired ratios."""
     from omp_bench.methods import registry as methods
 
     torch.set_num_threads(int(os.environ.get("OMP_BENCH_THREADS", "1")))
@@ -47,4 +69,16 @@ def compare_derivative_steps(task: str, profile: str, batch: int, points: int, r
     times = interleaved.time_interleaved({label: step_with(label) for label in CONFIGURATIONS}, rounds, warmup,
                                          before=lambda name, r: torch.manual_seed(r),
                                          sync=lambda: sync(device))
-    return interleaved.summarise(times, REFERENCE, interleaved.clocks_for(device))
+    clocks = interleaved.clocks_for(device)
+    goals = [RatioGoal(name, ref, clock, *interleaved.paired_ratio(times[clock], name, ref), at_most=limit)
+             for clock in clocks for name, ref, limit in GOALS]
+    return interleaved.summarise(times, REFERENCE, clocks), goals
+
+
+def markdown(head: dict, rows: list[interleaved.InterleavedTiming], goals: list[RatioGoal]) -> str:
+    """The timing table, then one line per goal: its paired ratio with the interval, and whether it is met."""
+    table = profiling_markdown(head, [asdict(r) for r in rows], interleaved.COLUMNS)
+    lines = ["", "| goal | clock | paired ratio | 95% interval | at most | met |", "|---|---|---|---|---|---|"]
+    lines += [f"| {g.name} / {g.reference} | {g.clock} | {g.ratio:.2f} | [{g.low:.2f}, {g.high:.2f}] | "
+              f"{g.at_most:.2f} | {'yes' if g.met else 'no'} |" for g in goals]
+    return table + "\n".join(lines) + "\n"

@@ -66,7 +66,7 @@ def train_steps(method: str, profile: str, device: str, steps: int, amp: bool, b
 
 def report(device: str, profile: str, steps: int, rounds: int, batch: int | None = None,
            points: int | None = None) -> str:
-    from omp_bench.bench import derivatives, interleaved, latency, profiling
+    from omp_bench.bench import derivatives, latency, profiling
     from omp_bench.core import stack as envinfo
 
     head = profiling.header(device)
@@ -92,10 +92,9 @@ def report(device: str, profile: str, steps: int, rounds: int, batch: int | None
     lat = latency.measure_floor_latency(list(METHODS), TASK, profile, device, rounds=rounds, warmup=3)
     parts += ["## Latency at batch 1 against its floor\n",
               profiling.markdown(head, [asdict(r) for r in lat], latency.COLUMNS)]
-    der = derivatives.compare_derivative_steps(TASK, profile, batch or 16, points or 512, max(2, rounds // 10),
-                                               device)
-    parts += ["## du/dt: training steps on one network, interleaved\n",
-              profiling.markdown(head, [asdict(r) for r in der], interleaved.COLUMNS)]
+    der, goals = derivatives.compare_derivative_steps(TASK, profile, batch or 16, points or 512,
+                                                      max(2, rounds // 10), device)
+    parts += ["## du/dt: training steps on one network, interleaved\n", derivatives.markdown(head, der, goals)]
     return "\n".join(parts)
 
 

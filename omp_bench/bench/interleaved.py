@@ -77,9 +77,14 @@ def summarise(times: dict[str, dict[str, np.ndarray]], reference: str | None = N
         for name, t in times[clock].items():
             row = InterleavedTiming(name, clock, *median_interval(t), rounds=len(t))
             if reference is not None:
-                row.ratio, row.ratio_low, row.ratio_high = median_interval(t / times[clock][reference])
+                row.ratio, row.ratio_low, row.ratio_high = paired_ratio(times[clock], name, reference)
             rows.append(row)
     return rows
+
+
+def paired_ratio(times: dict[str, np.ndarray], name: str, reference: str) -> tuple[float, float, float]:
+    """The median over rounds of name's time / reference's time in the same round, with its bootstrap interval."""
+    return median_interval(times[name] / times[reference])
 
 
 def clocks_for(device) -> tuple[str, ...]:

@@ -121,6 +121,9 @@ class TrainConfig:
     keep_top_k: NonNegativeInt = 5  # EMA checkpoints of the k best evaluations kept (checkpoints/top/); 0: none
     amp: Flag = False  # bf16 autocast of the forward passes (CUDA or CPU); off: float32 as the references train
     compile: Flag = False  # torch.compile of the UNet; off: eager, as the references run
+    # how AdamW's update runs: fused (one kernel), foreach, or loop (one tensor at a time: torch's default on CPU,
+    # as the references run there). The same update, float rounding apart
+    optimizer_impl: Literal["fused", "foreach", "loop"] = "fused"
 
 
 @dataclass
@@ -203,8 +206,9 @@ class RunConfig:
 
 # Settings that change what a run keeps, or how fast it runs, never what it measures: outside the hash, so a run
 # folder resumes with another value (and folders written before the setting existed keep their identity).
-# eval.workers: parallel episodes equal one worker's (tests/envs/test_gymnasium_envs.py).
-NOT_HASHED = {"train": ("keep_top_k",), "eval": ("video_episodes", "workers")}
+# eval.workers: parallel episodes equal one worker's (tests/envs/test_gymnasium_envs.py). train.optimizer_impl: the
+# same AdamW and EMA update, equal to float rounding (tests/run/test_step.py).
+NOT_HASHED = {"train": ("keep_top_k", "optimizer_impl"), "eval": ("video_episodes", "workers")}
 
 
 def hash_of(config_dict: dict) -> str:

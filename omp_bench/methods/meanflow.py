@@ -10,6 +10,7 @@ from __future__ import annotations
 from typing import Annotated, Literal
 
 import torch
+from torch.autograd import forward_ad
 from pydantic import Field
 from pydantic.dataclasses import dataclass
 
@@ -29,8 +30,9 @@ class MeanFlowSettings:
     guidance_w: Real = 2.0
     # du/dt
     derivative: Literal["jvp", "dde"] = "jvp"
-    jvp_mode: Literal["forward", "mp1"] = "forward"  # forward (torch.func.jvp, no graph) | mp1 (autograd.functional
-    # .jvp, create_graph)
+    # forward: one forward-mode pass gives u (trained) and du/dt (detached) | mp1: MP1's code, the double-backward
+    # torch.autograd.functional.jvp with create_graph
+    jvp_mode: Literal["forward", "mp1"] = "forward"
     epsilon: Annotated[Real, Field(gt=0, le=0.5)] = 0.005  # DDE step
     dde_tangent: Literal["v_hat", "v"] = "v_hat"  # the direction DDE moves z along: v_hat (the JVP tangent) or v
     # loss
@@ -69,17 +71,24 @@ class MeanFlow(Objective):
         r = torch.where(torch.rand(batch, device=device) < self.settings.flow_ratio, t, r)
         return t, r
 
-    def dudt(self, net, z, r, t, cond, tangent):
-        """Total derivative of u along (dz, dr, dt) = (tangent, 0, 1), without a graph (it enters a detached
-        target). JVP: forward mode; DDE: central difference of step epsilon, clamped to [0, 1]."""
-        cond = cond.detach()
-        if self.settings.derivative == "jvp":
-            def fn(z_, r_, t_):
-                return self.u(net, z_, r_, t_, cond)
+    def u_and_dudt(self, net, z, r, t, cond, tangent):
+        """u(z, r, t | cond) with its graph, and the total derivative du/dt along (dz, dr, dt) = (tangent, 0, 1)
+        without one, from ONE forward-mode pass (torch.autograd.forward_ad dual numbers): the primal is the u that is
+        trained, the tangent enters the detached target. One pass reads the weights once; at the paper size a step
+        is bound by reading them, so this costs about a forward more than plain training, where a no-grad JVP plus a
+        separate forward with gradients cost two (and torch.func's wrappers added per-op overhead on top)."""
+        with forward_ad.dual_level():
+            out, feats = self.u(net, forward_ad.make_dual(z, tangent), r,
+                                forward_ad.make_dual(t, torch.ones_like(t)), cond, return_features=True)
+            u, d = forward_ad.unpack_dual(out)
+            feats = [forward_ad.unpack_dual(f).primal for f in feats]
+        # the tangent's own graph (it is differentiable in the weights) is never used: dropped here
+        return u, d.detach().to(z.dtype), feats
 
-            with torch.no_grad():
-                _, d = torch.func.jvp(fn, (z, r, t), (tangent, torch.zeros_like(r), torch.ones_like(t)))
-            return d
+    def dudt_dde(self, net, z, r, t, cond, tangent):
+        """du/dt along (tangent, 0, 1) by a central difference of step epsilon, clamped to [0, 1], without a graph
+        (it enters a detached target)."""
+        cond = cond.detach()
         eps = self.settings.epsilon
         with torch.no_grad():
             t_hi, t_lo = (t + eps).clamp(max=1.0), (t - eps).clamp(min=0.0)
@@ -111,13 +120,17 @@ class MeanFlow(Objective):
             u, d = torch.autograd.functional.jvp(fn, (z, r, t), (v_hat, torch.zeros_like(r), torch.ones_like(t)),
                                                  create_graph=True)
             return u, (v_hat - h * d).detach(), captured["features"]
-        tangent = v_hat if self.settings.dde_tangent == "v_hat" or self.settings.derivative == "jvp" else v
-        moving = (t > r)
+        moving = (t > r)  # samples with r = t have (t - r) = 0: their derivative is never used
+        if self.settings.derivative == "jvp":
+            u, d, feats = self.u_and_dudt(net, z, r, t, cond, v_hat)
+            d = torch.where(moving.view(view), d, 0.0)  # h = 0 there; a non-finite tangent must not reach the target
+            return u, (v_hat - h * d).detach(), feats
+        tangent = v_hat if self.settings.dde_tangent == "v_hat" else v
         d = torch.zeros_like(z)
-        if moving.any():  # samples with r = t have (t - r) = 0: their derivative is never used
+        if moving.any():  # DDE: its two extra passes run on the moving samples only
             idx = moving.nonzero(as_tuple=True)[0]
             # .to: under bf16 autocast the network's output may be bf16 while z (and so d) is float32
-            d[idx] = self.dudt(net, z[idx], r[idx], t[idx], cond[idx], tangent[idx]).to(d.dtype)
+            d[idx] = self.dudt_dde(net, z[idx], r[idx], t[idx], cond[idx], tangent[idx]).to(d.dtype)
         u, feats = self.u(net, z, r, t, cond, return_features=True)
         return u, (v_hat - h * d).detach(), feats
 

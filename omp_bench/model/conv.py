@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import torch
 import torch.nn.functional as F
+from torch.autograd import forward_ad
 from torch import nn
 
 
@@ -128,9 +129,12 @@ class UnfoldConvFunction(torch.autograd.Function):
 
 
 def under_transform() -> bool:
-    """Inside a torch.func transform (torch.func.jvp: MeanFlow's forward-mode du/dt). Outside one, autograd's own
-    rules for the batched-matmul form measured faster in backward and double backward (OMP-DDE, MP1), so the
-    explicit Functions are used only where their forward-mode rule matters."""
+    """Forward-mode AD is on: a dual level of torch.autograd.forward_ad (MeanFlow's du/dt) or a torch.func
+    transform (torch.func.jvp). Outside both, autograd's own rules for the batched-matmul form measured faster in
+    backward and double backward (OMP-DDE, MP1), so the explicit Functions are used only where their forward-mode
+    rule matters."""
+    if getattr(forward_ad, "_current_level", -1) >= 0:
+        return True
     level = getattr(torch._C._functorch, "maybe_current_level", None)
     return True if level is None else level() is not None
 

@@ -20,7 +20,19 @@ class EMA:
 
     @torch.no_grad()
     def step(self, model: nn.Module) -> None:
-        self._shadow.step(model.parameters())
+        """EMAModel.step's schedule and bookkeeping, with the average as one in-place lerp per tensor: EMAModel's
+        own update allocates a temporary the size of the weights every step (per tensor: 0.9 s, foreach: 0.6 s of a
+        3 s step at the paper size on CPU, page faults mostly; lerp_: about 0.1 s). s + (1 - decay) (p - s) is
+        EMAModel's s - (1 - decay) (s - p), equal to float rounding (tests/model/test_ema.py)."""
+        shadow = self._shadow
+        shadow.optimization_step += 1
+        decay = shadow.get_decay(shadow.optimization_step)
+        shadow.cur_decay_value = decay
+        for s, p in zip(shadow.shadow_params, model.parameters(), strict=True):
+            if p.requires_grad:
+                s.lerp_(p, 1.0 - decay)
+            else:
+                s.copy_(p)
 
     @torch.no_grad()
     def sync(self, model: nn.Module) -> nn.Module:

@@ -59,9 +59,23 @@ def optimisation(cfg, policy, total_steps: int):
     from omp_bench.model.ema import EMA
 
     t = cfg.train
-    optimizer = torch.optim.AdamW(policy.parameters(), lr=t.lr, betas=tuple(t.betas), weight_decay=t.weight_decay)
+    optimizer = torch.optim.AdamW(policy.parameters(), lr=t.lr, betas=tuple(t.betas), weight_decay=t.weight_decay,
+                                  **optimizer_kernel(t.optimizer_impl))
     scheduler = get_cosine_schedule_with_warmup(optimizer, t.warmup_steps, total_steps)
     return optimizer, scheduler, EMA(policy, t.ema_power, t.ema_max)
+
+
+def optimizer_kernel(impl: str) -> dict:
+    """torch.optim's flags for train.optimizer_impl. At the paper size on CPU the per-tensor loop (torch's CPU
+    default) took 2.0 s of a 5.4 s step and the fused kernel 0.3 s; the update is the same to float rounding."""
+    return {"fused": impl == "fused", "foreach": impl == "foreach"}
+
+
+def use_optimizer_kernel(optimizer, impl: str) -> None:
+    """After optimizer.load_state_dict, which restores the kernel flags the checkpoint was written with: the run's
+    train.optimizer_impl decides (it is outside the config hash, so a resumed run may name another)."""
+    for group in optimizer.param_groups:
+        group.update(optimizer_kernel(impl))
 
 
 def autocast(policy, enabled: bool):

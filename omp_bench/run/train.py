@@ -23,7 +23,7 @@ from omp_bench.data.replay import SequenceDataset
 from omp_bench.core.errors import UserError
 from omp_bench.run import topk
 from omp_bench.run.evaluate import Evaluator, evaluation_seeds
-from omp_bench.run.step import NonFiniteStep, optimisation, schedule_steps, train_step
+from omp_bench.run.step import NonFiniteStep, optimisation, schedule_steps, train_step, use_optimizer_kernel
 from omp_bench.model.policy import build_policy
 
 
@@ -112,6 +112,7 @@ def _train(cfg: RunConfig, run_dir: Path, device: str, show_progress: bool, on_e
         policy.load_state_dict(ck["policy"])
         ema.load_state_dict(ck["ema"])
         optimizer.load_state_dict(ck["optimizer"])
+        use_optimizer_kernel(optimizer, cfg.train.optimizer_impl)
         scheduler.load_state_dict(ck["scheduler"])
         gen.set_state(ck["sampler_rng"])
         torch.set_rng_state(ck["torch_rng"])

@@ -38,10 +38,20 @@ def test_latency_floor_rows_for_every_method_and_clock():
 
 
 def test_derivative_comparison_times_all_three_forms_on_one_network():
-    rows = derivatives.compare_derivative_steps("metaworld-reach", "smoke", batch=4, points=32, rounds=2)
+    rows, goals = derivatives.compare_derivative_steps("metaworld-reach", "smoke", batch=4, points=32, rounds=3)
     assert {r.name for r in rows} == set(derivatives.CONFIGURATIONS)
     assert all(r.ratio == 1.0 for r in rows if r.name == derivatives.REFERENCE)
     assert all(r.median_s > 0 for r in rows)
+    # each goal's ratio is paired within rounds, so it is the DDE-referenced ratios' quotient only approximately;
+    # against DDE it is exactly the table's
+    by_name = {(r.name, r.clock): r for r in rows}
+    assert [(g.name, g.reference, g.at_most) for g in goals[:2]] == derivatives.GOALS
+    for g in goals:
+        assert g.low <= g.ratio <= g.high and g.met == (g.ratio <= g.at_most)
+        if g.reference == derivatives.REFERENCE:
+            assert g.ratio == by_name[(g.name, g.clock)].ratio
+    md = derivatives.markdown({"device": "cpu"}, rows, goals)
+    assert "| omp-jvp (forward JVP) / mp1 (double-backward JVP) | wall |" in md
 
 
 @pytest.mark.skipif(torch.cuda.is_available(), reason="says so only without CUDA")

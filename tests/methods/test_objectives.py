@@ -81,3 +81,46 @@ def test_one_step_sample_calls_the_network_nfe_times(tiny_unet):
     obj = MeanFlow(MeanFlowSettings())
     obj.sample(net, torch.randn(2, 4, 4), torch.randn(2, 16))
     assert len(calls) == obj.nfe == 1
+
+
+def _no_grad_jvp_then_forward(obj, net, z, r, t, cond, v_hat):
+    """The two-pass form (TiM's; omp-bench's before issue 16): torch.func.jvp without a graph for du/dt, then a
+    forward with gradients for u."""
+    with torch.no_grad():
+        _, d = torch.func.jvp(lambda z_, t_: obj.u(net, z_, r, t_, cond), (z, t), (v_hat, torch.ones_like(t)))
+    u, feats = obj.u(net, z, r, t, cond, return_features=True)
+    return u, d, feats
+
+
+def test_one_forward_mode_pass_equals_a_no_grad_jvp_plus_a_forward_in_values_and_gradients(tiny_unet):
+    """OMP-JVP's one pass (u trained, du/dt detached) against the two-pass form, on both convolution forms, with
+    static (r = t) samples in the batch: same u, du/dt, target, features and weight gradients."""
+    for conv_impl in ("unfold", "torch"):
+        net = tiny_unet(cond_dim=16, down_dims=(16, 32, 64), conv_impl=conv_impl)
+        obj = MeanFlow(MeanFlowSettings(derivative="jvp", guidance_w=1.0))
+        torch.manual_seed(4)
+        b = 8
+        z, v, cond = torch.randn(b, 4, 4), torch.randn(b, 4, 4), torch.randn(b, 16, requires_grad=True)
+        t = torch.rand(b) * 0.8 + 0.1
+        r = torch.where(torch.arange(b) % 2 == 0, t, t * 0.3)
+        grads = {}
+        for form in ("one pass", "two passes"):
+            net.zero_grad(set_to_none=True)
+            if form == "one pass":
+                u, d, feats = obj.u_and_dudt(net, z, r, t, cond, v)
+                _, tgt, _ = obj.target(net, z, r, t, cond, v)
+            else:
+                u, d, feats = _no_grad_jvp_then_forward(obj, net, z, r, t, cond, v)
+                h = (t - r).view(-1, 1, 1)
+                tgt = v - h * d
+            assert u.requires_grad and not d.requires_grad
+            loss = (u - tgt).square().mean() + sum(f.square().mean() for f in feats)
+            loss.backward()
+            grads[form] = (u.detach(), d, tgt, [f.detach() for f in feats],
+                           [p.grad.clone() for p in net.parameters()])
+        one, two = grads["one pass"], grads["two passes"]
+        for a, b_ in zip(one[:3], two[:3]):
+            torch.testing.assert_close(a, b_, rtol=1e-5, atol=1e-6)
+        for a, b_ in zip(one[3] + one[4], two[3] + two[4]):
+            torch.testing.assert_close(a, b_, rtol=1e-5, atol=1e-6)
+        assert one[1].abs().max() > 1e-3  # du/dt is not trivially zero

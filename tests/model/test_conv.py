@@ -107,3 +107,34 @@ def test_unet_convs_under_torch_func_jvp_use_their_rule_and_equal_torchs():
         ref.load_state_dict(ours.state_dict())
         torch.testing.assert_close(ours(x), ref(x))
         torch.testing.assert_close(torch.func.jvp(ours, (x,), (dx,))[1], torch.func.jvp(ref, (x,), (dx,))[1])
+        torch.testing.assert_close(_dual_tangent(ours, x, dx), _dual_tangent(ref, x, dx))
+
+
+def _dual_tangent(module, x, dx):
+    from torch.autograd import forward_ad
+
+    with forward_ad.dual_level():
+        return forward_ad.unpack_dual(module(forward_ad.make_dual(x, dx))).tangent
+
+
+def test_the_explicit_functions_are_chosen_under_either_forward_mode(monkeypatch):
+    """Inside torch.func.jvp and inside a forward_ad dual level (OMP-JVP's one pass) the unfold conv goes through
+    UnfoldConvFunction (whose rule avoids a copy of the weight per sample), outside both through plain autograd."""
+    from torch.autograd import forward_ad
+
+    from omp_bench.model import conv
+
+    calls = []
+    real = conv.UnfoldConvFunction.apply
+    monkeypatch.setattr(conv.UnfoldConvFunction, "apply", lambda *a: calls.append(1) or real(*a))
+    layer, x = conv.UnfoldConv1d(4, 4, 3, padding=1), torch.randn(2, 4, 6)
+    layer(x)
+    assert not calls
+    torch.func.jvp(layer, (x,), (x,))
+    under_func = len(calls)
+    assert under_func >= 1
+    with forward_ad.dual_level():
+        layer(forward_ad.make_dual(x, x))
+    assert len(calls) > under_func
+    layer(x)  # and plain autograd again once the dual level is left
+    assert len(calls) == under_func + 1

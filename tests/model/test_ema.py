@@ -1,0 +1,45 @@
+"""The EMA's own in-place update against diffusers' EMAModel.step, whose warm-up schedule it keeps."""
+import torch
+from diffusers.training_utils import EMAModel
+from torch import nn
+
+from omp_bench.model.ema import EMA
+
+
+def _net():
+    torch.manual_seed(0)
+    net = nn.Sequential(nn.Linear(6, 32), nn.Mish(), nn.Linear(32, 3))
+    net[2].bias.requires_grad_(False)  # a frozen tensor is copied, not averaged
+    return net
+
+
+def test_ema_step_equals_diffusers_emamodel_to_rounding_with_its_schedule():
+    net = _net()
+    ours = EMA(net, power=0.75, max_value=0.9999)
+    ref = EMAModel(net.parameters(), decay=0.9999, min_decay=0.0, update_after_step=0, use_ema_warmup=True,
+                   inv_gamma=1.0, power=0.75)
+    g = torch.Generator().manual_seed(1)
+    for _ in range(30):
+        with torch.no_grad():
+            for p in net.parameters():
+                p.add_(torch.randn(p.shape, generator=g) * 0.1)
+        ours.step(net)
+        ref.step(net.parameters())
+        assert ours._shadow.cur_decay_value == ref.cur_decay_value
+    assert ours._shadow.optimization_step == ref.optimization_step == 30
+    for s, r, p in zip(ours._shadow.shadow_params, ref.shadow_params, net.parameters()):
+        torch.testing.assert_close(s, r, rtol=0, atol=1e-6)
+        assert not torch.equal(s, p) or not p.requires_grad  # averaged, not copied
+    assert torch.equal(ours._shadow.shadow_params[-1], net[2].bias)
+
+
+def test_ema_state_round_trips_through_its_state_dict():
+    net = _net()
+    ema = EMA(net)
+    for _ in range(3):
+        ema.step(net)
+    again = EMA(_net())
+    again.load_state_dict(ema.state_dict())
+    assert again._shadow.optimization_step == 3
+    for a, b in zip(again._shadow.shadow_params, ema._shadow.shadow_params):
+        assert torch.equal(a, b)

@@ -1,0 +1,61 @@
+"""train.optimizer_impl: fused, foreach and the per-tensor loop are the same AdamW update (outside the config hash
+for that reason); a resumed optimiser runs the kernel its run names, not the one its checkpoint was written with."""
+import pytest
+import torch
+
+from omp_bench.bench.profiling import build, synthetic_batch
+from omp_bench.core.config import resolve
+from omp_bench.run.step import optimisation, train_step, use_optimizer_kernel
+
+IMPLS = ("fused", "foreach", "loop")
+
+
+def _trained(impl: str, steps: int = 3):
+    cfg = resolve("omp-dde", "metaworld-reach", 0, "smoke", {"train": {"optimizer_impl": impl}})
+    torch.manual_seed(0)
+    policy = build(cfg, "cpu")
+    batch = synthetic_batch(cfg, 8, 64, "cpu")
+    optimizer, scheduler, ema = optimisation(cfg, policy, total_steps=100)
+    for i in range(steps):
+        torch.manual_seed(100 + i)
+        train_step(policy, batch, optimizer, scheduler, ema)
+    return cfg, policy, optimizer
+
+
+def test_optimizer_kernels_give_the_same_weights_to_rounding():
+    weights = {impl: [p.detach().clone() for p in _trained(impl)[1].parameters()] for impl in IMPLS}
+    for impl in ("fused", "foreach"):
+        for a, b in zip(weights[impl], weights["loop"]):
+            torch.testing.assert_close(a, b, rtol=1e-5, atol=1e-6)
+    assert any(not torch.equal(a, b) for a, b in zip(weights["loop"], _fresh_weights()))  # the steps moved them
+
+
+def _fresh_weights():
+    cfg = resolve("omp-dde", "metaworld-reach", 0, "smoke", {})
+    torch.manual_seed(0)
+    return [p.detach() for p in build(cfg, "cpu").parameters()]
+
+
+@pytest.mark.parametrize("impl", IMPLS)
+def test_the_kernel_is_recorded_in_the_config_but_not_in_its_hash(impl):
+    cfg = resolve("omp-dde", "metaworld-reach", 0, "smoke", {"train": {"optimizer_impl": impl}})
+    assert cfg.to_dict()["train"]["optimizer_impl"] == impl
+    assert cfg.config_hash() == resolve("omp-dde", "metaworld-reach", 0, "smoke", {}).config_hash()
+
+
+def test_a_loaded_optimizer_runs_the_runs_kernel():
+    _, policy, loop = _trained("loop", steps=1)
+    state = loop.state_dict()
+    cfg = resolve("omp-dde", "metaworld-reach", 0, "smoke", {})  # default: fused
+    fused, _, _ = optimisation(cfg, policy, total_steps=100)
+    fused.load_state_dict(state)
+    assert fused.param_groups[0]["fused"] is False  # load_state_dict brought the checkpoint's flags back
+    use_optimizer_kernel(fused, cfg.train.optimizer_impl)
+    assert fused.param_groups[0]["fused"] is True and fused.param_groups[0]["foreach"] is False
+
+
+def test_unknown_optimizer_impl_is_refused():
+    from omp_bench.core.errors import UserError
+
+    with pytest.raises(UserError, match="optimizer_impl"):
+        resolve("omp-dde", "metaworld-reach", 0, "smoke", {"train": {"optimizer_impl": "fast"}})
