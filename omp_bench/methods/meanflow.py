@@ -85,10 +85,17 @@ class MeanFlow(Objective):
         # the tangent's own graph (it is differentiable in the weights) is never used: dropped here
         return u, d.detach().to(z.dtype), feats
 
-    def dudt_dde(self, net, z, r, t, cond, tangent):
-        """du/dt along (tangent, 0, 1) by a central difference of step epsilon, clamped to [0, 1], without a graph
-        (it enters a detached target)."""
+    def dudt(self, net, z, r, t, cond, tangent):
+        """du/dt along (dz, dr, dt) = (tangent, 0, 1) without a graph (it enters a detached target), in its own
+        passes: by a no-grad torch.func.jvp (OMP-JVP on a compiled UNet, see `one_pass_jvp`) or by a central
+        difference of step epsilon, clamped to [0, 1] (OMP-DDE)."""
         cond = cond.detach()
+        if self.settings.derivative == "jvp":
+            def fn(z_, t_):
+                return self.u(net, z_, r, t_, cond)
+
+            with torch.no_grad():
+                return torch.func.jvp(fn, (z, t), (tangent, torch.ones_like(t)))[1]
         eps = self.settings.epsilon
         with torch.no_grad():
             t_hi, t_lo = (t + eps).clamp(max=1.0), (t - eps).clamp(min=0.0)
@@ -96,6 +103,12 @@ class MeanFlow(Objective):
             z_hi = z + (t_hi - t).view(view) * tangent
             z_lo = z + (t_lo - t).view(view) * tangent
             return (self.u(net, z_hi, r, t_hi, cond) - self.u(net, z_lo, r, t_lo, cond)) / (t_hi - t_lo).view(view)
+
+    def one_pass_jvp(self, net) -> bool:
+        """OMP-JVP's u and du/dt from one forward-mode pass: yes, except on a torch.compile'd UNet, whose compiled
+        graphs have no forward-mode rule for dual numbers (NotImplementedError) while torch.func.jvp traces through
+        them; there the two-pass form (no-grad JVP, then a forward with gradients) runs, same values."""
+        return self.settings.derivative == "jvp" and getattr(net, "_compiled_call_impl", None) is None
 
     def target(self, net, z, r, t, cond, v):
         """The detached regression target u_tgt = v_hat - (t - r) du/dt, plus u itself (with gradient) and the
@@ -121,16 +134,16 @@ class MeanFlow(Objective):
                                                  create_graph=True)
             return u, (v_hat - h * d).detach(), captured["features"]
         moving = (t > r)  # samples with r = t have (t - r) = 0: their derivative is never used
-        if self.settings.derivative == "jvp":
+        if self.one_pass_jvp(net):
             u, d, feats = self.u_and_dudt(net, z, r, t, cond, v_hat)
             d = torch.where(moving.view(view), d, 0.0)  # h = 0 there; a non-finite tangent must not reach the target
             return u, (v_hat - h * d).detach(), feats
-        tangent = v_hat if self.settings.dde_tangent == "v_hat" else v
+        tangent = v_hat if self.settings.dde_tangent == "v_hat" or self.settings.derivative == "jvp" else v
         d = torch.zeros_like(z)
-        if moving.any():  # DDE: its two extra passes run on the moving samples only
+        if moving.any():  # the derivative's own passes run on the moving samples only
             idx = moving.nonzero(as_tuple=True)[0]
             # .to: under bf16 autocast the network's output may be bf16 while z (and so d) is float32
-            d[idx] = self.dudt_dde(net, z[idx], r[idx], t[idx], cond[idx], tangent[idx]).to(d.dtype)
+            d[idx] = self.dudt(net, z[idx], r[idx], t[idx], cond[idx], tangent[idx]).to(d.dtype)
         u, feats = self.u(net, z, r, t, cond, return_features=True)
         return u, (v_hat - h * d).detach(), feats
 

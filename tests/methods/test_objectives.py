@@ -83,15 +83,6 @@ def test_one_step_sample_calls_the_network_nfe_times(tiny_unet):
     assert len(calls) == obj.nfe == 1
 
 
-def _no_grad_jvp_then_forward(obj, net, z, r, t, cond, v_hat):
-    """The two-pass form (TiM's; omp-bench's before issue 16): torch.func.jvp without a graph for du/dt, then a
-    forward with gradients for u."""
-    with torch.no_grad():
-        _, d = torch.func.jvp(lambda z_, t_: obj.u(net, z_, r, t_, cond), (z, t), (v_hat, torch.ones_like(t)))
-    u, feats = obj.u(net, z, r, t, cond, return_features=True)
-    return u, d, feats
-
-
 def test_one_forward_mode_pass_equals_a_no_grad_jvp_plus_a_forward_in_values_and_gradients(tiny_unet):
     """OMP-JVP's one pass (u trained, du/dt detached) against the two-pass form, on both convolution forms, with
     static (r = t) samples in the batch: same u, du/dt, target, features and weight gradients."""
@@ -108,11 +99,14 @@ def test_one_forward_mode_pass_equals_a_no_grad_jvp_plus_a_forward_in_values_and
             net.zero_grad(set_to_none=True)
             if form == "one pass":
                 u, d, feats = obj.u_and_dudt(net, z, r, t, cond, v)
+                d = torch.where((t > r).view(-1, 1, 1), d, 0.0)  # as target() uses it
                 _, tgt, _ = obj.target(net, z, r, t, cond, v)
-            else:
-                u, d, feats = _no_grad_jvp_then_forward(obj, net, z, r, t, cond, v)
-                h = (t - r).view(-1, 1, 1)
-                tgt = v - h * d
+            else:  # the two-pass form (TiM's; omp-bench's before issue 16, and on a compiled UNet)
+                moving = t > r
+                d = torch.zeros_like(z)
+                d[moving] = obj.dudt(net, z[moving], r[moving], t[moving], cond[moving], v[moving])
+                u, feats = obj.u(net, z, r, t, cond, return_features=True)
+                tgt = v - (t - r).view(-1, 1, 1) * d
             assert u.requires_grad and not d.requires_grad
             loss = (u - tgt).square().mean() + sum(f.square().mean() for f in feats)
             loss.backward()
@@ -124,3 +118,13 @@ def test_one_forward_mode_pass_equals_a_no_grad_jvp_plus_a_forward_in_values_and
         for a, b_ in zip(one[3] + one[4], two[3] + two[4]):
             torch.testing.assert_close(a, b_, rtol=1e-5, atol=1e-6)
         assert one[1].abs().max() > 1e-3  # du/dt is not trivially zero
+
+
+def test_a_compiled_unet_takes_the_two_pass_jvp(tiny_unet):
+    """torch.compile'd graphs have no forward-mode rule for dual numbers: OMP-JVP falls back to torch.func.jvp."""
+    obj = MeanFlow(MeanFlowSettings(derivative="jvp"))
+    net = tiny_unet(cond_dim=16)
+    assert obj.one_pass_jvp(net)
+    net.compile()  # marks the module; nothing is compiled until it is called
+    assert not obj.one_pass_jvp(net)
+    assert not MeanFlow(MeanFlowSettings(derivative="dde")).one_pass_jvp(tiny_unet(cond_dim=16))
