@@ -184,7 +184,8 @@ def profile_memory(methods_: str = typer.Option("omp-jvp,omp-dde,mp1", "--method
                    points: str = typer.Option("512,1024", help="Points per cloud."),
                    batch: int = typer.Option(128, min=1, help="Batch size."),
                    profile: str = typer.Option("paper", help="Profile whose network is measured."),
-                   jvp_modes: str = typer.Option("forward,mp1", help="JVP forms for JVP methods: forward, mp1."),
+                   jvp_modes: str = typer.Option("forward,forward-nograd,mp1",
+                                                 help="JVP forms for JVP methods: forward, forward-nograd, mp1."),
                    device: str = typer.Option("auto", help="cuda, cpu, ..."),
                    out: Path = typer.Option(Path("results/bench/memory.json"), help="JSON for `table --memory`.")):
     """Training memory of one step per configuration, each in a fresh subprocess."""
@@ -194,10 +195,12 @@ def profile_memory(methods_: str = typer.Option("omp-jvp,omp-dde,mp1", "--method
 
     tasks.get(task)
     preflight.file_path(out, "--out")
+    from omp_bench.methods.meanflow import JVP_MODES
+
     modes = [m.strip() for m in jvp_modes.split(",") if m.strip()]
     for m in modes:
-        if m not in ("forward", "mp1"):
-            raise UserError(f"unknown jvp mode {m!r}; allowed: forward, mp1")
+        if m not in JVP_MODES:
+            raise UserError(f"unknown jvp mode {m!r}; allowed: {', '.join(JVP_MODES)}")
     chosen, sizes = _methods_arg(methods_), (_ints(horizons), _ints(points))
     dev = envinfo.resolve_device(device)
     from omp_bench.bench import profiling
@@ -311,9 +314,9 @@ def profile_derivatives(task: str = typer.Option("adroit-hammer", help="Task who
                         rounds: int = typer.Option(4, help="Interleaved rounds (one step of each form per round)."),
                         device: str = typer.Option("auto", help="cuda, cpu, ..."),
                         out: Path = typer.Option(Path("results/bench/derivatives.md"), help="Markdown output.")):
-    """What du/dt costs: OMP-JVP (forward JVP), OMP-DDE and MP1 (double-backward JVP) training steps on one
-    network, interleaved, with medians, intervals, each one's paired ratio to OMP-DDE and the OMP-JVP goals
-    (<= 1.15x OMP-DDE, <= 0.9x MP1)."""
+    """What du/dt costs: OMP-JVP (one forward-mode pass; and no-grad JVP + forward), OMP-DDE and MP1
+    (double-backward JVP) training steps on one network, interleaved, with medians, intervals, each one's paired
+    ratio to OMP-DDE and the OMP-JVP goals (<= 1.15x OMP-DDE, <= 0.9x MP1)."""
     from omp_bench.core import stack as envinfo
     from omp_bench.core.store import atomic_write_text
     from omp_bench.envs import tasks
@@ -325,7 +328,8 @@ def profile_derivatives(task: str = typer.Option("adroit-hammer", help="Task who
     dev = envinfo.resolve_device(device)
     from omp_bench.bench import derivatives, interleaved, profiling  # torch: after the checks
     load_before = interleaved.load_average()
-    with console.status(f"{rounds} interleaved rounds of 3 training steps ({profile} network) ..."):
+    steps = len(derivatives.CONFIGURATIONS)
+    with console.status(f"{rounds} interleaved rounds of {steps} training steps ({profile} network) ..."):
         rows, goals = derivatives.compare_derivative_steps(task, profile, batch, points, rounds, dev)
     head = profiling.header(dev, batch=batch)
     head.update(profile=profile, task=task, points=points, rounds=rounds,

@@ -1,8 +1,9 @@
-"""What du/dt costs: one training step of OMP-JVP (forward-mode torch.func.jvp), OMP-DDE (central finite
-difference) and MP1 (the reference code's double-backward JVP), on ONE network, timed in interleaved rounds.
+"""What du/dt costs: one training step of OMP-JVP (one forward-mode pass; and the two-pass no-grad JVP + forward),
+OMP-DDE (central finite difference) and MP1 (the reference code's double-backward JVP), on ONE network, timed in
+interleaved rounds.
 
-The three share the network and the optimiser (only the objective differs), and every round reseeds torch before
-each step, so all three draw the same (t, r) and move the same samples: the comparison is of the derivative alone.
+All share the network and the optimiser (only the objective differs), and every round reseeds torch before
+each step, so all draw the same (t, r) and move the same samples: the comparison is of the derivative alone.
 The step is `omp_bench.run.step.train_step`, the one training uses (via `profiling.training_step`).
 """
 from __future__ import annotations
@@ -21,6 +22,7 @@ from omp_bench.core.config import resolve
 JVP, DDE, MP1 = "omp-jvp (forward JVP)", "omp-dde", "mp1 (double-backward JVP)"
 CONFIGURATIONS = {
     JVP: ("omp-jvp", {"jvp_mode": "forward"}),
+    "omp-jvp (no-grad JVP + forward)": ("omp-jvp", {"jvp_mode": "forward-nograd"}),
     DDE: ("omp-dde", {}),
     MP1: ("mp1", {"jvp_mode": "mp1"}),
 }

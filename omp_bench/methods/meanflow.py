@@ -7,7 +7,7 @@ jvp`) or by a central finite difference (`derivative: dde`, OMP-DDE). One-step s
 """
 from __future__ import annotations
 
-from typing import Annotated, Literal
+from typing import Annotated, Literal, get_args
 
 import torch
 from torch.autograd import forward_ad
@@ -17,6 +17,10 @@ from pydantic.dataclasses import dataclass
 from omp_bench.methods.losses import adaptive_l2, directional_alignment, dispersive
 from omp_bench.core.validation import Count, NonNegative, Positive, Probability, Real
 from omp_bench.methods.objective import Objective
+
+
+JvpMode = Literal["forward", "forward-nograd", "mp1"]
+JVP_MODES = get_args(JvpMode)
 
 
 @dataclass
@@ -30,9 +34,10 @@ class MeanFlowSettings:
     guidance_w: Real = 2.0
     # du/dt
     derivative: Literal["jvp", "dde"] = "jvp"
-    # forward: one forward-mode pass gives u (trained) and du/dt (detached) | mp1: MP1's code, the double-backward
-    # torch.autograd.functional.jvp with create_graph
-    jvp_mode: Literal["forward", "mp1"] = "forward"
+    # forward: one forward-mode pass gives u (trained) and du/dt (detached) | forward-nograd: a no-grad
+    # torch.func.jvp, then a forward with gradients (TiM's; slower, no tangent graph: less memory) | mp1: MP1's
+    # code, the double-backward torch.autograd.functional.jvp with create_graph. All three: the same values
+    jvp_mode: JvpMode = "forward"
     epsilon: Annotated[Real, Field(gt=0, le=0.5)] = 0.005  # DDE step
     dde_tangent: Literal["v_hat", "v"] = "v_hat"  # the direction DDE moves z along: v_hat (the JVP tangent) or v
     # loss
@@ -87,8 +92,8 @@ class MeanFlow(Objective):
 
     def dudt(self, net, z, r, t, cond, tangent):
         """du/dt along (dz, dr, dt) = (tangent, 0, 1) without a graph (it enters a detached target), in its own
-        passes: by a no-grad torch.func.jvp (OMP-JVP on a compiled UNet, see `one_pass_jvp`) or by a central
-        difference of step epsilon, clamped to [0, 1] (OMP-DDE)."""
+        passes: by a no-grad torch.func.jvp (jvp_mode forward-nograd, and forward on a compiled UNet, see
+        `one_pass_jvp`) or by a central difference of step epsilon, clamped to [0, 1] (OMP-DDE)."""
         cond = cond.detach()
         if self.settings.derivative == "jvp":
             def fn(z_, t_):
@@ -108,7 +113,8 @@ class MeanFlow(Objective):
         """OMP-JVP's u and du/dt from one forward-mode pass: yes, except on a torch.compile'd UNet, whose compiled
         graphs have no forward-mode rule for dual numbers (NotImplementedError) while torch.func.jvp traces through
         them; there the two-pass form (no-grad JVP, then a forward with gradients) runs, same values."""
-        return self.settings.derivative == "jvp" and getattr(net, "_compiled_call_impl", None) is None
+        return (self.settings.derivative == "jvp" and self.settings.jvp_mode == "forward"
+                and getattr(net, "_compiled_call_impl", None) is None)
 
     def target(self, net, z, r, t, cond, v):
         """The detached regression target u_tgt = v_hat - (t - r) du/dt, plus u itself (with gradient) and the

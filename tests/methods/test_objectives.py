@@ -128,3 +128,26 @@ def test_a_compiled_unet_takes_the_two_pass_jvp(tiny_unet):
     net.compile()  # marks the module; nothing is compiled until it is called
     assert not obj.one_pass_jvp(net)
     assert not MeanFlow(MeanFlowSettings(derivative="dde")).one_pass_jvp(tiny_unet(cond_dim=16))
+    assert not MeanFlow(MeanFlowSettings(jvp_mode="forward-nograd")).one_pass_jvp(tiny_unet(cond_dim=16))
+
+
+def test_every_jvp_mode_gives_the_same_target_and_u(tiny_unet):
+    """forward (one pass), forward-nograd (TiM's two passes) and mp1 (double backward): one quantity, three costs."""
+    from omp_bench.methods.meanflow import JVP_MODES
+
+    net = tiny_unet(cond_dim=16, down_dims=(16, 32, 64), conv_impl="unfold")
+    torch.manual_seed(5)
+    b = 8
+    z, v, cond = torch.randn(b, 4, 4), torch.randn(b, 4, 4), torch.randn(b, 16)
+    t = torch.rand(b) * 0.8 + 0.1
+    r = torch.where(torch.arange(b) < 3, t, t * 0.5)
+    out = {}
+    for mode in JVP_MODES:
+        u, tgt, feats = MeanFlow(MeanFlowSettings(jvp_mode=mode, guidance_w=1.0)).target(net, z, r, t, cond, v)
+        out[mode] = (u.detach(), tgt, [f.detach() for f in feats])
+    assert set(out) == {"forward", "forward-nograd", "mp1"}
+    for mode in ("forward-nograd", "mp1"):
+        torch.testing.assert_close(out[mode][0], out["forward"][0], rtol=1e-5, atol=1e-6)
+        torch.testing.assert_close(out[mode][1], out["forward"][1], rtol=1e-4, atol=1e-5)
+        for a, b_ in zip(out[mode][2], out["forward"][2]):
+            torch.testing.assert_close(a, b_, rtol=1e-5, atol=1e-6)
