@@ -33,14 +33,17 @@ demo: install
 	  --set train.epochs=25 --experiment demo
 	$(BIN)/omp-bench table --experiment demo --per-task --score last
 
-# Both profilers, the train-step and du/dt comparisons on small settings -> results/bench/*.md
+# Both profilers, the train-step and du/dt comparisons (du/dt also on the paper network, where its goals are
+# set: about 2 minutes) -> results/bench/*.md
 bench: install
 	$(BIN)/omp-bench bench memory --methods omp-jvp,omp-dde,mp1 --task adroit-hammer --horizons 4,16 \
 	  --points 512,1024 --batch 16 --profile quick --out results/bench/memory.json
 	$(BIN)/omp-bench bench latency --methods all --profile quick --calls 30 --out results/bench/latency.json
 	$(BIN)/omp-bench bench train-step --profiles quick --batch 64 --points 256 --out results/bench/train_step.md
-	$(BIN)/omp-bench bench derivatives --profile quick --batch 16 --points 512 --rounds 10 \
+	$(BIN)/omp-bench bench derivatives --profile paper --batch 16 --points 512 --rounds 6 \
 	  --out results/bench/derivatives.md
+	$(BIN)/omp-bench bench derivatives --profile quick --batch 16 --points 512 --rounds 10 \
+	  --out results/bench/derivatives_quick.md
 	$(BIN)/omp-bench bench eval-workers --profile quick --workers 2 --episodes 4 --rounds 3 \
 	  --out results/bench/eval_workers.md
 

@@ -80,7 +80,8 @@ def compare_derivative_steps(task: str, profile: str, batch: int, points: int, r
 def markdown(head: dict, rows: list[interleaved.InterleavedTiming], goals: list[RatioGoal]) -> str:
     """The timing table, then one line per goal: its paired ratio with the interval, and whether it is met."""
     table = profiling_markdown(head, [asdict(r) for r in rows], interleaved.COLUMNS)
-    lines = ["", "| goal | clock | paired ratio | 95% interval | at most | met |", "|---|---|---|---|---|---|"]
+    lines = ["", "Goals (issue 16; set for the paper network on CPU):", "",
+             "| goal | clock | paired ratio | 95% interval | at most | met |", "|---|---|---|---|---|---|"]
     lines += [f"| {g.name} / {g.reference} | {g.clock} | {g.ratio:.2f} | [{g.low:.2f}, {g.high:.2f}] | "
               f"{g.at_most:.2f} | {'yes' if g.met else 'no'} |" for g in goals]
     return table + "\n".join(lines) + "\n"
