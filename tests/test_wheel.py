@@ -106,23 +106,6 @@ def _norm(name: str) -> str:
     return name.lower().replace("_", "-").replace(".", "-")
 
 
-def _closure(requirements: list[str]) -> set[str]:
-    """The installed distributions these requirements pull in, transitively (markers of extras left out)."""
-    seen: set[str] = set()
-    todo = [Requirement(r) for r in requirements]
-    while todo:
-        req = todo.pop()
-        name = _norm(req.name)
-        if name in seen or (req.marker and not req.marker.evaluate({"extra": ""})):
-            continue
-        seen.add(name)
-        try:
-            todo += [Requirement(r) for r in importlib.metadata.requires(req.name) or []]
-        except importlib.metadata.PackageNotFoundError:
-            pass  # declared but not installed here: it still counts as declared
-    return seen
-
-
 def test_every_code_package_and_data_folder_is_in_the_wheel_configuration():
     """pyproject lists packages by hand (discovery cannot see the mapped folders): a new subpackage missing from
     the list would be missing from the wheel."""
@@ -144,15 +127,17 @@ def test_every_code_package_and_data_folder_is_in_the_wheel_configuration():
             assert tool["package-data"][package], package
 
 
-def test_every_third_party_import_is_a_declared_dependency_or_one_of_theirs():
+def test_every_third_party_import_is_a_declared_dependency():
     """A wheel installed with pip gets only what pyproject declares (the other tests borrow this environment's
-    packages, so they would not notice a missing one)."""
+    packages, so they would not notice a missing one). Declared itself, in the dependencies or an extra: one that
+    only arrives through another package (numcodecs through zarr, seaborn through rliable) goes when that
+    package's own requirements change."""
     project = _project()["project"]
-    declared = [*project["dependencies"], *(r for extra in project["optional-dependencies"].values() for r in extra)]
-    reachable = _closure(declared)
+    declared = {_norm(Requirement(r).name) for r in [*project["dependencies"], *(
+        r for extra in project["optional-dependencies"].values() for r in extra)]}
     distributions = importlib.metadata.packages_distributions()
     missing = {module: where for module, where in _third_party_imports().items()
-               if not {_norm(d) for d in distributions.get(module, [module])} & reachable}
+               if not {_norm(d) for d in distributions.get(module, [module])} & declared}
     assert not missing, f"imported but not declared in pyproject (module: a file importing it): {missing}"
 
 
