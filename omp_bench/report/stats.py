@@ -208,8 +208,11 @@ def _interval(point: float, low: float, high: float) -> str:
     return f"{_pct(point)} [{_pct(low)}, {_pct(high)}]"
 
 
-def render(aggs: list[Aggregate], imps: list[Improvement], fmt: str, score: str, reps: int, seed: int) -> str:
-    """The --stats section: aggregates, then pairwise P(X > Y), then what each aggregate covers."""
+def render(aggs: list[Aggregate], imps: list[Improvement], fmt: str, score: str, reps: int, seed: int,
+           provenance: str = "") -> str:
+    """The --stats section: aggregates, then pairwise P(X > Y), then what each aggregate covers. `provenance`: how
+    the runs' numbers were obtained (tables.provenance_line, as every table says it): in the caption, and in CSV
+    a column of every row."""
     agg_head = ["Method", "Group", "Runs", "Tasks", "Seeds"] + list(METRICS)
     agg_rows = [[a.method, a.group, str(a.block.runs), f"{len(a.block.tasks)}/{a.tasks_expected}",
                  ",".join(map(str, a.block.seeds))]
@@ -221,32 +224,32 @@ def render(aggs: list[Aggregate], imps: list[Improvement], fmt: str, score: str,
            f"seed {seed}] with rliable; success in percent; optimality gap: 100 minus the mean of scores clipped "
            "at 100 (lower is better). Runs: runs x tasks behind each aggregate; Tasks: covered/expected.")
     left = sorted({f"{a.method}: {', '.join(a.block.left_out)}" for a in aggs if a.block.left_out})
-    notes = [how] + ([f"Left out (not in the largest complete tasks x seeds block): {'; '.join(left)}."]
+    notes = [how] + ([provenance] if provenance else []) + ([f"Left out (not in the largest complete tasks x seeds block): {'; '.join(left)}."]
                      if left else [])
     imp_note = ("P(X > Y): probability that a run of X scores above a run of Y on the same task (ties count "
                 "one half), averaged over the tasks both methods cover; [95% interval].")
     if fmt == "csv":
-        return _csv(aggs, imps)
+        return _csv(aggs, imps, provenance)
     return (table_text(agg_head, agg_rows, fmt, caption=" ".join(notes)) + "\n"
             + table_text(imp_head, imp_rows, fmt, caption=imp_note))
 
 
-def _csv(aggs: list[Aggregate], imps: list[Improvement]) -> str:
+def _csv(aggs: list[Aggregate], imps: list[Improvement], provenance: str = "") -> str:
     import csv
     import io
 
     buf = io.StringIO()
     w = csv.writer(buf)
     w.writerow(["kind", "method", "group", "other", "metric", "value", "low", "high", "runs", "tasks", "seeds",
-                "left_out"])
+                "left_out", "provenance"])
     for a in aggs:
         for m in METRICS:
             w.writerow(["aggregate", a.method, a.group, "", m, f"{a.point[m]:.4f}", f"{a.low[m]:.4f}",
                         f"{a.high[m]:.4f}", a.block.runs, " ".join(a.block.tasks),
-                        " ".join(map(str, a.block.seeds)), "; ".join(a.block.left_out)])
+                        " ".join(map(str, a.block.seeds)), "; ".join(a.block.left_out), provenance])
     for i in imps:
         w.writerow(["improvement", i.x, SUITE, i.y, "P(X > Y)", f"{i.point:.4f}", f"{i.low:.4f}", f"{i.high:.4f}",
-                    f"{i.runs_x}/{i.runs_y}", " ".join(i.tasks), "", ""])
+                    f"{i.runs_x}/{i.runs_y}", " ".join(i.tasks), "", "", provenance])
     return buf.getvalue()
 
 
@@ -259,7 +262,8 @@ def report(runs: list[RunScore], fmt: str = "markdown", score: str = "top5", rep
 
     if not any(r.score is not None for r in runs):
         raise UserError(f"no run has a {score!r} score yet; nothing to aggregate")
-    text = render(aggregates(runs, reps, seed), improvements(runs, reps, seed), fmt, score, reps, seed)
+    text = render(aggregates(runs, reps, seed), improvements(runs, reps, seed), fmt, score, reps, seed,
+                  tables.provenance_line(runs))
     unfinished = [f"{method_label(r.method, r.variant)} {r.task} seed {r.seed}" for r in runs
                   if r.score is not None and rundir.read_status(r.path).get("state") != "done"]
     if unfinished and fmt != "csv":  # their score so far is in the aggregates: say so

@@ -63,6 +63,7 @@ class RunScore:
     successes: float = 0.0  # the episodes behind the score (pooled over the evaluations it averages)
     episodes: int = 0
     seed_protocol: str = "fixed"  # fresh | fixed | mixed: how its evaluations drew their episode seeds
+    episodes_per_evaluation: tuple[int, ...] = ()  # the episode counts its logged evaluations ran
 
 
 def seed_protocol_of(evals: list[dict]) -> str:
@@ -84,7 +85,8 @@ def collect(results: Path, experiment: str | None = None, score: str = "top5") -
             evals = rundir.evaluations(run_dir)
             value, successes, episodes = scoring.score_with_episodes(run_dir, evals, score)
             runs.append(RunScore(key.method, key.variant, key.task, key.seed, value, len(evals), run_dir, successes,
-                                 episodes, seed_protocol_of(evals)))
+                                 episodes, seed_protocol_of(evals),
+                                 tuple(sorted({int(e["episodes"]) for e in evals if e.get("episodes")}))))
     return runs
 
 
@@ -406,14 +408,35 @@ def caption_for(kind: str, runs: list[RunScore], score: str, rows: list[Row], wi
         parts.append("(k/n tasks): the cell covers only k of its n tasks.")
     if any(c.missing_seeds for r in rows for c in r.cells.values()):
         parts.append("†: some tasks lack seeds.")
-    parts.append(mark_protocols(rows))
-    env = _environment_line(runs)
-    if env:
-        parts.append(env)
+    provenance = provenance_line(runs, mark_protocols(rows))
+    if provenance:
+        parts.append(provenance)
     if with_paper:
         parts.append("[paper x, d]: the published value and measured minus published.")
         parts += [f"Flag: {f}." for f in flagged_averages(rows)]
     return " ".join(parts)
+
+
+def provenance_line(runs: list[RunScore], protocol: str | None = None) -> str:
+    """How a set of runs' numbers were obtained, the sentences every results table's caption carries (the method
+    tables, the grids, per task, `--stats`): the evaluation-seed protocol (eval.fresh_seeds), the episodes, and
+    the stack each run recorded in its environment.json (device, versions, float32 precision). `protocol`: the
+    seed sentence of a table that marks its cells' own protocols (mark_protocols) instead of runs_protocol_line."""
+    seeds = runs_protocol_line(runs) if protocol is None else protocol
+    return " ".join(p for p in (seeds, _episodes_line(runs), _environment_line(runs)) if p)
+
+
+def _span(values: set[int]) -> str:
+    return f"{min(values)}" if len(values) == 1 else f"{min(values)}-{max(values)}"
+
+
+def _episodes_line(runs: list[RunScore]) -> str:
+    """Episodes per logged evaluation and behind each run's score (pooled over the evaluations it averages)."""
+    per_eval = {n for r in runs for n in r.episodes_per_evaluation}
+    pooled = {r.episodes for r in runs if r.score is not None and r.episodes}
+    parts = ([f"{_span(per_eval)} per evaluation"] if per_eval else []) + (
+        [f"{_span(pooled)} behind each run's score"] if pooled else [])
+    return f"Episodes: {', '.join(parts)}." if parts else ""
 
 
 def _environment_line(runs: list[RunScore]) -> str:
@@ -490,7 +513,7 @@ def per_task_table(results: Path, score: str = "top5", experiment: str | None = 
     caption = (f"Per-task success (%), `{score}` score: mean ± std over n seeds; a one-seed cell: the score "
                "[Wilson 95% interval] over the episodes behind it (pooled over the evaluations the score averages, "
                "which the selection of top-k and last-k makes dependent, so for them the interval is indicative). "
-               + " ".join(p for p in (runs_protocol_line(runs), _environment_line(runs)) if p))
+               + provenance_line(runs))
     return table_text(["Task"] + heads, rows, fmt, caption)
 
 

@@ -174,6 +174,33 @@ def test_table_stats_in_all_three_formats(results):
                                                                                        ("MP1", "OMP-DDE")}
 
 
+def test_stats_section_says_how_the_numbers_were_obtained_as_the_tables_do(results):
+    """Seed protocol, episodes, device, versions and float32 precision: the tables' own sentence (one function),
+    in the --stats caption in Markdown and LaTeX and as a column of every CSV row."""
+    from omp_bench.report.render import latex_escape
+
+    for run in (results / "exp").glob("*/*/seed*"):
+        (run / "environment.json").write_text(json.dumps({
+            "device_name": "NVIDIA H100", "versions": {"torch": "2.13.0", "mujoco": "3.3.0", "metaworld": "3.1.1",
+                                                       "gymnasium-robotics": "1.4.0"},
+            "precision": {"matmul": "ieee", "conv": "tf32"}}))
+    runs = tables.collect(results, "exp", "last")
+    line = tables.provenance_line(runs)
+    assert line.startswith("Evaluation seeds: the same seeds at every evaluation (eval.fresh_seeds false).")
+    assert "Episodes: 10 per evaluation, 10 behind each run's score." in line
+    assert "Stack: NVIDIA H100; torch 2.13.0, mujoco 3.3.0" in line and "float32 matmul ieee, conv tf32" in line
+    assert line in tables.make_table(results, "main", "markdown", False, "last", "exp")
+    assert line in tables.per_task_table(results, "last", "exp")
+    md = stats.report(runs, "markdown", "last", 100, 0)
+    assert md.split("| X | Y |")[0].count(line) == 1  # in the aggregates' caption
+    assert latex_escape(line) in stats.report(runs, "latex", "last", 100, 0)
+    rows = list(csv.DictReader(io.StringIO(stats.report(runs, "csv", "last", 100, 0))))
+    assert rows and {r["provenance"] for r in rows} == {line}
+    cli = CliRunner().invoke(app, ["table", "--results", str(results), "--experiment", "exp", "--score", "last",
+                                   "--stats", "--reps", "100"])
+    assert cli.exit_code == 0 and cli.output.split("| Method | Group |")[1].count(line) == 1, cli.output
+
+
 def test_table_stats_refuses_bad_options(results):
     runner = CliRunner()
     r = runner.invoke(app, ["table", "--results", str(results), "--stats", "--reps", "10"])
