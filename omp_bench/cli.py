@@ -435,6 +435,9 @@ def table(results: Path = typer.Option(Path("results/runs"), help="Results folde
         text = tables.grid_table(results, grid, fmt, score, experiment)
     else:
         text = tables.make_table(results, chosen[0] if chosen else "main", fmt, paper, score, experiment)
+        note = tables.no_runs_note(results, paper)  # --paper in a fresh clone: the published numbers alone
+        if note and fmt == "csv":  # CSV carries no caption, so the note goes to stderr
+            Console(stderr=True).print(note, highlight=False, soft_wrap=True)
     if out:
         atomic_write_text(out, text)
     print(text)

@@ -78,6 +78,9 @@ CASES = [
     (["table", "--out", "adir"], "--out adir is a folder"),
     (["table", "--ablation", "--epsilon"], "choose at most one of"),
     (["table", "--results", "afile"], "results folder afile is a file"),
+    (["table", "--results", "nope"], "missing results folder: nope"),  # without --paper there is nothing to show
+    (["table", "--paper", "--results", "afile"], "results folder afile is a file"),
+    (["table", "--paper", "--stats", "--results", "nope"], "missing results folder: nope"),  # stats need runs
     # plot
     (["plot", "bars"], "unknown plot 'bars'; allowed: curves, speed-success, velocity"),
     (["plot", "curves", "--out", "afile"], "--out afile is a file"),
@@ -152,3 +155,20 @@ def assert_refused(result: subprocess.CompletedProcess, needle: str, before: dic
 def test_bad_input_is_a_short_error_with_exit_code_2_and_nothing_written(workdir, args, needle):
     before = snapshot(workdir)
     assert_refused(omp_bench(args, workdir), needle, before, snapshot(workdir))
+
+
+@pytest.mark.parametrize("fmt", ["markdown", "csv"])
+def test_table_paper_without_results_prints_the_published_numbers_alone(workdir, fmt):
+    """A fresh clone has no results folder: `table --paper` is not refused; it prints the paper's numbers and one
+    line naming the folder it found no runs in (in the caption; CSV has none, so on stderr)."""
+    before = snapshot(workdir)
+    result = omp_bench(["table", "--paper", "--results", "nope", "--format", fmt], workdir)
+    assert result.returncode == 0 and "Traceback" not in result.stdout + result.stderr, result.stderr
+    note = "No runs of ours found (no results folder nope): the paper's published numbers alone."
+    if fmt == "markdown":
+        assert "| OMP-DDE | 1 | - [paper 100±0] |" in result.stdout and note in result.stdout
+    else:
+        rows = {r["method"]: r for r in __import__("csv").DictReader(__import__("io").StringIO(result.stdout))}
+        assert rows["omp-dde"]["mw_easy_paper_mean"] == "89" and rows["omp-dde"]["mw_easy_mean"] == ""
+        assert result.stderr.strip() == note
+    assert snapshot(workdir) == before

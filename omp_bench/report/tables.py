@@ -374,12 +374,17 @@ def render(rows: list[Row], columns: list[Column], fmt: str, with_paper: bool, c
 
         buf = io.StringIO()
         w = csv.writer(buf)
-        w.writerow(["method", "variant", "nfe"] + [f"{k}_{s}" for k in keys for s in ("mean", "std", "tasks")])
+        paper_heads = [f"{k}_paper_{s}" for k in keys for s in ("mean", "std")] if with_paper else []
+        w.writerow(["method", "variant", "nfe"] + [f"{k}_{s}" for k in keys for s in ("mean", "std", "tasks")]
+                   + paper_heads)
         for r in rows:  # a one-seed cell has no std: left empty, not 0
             w.writerow([r.method, r.variant, r.nfe] + [x for k in keys for x in (
                 "" if r.cells[k].mean is None else f"{r.cells[k].mean:.2f}",
                 "" if r.cells[k].std is None or r.cells[k].max_seeds == 1 else f"{r.cells[k].std:.2f}",
-                f"{r.cells[k].tasks_present}/{r.cells[k].tasks_expected}")])
+                f"{r.cells[k].tasks_present}/{r.cells[k].tasks_expected}")]
+                + ([("" if v is None else f"{v:g}") for k in keys for v in (r.cells[k].paper_mean,
+                                                                          r.cells[k].paper_std)]
+                   if with_paper else []))
         return buf.getvalue()
     if fmt == "latex":
         adroit = [c for c in columns if not c.key.startswith("mw_")]
@@ -397,12 +402,15 @@ def render(rows: list[Row], columns: list[Column], fmt: str, with_paper: bool, c
     raise UserError(f"unknown format {fmt!r}; allowed: markdown, latex, csv")
 
 
-def caption_for(kind: str, runs: list[RunScore], score: str, rows: list[Row], with_paper: bool) -> str:
-    """The caption; it also marks the cells' seed protocols when they differ (so call it before rendering)."""
+def caption_for(kind: str, runs: list[RunScore], score: str, rows: list[Row], with_paper: bool,
+                note: str = "") -> str:
+    """The caption; it also marks the cells' seed protocols when they differ (so call it before rendering).
+    `note`: said after the first sentence (no_runs_note, when the table holds the paper's numbers alone)."""
     seeds = sorted({r.seed for r in runs})
     n_tasks = len({r.task for r in runs})
-    parts = [f"Success rate (%), {kind} table: mean ± std over seeds {seeds or '-'} of each run's `{score}` score "
-             f"from its evaluation log; {len(runs)} runs over {n_tasks} tasks."]
+    parts = [f"Success rate (%), {kind} table: mean ± std over seeds {seeds} of each run's `{score}` score "
+             f"from its evaluation log; {len(runs)} runs over {n_tasks} tasks." if runs
+             else f"Success rate (%), {kind} table."] + ([note] if note else [])
     if any(r.cells[k].tasks_present < r.cells[k].tasks_expected for r in rows for k in r.cells
            if r.cells[k].mean is not None):
         parts.append("(k/n tasks): the cell covers only k of its n tasks.")
@@ -459,11 +467,20 @@ def _environment_line(runs: list[RunScore]) -> str:
     return ("Stack: " + " | ".join(sorted(stacks)) + ".") if stacks else ""
 
 
+def no_runs_note(results: Path, with_paper: bool) -> str:
+    """With the paper's numbers, a results folder that does not exist (a fresh clone) is no error: the table
+    holds the paper's numbers alone, and this note says so ("": read the folder, which must then exist)."""
+    if not with_paper or Path(results).exists():
+        return ""
+    return f"No runs of ours found (no results folder {results}): the paper's published numbers alone."
+
+
 def make_table(results: Path, kind: str = "main", fmt: str = "markdown", with_paper: bool = False,
                score: str = "top5", experiment: str | None = None, seeds=None) -> str:
-    runs = collect(results, experiment, score)
+    note = no_runs_note(results, with_paper)
+    runs = [] if note else collect(results, experiment, score)
     rows, columns = build_rows(kind, runs, with_paper, seeds)
-    return render(rows, columns, fmt, with_paper, caption_for(kind, runs, score, rows, with_paper))
+    return render(rows, columns, fmt, with_paper, caption_for(kind, runs, score, rows, with_paper, note))
 
 
 def grid_table(results: Path, grid: str, fmt: str = "markdown", score: str = "top5",
