@@ -34,7 +34,11 @@ def effective(device: str) -> dict[str, str]:
 
 
 def describe(record: dict | None) -> str:
-    """One line for a table's caption from an environment.json `precision` record."""
+    """One line for a table's caption from an environment.json `precision` record: the float32 precision, and bf16
+    autocast when the run trained under it (train.amp; recorded since 2026-12-15, older records have no key)."""
     if not record:
         return "precision not recorded"
-    return f"matmul {record.get('matmul')}, conv {record.get('conv')}"
+    fp32 = f"float32 matmul {record.get('matmul')}, conv {record.get('conv')}"
+    if record.get("autocast"):
+        return f"{record['autocast']} autocast of the forward passes (weights and optimiser {fp32})"
+    return fp32

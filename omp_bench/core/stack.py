@@ -26,14 +26,15 @@ def device_name(device: str) -> str:
     return f"cpu ({platform.processor() or platform.machine()}, {__import__('os').cpu_count()} cores)"
 
 
-def stack(device: str) -> dict:
+def stack(device: str, autocast: str | None = None) -> dict:
+    """`autocast`: the dtype a run's forward passes are autocast to (train.amp: "bf16"), None when they are not."""
     import torch
 
     from omp_bench.core.precision import effective
 
     return {"versions": versions(), "device": str(device), "device_name": device_name(device),
             "torch_threads": torch.get_num_threads(), "platform": platform.platform(),
-            "precision": effective(device)}
+            "precision": {**effective(device), "autocast": autocast}}
 
 
 def resolve_device(requested: str) -> str:

@@ -428,7 +428,7 @@ def caption_for(kind: str, runs: list[RunScore], score: str, rows: list[Row], wi
 def provenance_line(runs: list[RunScore], protocol: str | None = None) -> str:
     """How a set of runs' numbers were obtained, the sentences every results table's caption carries (the method
     tables, the grids, per task, `--stats`): the evaluation-seed protocol (eval.fresh_seeds), the episodes, and
-    the stack each run recorded in its environment.json (device, versions, float32 precision). `protocol`: the
+    the stack each run recorded in its environment.json (device, versions, float32 precision, bf16 autocast). `protocol`: the
     seed sentence of a table that marks its cells' own protocols (mark_protocols) instead of runs_protocol_line."""
     seeds = runs_protocol_line(runs) if protocol is None else protocol
     return " ".join(p for p in (seeds, _episodes_line(runs), _environment_line(runs)) if p)
@@ -463,7 +463,7 @@ def _environment_line(runs: list[RunScore]) -> str:
             v = e.get("versions", {})
             stacks.add(f"{e.get('device_name', e.get('device'))}; torch {v.get('torch')}, mujoco {v.get('mujoco')}, "
                        f"metaworld {v.get('metaworld')}, gymnasium-robotics {v.get('gymnasium-robotics')}; "
-                       f"float32 {describe(e.get('precision'))}")
+                       f"{describe(e.get('precision'))}")
     return ("Stack: " + " | ".join(sorted(stacks)) + ".") if stacks else ""
 
 

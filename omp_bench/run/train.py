@@ -85,7 +85,8 @@ def failure_message(exc: BaseException, run_dir: Path) -> str:
 def _train(cfg: RunConfig, run_dir: Path, device: str, show_progress: bool, on_event) -> dict:
     torch.set_num_threads(cfg.train.threads)
     precision.apply_tf32(cfg.train.tf32)  # before anything runs on the device; recorded in environment.json
-    store.atomic_write_json(rundir.environment_file(run_dir), envinfo.stack(device))
+    store.atomic_write_json(rundir.environment_file(run_dir),
+                            envinfo.stack(device, autocast="bf16" if cfg.train.amp else None))
     rundir.write_status(run_dir, state="running", config_hash=cfg.config_hash(), error=None)
     say = on_event or (lambda **kw: None)
 

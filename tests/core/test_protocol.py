@@ -152,7 +152,19 @@ def test_tf32_setting_sets_torchs_flags_and_the_record_says_what_ran(restore_tf3
     assert (torch.backends.cuda.matmul.fp32_precision, torch.backends.cudnn.conv.fp32_precision) == ("ieee", "ieee")
     record = stack.stack("cuda")["precision"]
     assert (record["matmul"], record["conv"], record["cudnn_conv_fp32_precision"]) == ("ieee", "ieee", "ieee")
-    assert precision.describe(record) == "matmul ieee, conv ieee"
+    assert precision.describe(record) == "float32 matmul ieee, conv ieee"
+    assert record["autocast"] is None
+
+
+def test_a_run_trained_under_bf16_autocast_says_so_in_its_record_and_caption():
+    """train.amp reaches environment.json and the caption: a bf16 run must not be captioned as float32."""
+    from omp_bench.core import stack
+
+    record = stack.stack("cpu", autocast="bf16")["precision"]
+    assert precision.describe(record) == ("bf16 autocast of the forward passes (weights and optimiser float32 "
+                                          "matmul ieee, conv ieee)")
+    old_record = {k: v for k, v in record.items() if k != "autocast"}  # written before the key existed
+    assert precision.describe(old_record) == "float32 matmul ieee, conv ieee"
 
 
 # -- 6. DP3's legacy DDIM step ----------------------------------------------------------------------------------
