@@ -101,6 +101,11 @@ class TrainConfig:
     epochs: Count = 1000  # Meta-World
     epochs_adroit: Count = 3000
     steps_per_epoch: Count | None = None  # None: one pass over the dataset (the references' epoch)
+    # the partial last batch of a pass (N not a multiple of batch_size): false = kept, ceil(N / batch) steps an
+    # epoch, as DP3's, FlowPolicy's and MP1's DataLoader (no drop_last: torch's false) and their schedules count;
+    # true = dropped, floor(N / batch) steps (omp-bench before the setting; the `quick` profile). No effect with
+    # steps_per_epoch set (full batches drawn with replacement)
+    drop_last: Flag = False
     batch_size: Count = 128
     lr: Positive = 1e-4
     betas: Annotated[list[Annotated[Real, Field(ge=0, lt=1)]], Field(min_length=2, max_length=2)] = \
@@ -210,10 +215,30 @@ class RunConfig:
 # same AdamW and EMA update, equal to float rounding (tests/run/test_step.py).
 NOT_HASHED = {"train": ("keep_top_k", "optimizer_impl"), "eval": ("video_episodes", "workers")}
 
+# Hashed settings added after run folders were written: (section, key) -> the value every earlier folder ran with.
+# That value is left out of the hash, so an earlier folder keeps its recorded hash, and rundir.read_config_dict
+# fills it into a config.yaml that lacks the key: the folder reads back, and resumes, as what it was.
+SINCE_ADDED = {("train", "drop_last"): True}
+
+
+def _unmeasured(config_dict: dict) -> dict[str, set]:
+    """section -> the keys left out of the hash: NOT_HASHED, a SINCE_ADDED setting at its earlier value, and
+    train.drop_last where steps_per_epoch is set (no pass, so no last batch)."""
+    out = {section: set(keys) for section, keys in NOT_HASHED.items()}
+    for (section, key), earlier in SINCE_ADDED.items():
+        values = config_dict.get(section)
+        if isinstance(values, dict) and values.get(key, earlier) == earlier:
+            out.setdefault(section, set()).add(key)
+    train = config_dict.get("train")
+    if isinstance(train, dict) and train.get("steps_per_epoch") is not None:
+        out.setdefault("train", set()).add("drop_last")
+    return out
+
 
 def hash_of(config_dict: dict) -> str:
     """RunConfig.config_hash of a config's to_dict() (a sweep hashes hundreds of dicts without rebuilding them)."""
-    config_dict = {k: ({kk: vv for kk, vv in v.items() if kk not in NOT_HASHED[k]} if k in NOT_HASHED
+    left_out = _unmeasured(config_dict)
+    config_dict = {k: ({kk: vv for kk, vv in v.items() if kk not in left_out[k]} if k in left_out
                        and isinstance(v, dict) else v) for k, v in config_dict.items()}
     blob = json.dumps(config_dict, sort_keys=True, default=str).encode()
     return hashlib.sha256(blob).hexdigest()[:16]

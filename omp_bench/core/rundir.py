@@ -214,7 +214,7 @@ def read_config_dict(run_dir: Path) -> dict:
     data = store.load_yaml_safe(path)
     if not isinstance(data.get("config"), dict):
         raise UserError(f"corrupt {path}: no 'config' mapping")
-    return _renamed_settings(data["config"])
+    return _added_settings(_renamed_settings(data["config"]))
 
 
 # Settings renamed since a run folder may have been written: (section, old name) -> new name. The value keeps
@@ -228,6 +228,19 @@ def _renamed_settings(cfg: dict) -> dict:
         values = cfg.get(section)
         if isinstance(values, dict) and old in values and new not in values:
             cfg = {**cfg, section: {(new if k == old else k): v for k, v in values.items()}}
+    return cfg
+
+
+def _added_settings(cfg: dict) -> dict:
+    """A setting added since the folder was written gets the value the folder ran with (config.SINCE_ADDED: e.g.
+    train.drop_last true, every epoch having dropped its partial last batch), never the new default: the folder
+    then reads back, hashes and resumes as what it was."""
+    from omp_bench.core.config import SINCE_ADDED
+
+    for (section, key), earlier in SINCE_ADDED.items():
+        values = cfg.get(section)
+        if isinstance(values, dict) and key not in values:
+            cfg = {**cfg, section: {**values, key: earlier}}
     return cfg
 
 

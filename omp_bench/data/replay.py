@@ -123,14 +123,21 @@ class SequenceDataset:
             out = _map(out, lambda t: t.pin_memory().to(self.device, non_blocking=True))
         return out
 
-    def epoch(self, batch_size: int, generator: torch.Generator, steps: int | None = None):
-        """Batches of one epoch: a full shuffled pass (dropping the last partial batch, as DP3's loader keeps it
-        only when it is the sole batch), or `steps` batches when given."""
+    def batches_per_epoch(self, batch_size: int, drop_last: bool) -> int:
+        """Steps of one full pass (train.drop_last): ceil(N / batch) when the partial last batch is kept, as the
+        references' DataLoader does (drop_last false); floor(N / batch) when it is dropped (omp-bench before the
+        setting). A dataset smaller than one batch is one batch either way. Training's step count, its
+        learning-rate schedule and `epoch` all take the count from here."""
+        n = len(self)
+        return max(1, n // batch_size if drop_last else -(-n // batch_size))
+
+    def epoch(self, batch_size: int, generator: torch.Generator, steps: int | None = None, *, drop_last: bool):
+        """Batches of one epoch: a full shuffled pass of `batches_per_epoch` batches (the last one smaller when it
+        is kept and the batch does not divide N), or `steps` full batches drawn with replacement when given."""
         n = len(self)
         if steps is None:
             perm = torch.randperm(n, generator=generator)
-            n_batches = max(1, n // batch_size)
-            for i in range(n_batches):
+            for i in range(self.batches_per_epoch(batch_size, drop_last)):
                 yield self.batch(perm[i * batch_size:(i + 1) * batch_size])
         else:
             for _ in range(steps):

@@ -100,7 +100,8 @@ def _train(cfg: RunConfig, run_dir: Path, device: str, show_progress: bool, on_e
     ds.to_device(device)  # batches are gathered where they are trained on: no per-step host gather and copy
     if cfg.train.compile:
         policy.compile_unet()
-    steps_per_epoch = cfg.train.steps_per_epoch or max(1, len(ds) // cfg.train.batch_size)
+    # steps an epoch, counted by the sampler that yields them: the schedule spans exactly the steps trained
+    steps_per_epoch = cfg.train.steps_per_epoch or ds.batches_per_epoch(cfg.train.batch_size, cfg.train.drop_last)
     epochs = cfg.epochs
     optimizer, scheduler, ema = optimisation(cfg, policy, schedule_steps(cfg, steps_per_epoch))
 
@@ -162,7 +163,8 @@ def _train(cfg: RunConfig, run_dir: Path, device: str, show_progress: bool, on_e
                 break
             t0 = t_log = time.time()  # evaluation time is not counted in a step
             steps_since_log = 0
-            for batch in ds.epoch(cfg.train.batch_size, gen, cfg.train.steps_per_epoch):
+            for batch in ds.epoch(cfg.train.batch_size, gen, cfg.train.steps_per_epoch,
+                                  drop_last=cfg.train.drop_last):
                 batch = _to(batch, device)
                 metrics = train_step(policy, batch, optimizer, scheduler, ema, cfg.train.grad_clip, step,
                                      amp=cfg.train.amp)

@@ -8,13 +8,16 @@ from omp_bench.core.errors import UserError
 # Hashes computed before the settings were typed (stdlib dataclasses). A run folder is found by its hash, so
 # these change only when a setting's value (or the set of settings) changes: then update them deliberately.
 # Updated for issue 11 (new settings lr_schedule_epochs, tf32, fresh_seeds; grad_clip null; Adroit 512 points),
-# then for issue 16 (new hashed settings train.amp and train.compile).
+# then for issue 16 (new hashed settings train.amp and train.compile), then for train.drop_last: `paper` keeps the
+# partial last batch now (a different run); the old behaviour (true) is left out of the hash, so the old hashes
+# are those of drop_last true, and smoke (steps_per_epoch set: no last batch) keeps its hash.
 PINNED = [
-    ("omp-dde", "metaworld-reach", "paper", {}, "ecf33a93b5f47f48"),
+    ("omp-dde", "metaworld-reach", "paper", {}, "bb088257dbb3522c"),
+    ("omp-dde", "metaworld-reach", "paper", {"train": {"drop_last": True}}, "ecf33a93b5f47f48"),  # paper before
     ("mp1", "adroit-door", "smoke", {}, "8fefdd2a893214ea"),
-    ("omp-jvp", "metaworld-reach", "paper", {"objective": {"lambda_da": 0}}, "67b585a79361f9e0"),  # an int 0
+    ("omp-jvp", "metaworld-reach", "paper", {"objective": {"lambda_da": 0}}, "7f9c0680c105b0b0"),  # an int 0
     ("flowpolicy", "adroit-door", "paper", {"horizon": {"horizon": 16, "n_action_steps": 8, "n_obs_steps": 2}},
-     "6621bc07de5630a1"),
+     "dc5df7de61e1cbef"),
 ]
 
 
@@ -37,6 +40,7 @@ def test_config_hash_of_default_configs_is_pinned(method, task, profile, overrid
     ("train.ema_max=1.5", "train.ema_max=1.5: must be <= 1"),
     ("train.device=gpu", "train.device='gpu': allowed: auto, cpu, mps, cuda, cuda:N"),
     ("network.use_pc_color=1", "network.use_pc_color=1: must be true or false"),
+    ("train.drop_last=keep", "train.drop_last='keep': must be true or false"),
     ("network.conv_impl=cudnn", "network.conv_impl='cudnn': allowed:"),
     ("network.down_dims=[64,abc]", "network.down_dims.1='abc': must be an integer"),
     ("network.kernel_size=4", "network.kernel_size=4 must be odd"),

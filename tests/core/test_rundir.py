@@ -48,6 +48,32 @@ def test_a_folder_written_before_a_rename_stays_readable(tmp_path):
     assert "adaptive_gamma" in rundir.config_file(run_dir).read_text()
 
 
+def test_a_folder_written_before_drop_last_reads_back_as_what_it_was(tmp_path):
+    """A config.yaml from before train.drop_last (no such key) was trained dropping every epoch's partial last
+    batch: it reads back as drop_last true, not today's default, with the hash it recorded, so its worker claims
+    and resumes the folder; today's `paper` (keeping the batch) is another run, refused there."""
+    import yaml
+
+    from omp_bench.core.config import resolve
+
+    old = resolve("omp-dde", "metaworld-reach", 0, "paper").to_dict()
+    del old["train"]["drop_last"]
+    run_dir = tmp_path / "old"
+    run_dir.mkdir()
+    rundir.config_file(run_dir).write_text(yaml.safe_dump({"config_hash": "ecf33a93b5f47f48", "config": old}))
+    cfg = rundir.read_config(run_dir)
+    assert cfg.train.drop_last is True
+    assert cfg.config_hash() == rundir.config_hash_of(run_dir) == "ecf33a93b5f47f48"  # paper's pinned hash before
+    rundir.claim(run_dir, cfg.config_hash(), cfg.to_dict())  # what the worker does before it resumes: no conflict
+    assert "drop_last" not in rundir.config_file(run_dir).read_text()  # the stored file is not rewritten
+    today = resolve("omp-dde", "metaworld-reach", 0, "paper")
+    assert today.train.drop_last is False
+    with pytest.raises(UserError, match="holds a different config"):
+        rundir.claim(run_dir, today.config_hash(), today.to_dict())
+    assert resolve("omp-dde", "metaworld-reach", 0, "paper", {"train": {"drop_last": True}}).config_hash() == \
+        "ecf33a93b5f47f48"  # the old behaviour, asked for by name, is the old run
+
+
 def test_a_folder_without_config_is_refused(tmp_path):
     with pytest.raises(UserError, match="not a run folder"):
         rundir.read_config(tmp_path)

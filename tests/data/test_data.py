@@ -63,6 +63,35 @@ def test_sequence_dataset_batches(tmp_path):
     assert torch.equal(b["obs"]["agent_pos"][1, :, 0], a[:2])
 
 
+def _thirty_windows(path) -> SequenceDataset:
+    n = 30  # two episodes (10 and 20 steps); with the references' padding, one window per step: N = 30
+    arrays = {"point_cloud": np.random.rand(n, 16, 6).astype(np.float32),
+              "state": np.arange(n, dtype=np.float32)[:, None].repeat(3, 1),
+              "action": np.arange(n, dtype=np.float32)[:, None].repeat(2, 1)}
+    write_dataset(path, arrays, np.array([10, 30]))
+    return SequenceDataset(path, horizon=4, n_obs_steps=2, n_action_steps=3)
+
+
+@pytest.mark.parametrize("batch, kept, dropped", [(8, [8, 8, 8, 6], [8, 8, 8]), (7, [7, 7, 7, 7, 2], [7, 7, 7, 7]),
+                                                  (29, [29, 1], [29]), (15, [15, 15], [15, 15]),
+                                                  (64, [30], [30])])  # smaller than one batch: one batch both ways
+def test_an_epoch_keeps_or_drops_its_partial_last_batch(tmp_path, batch, kept, dropped):
+    """train.drop_last false (the references' DataLoader): ceil(N / batch) batches, the last one smaller; true
+    (omp-bench before the setting): floor(N / batch), the same batches less the partial one."""
+    ds = _thirty_windows(tmp_path / "d.zarr")
+    assert len(ds) == 30
+    epochs = {}
+    for drop_last, sizes in ((False, kept), (True, dropped)):
+        assert ds.batches_per_epoch(batch, drop_last) == len(sizes)
+        batches = list(ds.epoch(batch, torch.Generator().manual_seed(0), drop_last=drop_last))
+        assert [len(b["action"]) for b in batches] == sizes
+        epochs[drop_last] = [b["action"][:, 0, 0] for b in batches]  # the first action's row: the window's identity
+    assert sorted(torch.cat(epochs[False]).tolist()) == sorted(ds.action[ds.index[:, 0], 0].tolist())  # all, once
+    assert all(torch.equal(a, b) for a, b in zip(epochs[True], epochs[False]))  # dropping changes nothing else
+    steps = list(ds.epoch(batch, torch.Generator().manual_seed(0), steps=3, drop_last=False))
+    assert [len(b["action"]) for b in steps] == [min(batch, 30)] * 3  # drawn with replacement: always full
+
+
 def test_missing_and_corrupt_datasets_give_one_line_errors(tmp_path):
     with pytest.raises(UserError, match="missing dataset"):
         read_dataset(tmp_path / "nope.zarr")

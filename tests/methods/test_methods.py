@@ -187,6 +187,31 @@ def test_declared_nfe_of_the_paper_methods():
     assert {m: methods.get(m).nfe for m in paper} == paper
 
 
+# -- a kept partial last batch (train.drop_last false) may hold 1 or 2 samples: every objective trains on it ----
+@pytest.mark.parametrize("batch", [1, 2])
+@pytest.mark.parametrize("method, overrides", [
+    *[(m, None) for m in methods.names()],
+    ("mp1", {"objective": {"jvp_mode": "mp1"}}), ("omp-jvp", {"objective": {"jvp_mode": "forward-nograd"}}),
+    ("omp-jvp", {"objective": {"disp_norm": "dim"}}),
+])
+def test_every_objective_trains_on_a_batch_of_one_or_two(method, overrides, batch):
+    cfg, policy = smoke_policy(method, overrides)
+    policy.train()
+    gen = torch.Generator().manual_seed(batch)
+    to = policy.n_obs_steps
+    chunk = {"obs": {"point_cloud": torch.rand(batch, to, 64, 3, generator=gen),
+                     "agent_pos": torch.rand(batch, to, 9, generator=gen)},
+             "action": torch.rand(batch, cfg.horizon.horizon, 4, generator=gen) * 2 - 1}
+    before = [p.detach().clone() for p in policy.parameters()]
+    optimizer = torch.optim.AdamW(policy.parameters(), lr=1e-3)
+    metrics = train_step(policy, chunk, optimizer, step=0)  # raises NonFiniteStep on a NaN loss or gradient
+    assert all(torch.isfinite(torch.tensor(v)) for v in metrics.values() if isinstance(v, float)), metrics
+    assert metrics["grad_norm"] > 0
+    assert any(not torch.equal(a, p) for a, p in zip(before, policy.parameters()))
+    if cfg.objective.get("lambda_disp"):
+        assert "loss_disp" in metrics  # the dispersive term ran on the small batch
+
+
 # -- DP3's scheduler --------------------------------------------------------------------------------------------
 def test_dp3_samplers_keep_their_own_timesteps_when_interleaved():
     """diffusers' set_timesteps mutates its scheduler: two DP3 objectives with different step counts, sampled in

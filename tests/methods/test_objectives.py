@@ -1,7 +1,8 @@
+import pytest
 import torch
 
 from omp_bench.methods import registry as methods
-from omp_bench.methods.losses import adaptive_l2, directional_alignment
+from omp_bench.methods.losses import adaptive_l2, directional_alignment, dispersive
 from omp_bench.methods.meanflow import MeanFlow, MeanFlowSettings
 
 
@@ -151,3 +152,18 @@ def test_every_jvp_mode_gives_the_same_target_and_u(tiny_unet):
         torch.testing.assert_close(out[mode][1], out["forward"][1], rtol=1e-4, atol=1e-5)
         for a, b_ in zip(out[mode][2], out["forward"][2]):
             torch.testing.assert_close(a, b_, rtol=1e-5, atol=1e-6)
+
+
+@pytest.mark.parametrize("norm", ["max", "dim"])
+def test_dispersive_loss_of_one_or_two_samples_is_finite(norm):
+    """A kept partial last batch can be a single sample: its only pair is itself (distance 0), loss log 1 = 0 with
+    a zero gradient; two equal samples likewise (max-normalised by a clamped 0)."""
+    one = torch.randn(1, 8, 3, requires_grad=True)
+    same = torch.randn(1, 8, 3).repeat(2, 1, 1).requires_grad_()
+    two = torch.randn(2, 8, 3, requires_grad=True)
+    for f in (one, same, two):
+        loss = dispersive([f, f * 2], norm=norm)
+        loss.backward()
+        assert torch.isfinite(loss) and torch.isfinite(f.grad).all()
+    assert dispersive([one], norm=norm).item() == 0.0 and one.grad.abs().max() == 0
+    assert dispersive([two], norm=norm).item() < 0  # two distinct samples are pushed apart

@@ -11,16 +11,20 @@ class Stop(BaseException):
     """A kill, as the run sees it: not an error (an Exception is recorded as `failed`), like the worker's Stopped."""
 
 
-def test_run_stopped_after_first_evaluation_resumes_without_repeating_or_losing(tmp_path, smoke_dataset):
-    cfg = resolve("omp-dde", "metaworld-drawer-close", 0, "smoke", {"train": {"epochs": 3}})
-    run_dir = tmp_path / "run"
-
-    def stop_after_first_eval(kind, **kw):
-        if kind == "eval" and kw["epoch"] == 1:
+def train_until_killed(cfg, run_dir, at_epoch: int = 1) -> None:
+    """Train until the evaluation at `at_epoch` is logged, then kill the run there."""
+    def stop(kind, **kw):
+        if kind == "eval" and kw["epoch"] == at_epoch:
             raise Stop
 
     with pytest.raises(Stop):
-        train.train_run(cfg, run_dir, show_progress=False, on_event=stop_after_first_eval)
+        train.train_run(cfg, run_dir, show_progress=False, on_event=stop)
+
+
+def test_run_stopped_after_first_evaluation_resumes_without_repeating_or_losing(tmp_path, smoke_dataset):
+    cfg = resolve("omp-dde", "metaworld-drawer-close", 0, "smoke", {"train": {"epochs": 3}})
+    run_dir = tmp_path / "run"
+    train_until_killed(cfg, run_dir)
     evals = store.read_jsonl(run_dir / "eval.jsonl")
     assert [r["epoch"] for r in evals] == [0, 1]
     assert rundir.read_status(run_dir)["state"] == "running"
@@ -47,16 +51,61 @@ def test_a_line_written_after_the_last_checkpoint_is_dropped_on_resume(tmp_path,
     """A kill between the evaluation line and its checkpoint must not leave a duplicate."""
     cfg = resolve("omp-dde", "metaworld-drawer-close", 0, "smoke", {"train": {"epochs": 2}})
     run_dir = tmp_path / "run"
-
-    def stop(kind, **kw):
-        if kind == "eval" and kw["epoch"] == 1:
-            raise Stop
-
-    with pytest.raises(Stop):
-        train.train_run(cfg, run_dir, show_progress=False, on_event=stop)
+    train_until_killed(cfg, run_dir)
     store.append_jsonl(run_dir / "eval.jsonl", {"epoch": 2, "step": 10, "success_rate": 0.0})  # orphan line
     train.train_run(cfg, run_dir, show_progress=False)
     assert [r["epoch"] for r in store.read_jsonl(run_dir / "eval.jsonl")] == [0, 1, 2]
+
+
+# A full pass over the smoke demos (no steps_per_epoch) at a batch that does not divide them; one episode an
+# evaluation, a train.jsonl line every step.
+FULL_PASS = {"train": {"epochs": 2, "steps_per_epoch": None, "batch_size": 48, "log_every": 1, "warmup_steps": 2},
+             "eval": {"episodes": 1}}
+
+
+def _windows(smoke_dataset, cfg) -> int:
+    from omp_bench.data.replay import SequenceDataset
+
+    h = cfg.horizon
+    return len(SequenceDataset(smoke_dataset, h.horizon, h.n_obs_steps, h.n_action_steps))
+
+
+def _counts_agree(run_dir, steps_per_epoch: int) -> None:
+    """Evaluations at epochs 0, 1, 2 after 0, k, 2k steps, and the cosine schedule at exactly 0 after the last
+    step: it was built for the steps trained (a schedule one step an epoch short or long ends off 0)."""
+    evals = store.read_jsonl(run_dir / "eval.jsonl")
+    assert [(r["epoch"], r["step"]) for r in evals] == [(e, e * steps_per_epoch) for e in (0, 1, 2)]
+    log = store.read_jsonl(run_dir / "train.jsonl")
+    assert [r["step"] for r in log] == list(range(1, 2 * steps_per_epoch + 1))
+    assert log[-1]["lr"] == pytest.approx(0.0, abs=1e-12) and log[-2]["lr"] > 0
+
+
+def test_an_epoch_keeps_its_partial_last_batch_and_resumes_counting_it(tmp_path, smoke_dataset):
+    """drop_last false (paper, the references): ceil(N / batch) steps an epoch, the last batch smaller, through
+    a kill and a resume from the checkpoint."""
+    cfg = resolve("omp-dde", "metaworld-drawer-close", 0, "smoke", FULL_PASS)
+    assert cfg.train.drop_last is False
+    n = _windows(smoke_dataset, cfg)
+    assert n % 48, n  # a partial last batch exists
+    run_dir = tmp_path / "run"
+    train_until_killed(cfg, run_dir)
+    assert train.train_run(cfg, run_dir, show_progress=False)["state"] == "done"
+    _counts_agree(run_dir, -(-n // 48))
+
+
+def test_a_folder_from_before_drop_last_resumes_dropping_its_last_batch(tmp_path, smoke_dataset):
+    """A config.yaml without train.drop_last (written before it existed) is run as it was: floor(N / batch)
+    steps an epoch, under the hash it recorded (the worker reads the config back, then trains)."""
+    from omp_bench.core.config import hash_of
+
+    old = resolve("omp-dde", "metaworld-drawer-close", 0, "smoke", FULL_PASS).to_dict()
+    del old["train"]["drop_last"]
+    run_dir = tmp_path / "run"
+    rundir.write_config(run_dir, hash_of(old), old)
+    cfg = rundir.read_config(run_dir)
+    assert cfg.train.drop_last is True and cfg.config_hash() == hash_of(old)
+    assert train.train_run(cfg, run_dir, show_progress=False)["state"] == "done"
+    _counts_agree(run_dir, _windows(smoke_dataset, cfg) // 48)
 
 
 def test_corrupt_checkpoint_is_a_clear_error(tmp_path):
