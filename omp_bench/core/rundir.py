@@ -214,7 +214,13 @@ def read_config_dict(run_dir: Path) -> dict:
     data = store.load_yaml_safe(path)
     if not isinstance(data.get("config"), dict):
         raise UserError(f"corrupt {path}: no 'config' mapping")
-    return _added_settings(_renamed_settings(data["config"]))
+    return stored_config(data["config"])
+
+
+def stored_config(cfg: dict) -> dict:
+    """A config mapping as written by an earlier omp-bench (a run folder's config.yaml, an export's), in today's
+    names, with settings added since then at the value it ran with. Every reader of a stored config goes here."""
+    return _added_settings(_renamed_settings(cfg))
 
 
 # Settings renamed since a run folder may have been written: (section, old name) -> new name. The value keeps

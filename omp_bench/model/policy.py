@@ -128,7 +128,7 @@ def load_policy(export_dir: Path, device: str = "cpu") -> Policy:
         state = load_file(str(weights))
     except (SafetensorError, OSError) as exc:
         raise UserError(f"corrupt {weights}: {str(exc).splitlines()[0][:200]}") from None
-    cfg = from_dict(load_yaml_safe(config))
+    cfg = from_dict(rundir.stored_config(load_yaml_safe(config)))  # an export written by an earlier version too
     policy = build_policy(cfg, state["norm.action.scale"].shape[0], state["norm.agent_pos.scale"].shape[0], device)
     policy.load_state_dict(state)
     return policy.eval()

@@ -4,7 +4,7 @@ description: >-
   on Meta-World and 3000 on Adroit, 10 demos, an epoch one pass that keeps its partial last batch (ceil(N / 128)
   steps, as the references' DataLoader), 20 evaluation episodes every 200 epochs on fresh seeds per evaluation.
   Per-task reference values: Meta-World demos store 1024 points (evaluated on 512), Adroit 512 throughout; pen
-  episodes are 100 simulator steps, every other task's 200. GPU work (about 19 s per training step on a 2-core
+  episodes are 100 simulator steps, every other task's 200. GPU work (about 10 s per training step on a 2-core
   CPU). docs/protocol.md lists every difference from the paper's text and the references' code.
 horizon: {horizon: 4, n_obs_steps: 2, n_action_steps: 3}
 data: {demos: 10, points_stored: null}

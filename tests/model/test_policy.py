@@ -44,6 +44,23 @@ def test_export_then_load_gives_the_same_actions_for_the_same_noise(tmp_path, me
     assert not torch.equal(actions(other), actions(policy))
 
 
+def test_an_export_written_before_a_rename_and_an_added_setting_still_loads(tmp_path):
+    """An MP1 export from before objective.adaptive_gamma became adaptive_p, and before train.drop_last existed,
+    loads (through the same upgrade as run folders) and acts as it did."""
+    from omp_bench import load_policy
+    from omp_bench.core.store import atomic_write_yaml, load_yaml_safe
+
+    cfg, policy = trained_looking_policy("mp1")
+    policy.export(tmp_path / "export", cfg.to_dict())
+    old = load_yaml_safe(tmp_path / "export" / "config.yaml")
+    old["objective"]["adaptive_gamma"] = old["objective"].pop("adaptive_p")
+    del old["train"]["drop_last"]
+    atomic_write_yaml(tmp_path / "export" / "config.yaml", old)
+    loaded = load_policy(tmp_path / "export")
+    assert loaded.objective.settings.adaptive_p == cfg.objective["adaptive_p"]
+    assert torch.equal(actions(loaded), actions(policy))
+
+
 def test_loading_a_folder_that_is_not_an_export_is_a_clear_error(tmp_path):
     from omp_bench import load_policy
 
