@@ -25,9 +25,11 @@ def _colors(labels) -> dict[str, str]:
     return dict(zip(labels, sns.color_palette("colorblind", len(labels)).as_hex()))
 
 
-def _footnote(fig, text: str, y: float = -0.02) -> None:
-    """How the figure was made, under it (bbox_inches="tight" keeps it in the file)."""
-    fig.text(0.0, y, text, fontsize=7, ha="left", va="top", wrap=True)
+def _footnote(fig, text: str, runs, y: float = -0.02) -> None:
+    """How the figure was made, under it (bbox_inches="tight" keeps it in the file): the statistics' own sentence,
+    then the sentences every results table's caption carries about its runs (tables.provenance_line)."""
+    text = text if text.endswith(".") else text + "."
+    fig.text(0.0, y, f"{text} {tables.provenance_line(runs)}".strip(), fontsize=7, ha="left", va="top", wrap=True)
 
 
 def _coverage(blocks: dict[str, stats.Block]) -> str:
@@ -41,8 +43,8 @@ def intervals(results: Path, out: Path, experiment: str | None = None, score: st
     pyplot()
     from rliable import plot_utils
 
-    aggs = [a for a in stats.aggregates(_scored_runs(results, experiment, score), reps, seed)
-            if a.group == stats.SUITE]
+    runs = _scored_runs(results, experiment, score)
+    aggs = [a for a in stats.aggregates(runs, reps, seed) if a.group == stats.SUITE]
     point = {a.method: np.array([100 * a.point[m] for m in stats.METRICS]) for a in aggs}
     interval = {a.method: np.array([[100 * a.low[m] for m in stats.METRICS],
                                     [100 * a.high[m] for m in stats.METRICS]]) for a in aggs}
@@ -58,7 +60,7 @@ def intervals(results: Path, out: Path, experiment: str | None = None, score: st
     fig.text(0.45, -0.35 / height, f"success (%), per-run score {score}; black tick: point estimate, bar: 95% "
              "interval", ha="center", va="top", fontsize=9)
     _footnote(fig, f"Stratified bootstrap over runs within each task ({reps} resamples, seed {seed}); optimality "
-                   "gap: lower is better. " + _coverage({a.method: a.block for a in aggs}), y=-0.6 / height)
+                   "gap: lower is better. " + _coverage({a.method: a.block for a in aggs}), runs, y=-0.6 / height)
     return save_figure(fig, Path(out) / "intervals")
 
 
@@ -69,7 +71,8 @@ def profiles(results: Path, out: Path, experiment: str | None = None, score: str
     from rliable import plot_utils
 
     taus = np.linspace(0.0, 1.0, 101)
-    prof, bands, blocks = stats.performance_profiles(_scored_runs(results, experiment, score), taus, reps, seed)
+    runs = _scored_runs(results, experiment, score)
+    prof, bands, blocks = stats.performance_profiles(runs, taus, reps, seed)
     fig, ax = plt.subplots(figsize=(5.5, 3.6))
     plot_utils.plot_performance_profiles(prof, taus * 100, performance_profile_cis=bands, ax=ax,
                                          colors=_colors(list(prof)), xlabel=r"success threshold $\tau$ (%)",
@@ -77,7 +80,7 @@ def profiles(results: Path, out: Path, experiment: str | None = None, score: str
                                          ticklabelsize="small")
     ax.legend(handles=ax.get_lines(), fontsize=8, loc="upper right", frameon=False)  # the lines, not the bands
     ax.set_title(f"Performance profiles, per-run score {score}", fontsize=9)
-    _footnote(fig, f"95% stratified bootstrap bands ({reps} resamples, seed {seed}). " + _coverage(blocks))
+    _footnote(fig, f"95% stratified bootstrap bands ({reps} resamples, seed {seed}). " + _coverage(blocks), runs)
     return save_figure(fig, Path(out) / "profiles")
 
 
@@ -102,7 +105,7 @@ def improvement(results: Path, out: Path, experiment: str | None = None, score: 
     ax.set_title(f"Probability of improvement, per-run score {score}", fontsize=9)
     _footnote(fig, f"95% stratified bootstrap intervals ({reps} resamples, seed {seed}); 0.5: no difference. "
                    + "; ".join(f"{i.x} vs {i.y}: {len(i.tasks)} tasks, {i.runs_x} and {i.runs_y} runs a task"
-                               for i in imps), y=-0.45 / fig.get_size_inches()[1])
+                               for i in imps), runs, y=-0.45 / fig.get_size_inches()[1])
     return save_figure(fig, Path(out) / "improvement")
 
 

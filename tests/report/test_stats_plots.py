@@ -17,6 +17,20 @@ def test_statistics_figures_are_written_as_png_and_pdf(results, tmp_path, kind):
     assert paths[1].read_bytes()[:5] == b"%PDF-"
 
 
+@pytest.mark.parametrize("kind", sorted(stats_plots.KINDS))
+def test_statistics_figures_say_how_their_runs_were_obtained(results, tmp_path, kind, monkeypatch):
+    """The footnote carries the tables' provenance sentences (seed protocol, episodes) after the statistics'."""
+    from omp_bench.report import tables
+
+    seen = {}
+    monkeypatch.setattr(stats_plots, "save_figure", lambda fig, stem: seen.update(fig=fig) or [stem])
+    stats_plots.KINDS[kind](results, tmp_path / "fig", "exp", "last", 200, 0)
+    notes = [t.get_text() for t in seen["fig"].texts if "bootstrap" in t.get_text()]
+    assert len(notes) == 1
+    line = tables.provenance_line(tables.collect(results, "exp", "last"))
+    assert line and notes[0].endswith(line) and "Episodes:" in line
+
+
 def test_speed_success_has_one_legend_entry_per_method_and_notes_short_top5(results, tmp_path, monkeypatch):
     latency = tmp_path / "latency.json"
     latency.write_text(json.dumps({"header": {"device": "cpu"}, "rows": [
