@@ -2,6 +2,7 @@ import os
 import subprocess
 import sys
 import warnings
+from concurrent.futures import ThreadPoolExecutor
 
 import pytest
 
@@ -39,6 +40,29 @@ def run_cli(*args, env=None, cwd=None, timeout=120) -> subprocess.CompletedProce
 def cli():
     """run_cli, for the tests that drive the command line."""
     return run_cli
+
+
+def _run_ahead(request, test_name: str, param: str, work, workers: int = 2) -> dict:
+    """For a parametrized test whose cases each wait on one CLI subprocess: start `work(value, folder)` for the
+    `param` value of every case of `test_name` (in request's module) selected in this session, each with a fresh
+    folder of its own, `workers` at a time on a thread pool, so the CI machine's second core is not idle while the
+    other waits. Returns {value: Future} (lists as tuples); each case then asserts on its own result. Call it from
+    a module-scoped fixture. The folders are made here, in the main thread (tmp_path_factory is not thread-safe)."""
+    values = []
+    for item in request.session.items:
+        if item.module is request.module and getattr(item, "originalname", None) == test_name:
+            value = item.callspec.params[param]
+            values.append(tuple(value) if isinstance(value, list) else value)
+    factory = request.getfixturevalue("tmp_path_factory")
+    pool = ThreadPoolExecutor(workers)
+    request.addfinalizer(lambda: pool.shutdown(cancel_futures=True))
+    return {v: pool.submit(work, v, factory.mktemp("case")) for v in dict.fromkeys(values)}
+
+
+@pytest.fixture(scope="session")
+def run_ahead():
+    """_run_ahead, for the module fixtures of the tests that run many short CLI subprocesses."""
+    return _run_ahead
 
 
 def make_tiny_unet(cond_dim: int = 2, down_dims=(16, 32), uses_r: bool = True, **kw):

@@ -129,6 +129,10 @@ def snapshot(folder: Path) -> dict[str, float]:
 
 @pytest.fixture
 def workdir(tmp_path):
+    return make_workdir(tmp_path)
+
+
+def make_workdir(tmp_path: Path) -> Path:
     """A fresh folder holding a file and a folder, for the options that need the other kind."""
     (tmp_path / "afile").write_text("not a folder\n")
     (tmp_path / "adir").mkdir()
@@ -151,10 +155,21 @@ def assert_refused(result: subprocess.CompletedProcess, needle: str, before: dic
     assert after == before, f"written: {sorted(set(after) - set(before))}"
 
 
+@pytest.fixture(scope="module")
+def refused(request, run_ahead):
+    """Each case's command, in a fresh folder of its own, run ahead two at a time: (result, before, after)."""
+    def refuse(args: tuple, folder: Path):
+        folder = make_workdir(folder)
+        before = snapshot(folder)
+        return omp_bench(list(args), folder), before, snapshot(folder)
+
+    return run_ahead(request, "test_bad_input_is_a_short_error_with_exit_code_2_and_nothing_written", "args", refuse)
+
+
 @pytest.mark.parametrize("args, needle", CASES, ids=[" ".join(a[:2] + a[-2:]) for a, _ in CASES])
-def test_bad_input_is_a_short_error_with_exit_code_2_and_nothing_written(workdir, args, needle):
-    before = snapshot(workdir)
-    assert_refused(omp_bench(args, workdir), needle, before, snapshot(workdir))
+def test_bad_input_is_a_short_error_with_exit_code_2_and_nothing_written(refused, args, needle):
+    result, before, after = refused[tuple(args)].result()
+    assert_refused(result, needle, before, after)
 
 
 @pytest.mark.parametrize("fmt", ["markdown", "csv"])

@@ -1,6 +1,9 @@
 """EMA of the policy's weights with DP3's warm-up schedule: decay = 1 - (1 + step)^-power, capped at max_value.
 
-diffusers.training_utils.EMAModel implements the same schedule; it is used for the shadow update, and the
+The schedule, the bookkeeping and the checkpointed state are diffusers.training_utils.EMAModel's (use_ema_warmup,
+inv_gamma 1, no update_after_step), written out here: importing diffusers.training_utils costs about 1.5 s of
+CPU (scipy.stats, diffusers' model zoo), paid again by every worker process that trains. tests/model/test_ema.py
+holds both to EMAModel, and the state dict has EMAModel's keys, so checkpoints written either way load. The
 evaluated copy is a full module so that evaluation and checkpoints need no special handling.
 """
 from __future__ import annotations
@@ -8,15 +11,55 @@ from __future__ import annotations
 import copy
 
 import torch
-from diffusers.training_utils import EMAModel
 from torch import nn
+
+
+class _Shadow:
+    """EMAModel's state and schedule (decay, min_decay, optimization_step, ... and the shadow parameters)."""
+
+    def __init__(self, parameters, decay: float, power: float):
+        self.shadow_params = [p.clone().detach() for p in parameters]
+        self.decay, self.min_decay, self.power, self.inv_gamma = decay, 0.0, power, 1.0
+        self.optimization_step, self.update_after_step, self.use_ema_warmup = 0, 0, True
+        self.cur_decay_value = None
+
+    def get_decay(self, optimization_step: int) -> float:
+        step = max(0, optimization_step - self.update_after_step - 1)
+        if step <= 0:
+            return 0.0
+        if self.use_ema_warmup:
+            value = 1 - (1 + step / self.inv_gamma) ** -self.power
+        else:
+            value = (1 + step) / (10 + step)
+        return max(min(value, self.decay), self.min_decay)
+
+    def state_dict(self) -> dict:
+        return {"decay": self.decay, "min_decay": self.min_decay, "optimization_step": self.optimization_step,
+                "update_after_step": self.update_after_step, "use_ema_warmup": self.use_ema_warmup,
+                "inv_gamma": self.inv_gamma, "power": self.power, "shadow_params": self.shadow_params}
+
+    def load_state_dict(self, state: dict) -> None:
+        """EMAModel.load_state_dict: every key optional, a deep copy, the same checks."""
+        state = copy.deepcopy(state)
+        for key, kinds in (("decay", (float, int)), ("min_decay", float), ("optimization_step", int),
+                           ("update_after_step", int), ("use_ema_warmup", bool), ("inv_gamma", (float, int)),
+                           ("power", (float, int))):
+            setattr(self, key, state.get(key, getattr(self, key)))
+            if not isinstance(getattr(self, key), kinds):
+                raise ValueError(f"Invalid {key}")
+        if not 0.0 <= self.decay <= 1.0:
+            raise ValueError("Decay must be between 0 and 1")
+        shadow = state.get("shadow_params")
+        if shadow is not None:
+            if not isinstance(shadow, list) or not all(isinstance(p, torch.Tensor) for p in shadow):
+                raise ValueError("shadow_params must be a list of Tensors")
+            self.shadow_params = shadow
 
 
 class EMA:
     def __init__(self, model: nn.Module, power: float = 0.75, max_value: float = 0.9999):
         self.model = copy.deepcopy(model).eval().requires_grad_(False)
-        self._shadow = EMAModel(model.parameters(), decay=max_value, min_decay=0.0, update_after_step=0,
-                                use_ema_warmup=True, inv_gamma=1.0, power=power)
+        self._shadow = _Shadow(model.parameters(), decay=max_value, power=power)
 
     @torch.no_grad()
     def step(self, model: nn.Module) -> None:
@@ -37,7 +80,8 @@ class EMA:
     @torch.no_grad()
     def sync(self, model: nn.Module) -> nn.Module:
         """Write the shadow weights into the evaluated copy (buffers such as the normaliser come from model)."""
-        self._shadow.copy_to(self.model.parameters())
+        for p_ema, s in zip(self.model.parameters(), self._shadow.shadow_params):
+            p_ema.data.copy_(s.to(p_ema.device).data)
         for b_ema, b in zip(self.model.buffers(), model.buffers()):
             b_ema.copy_(b)
         return self.model

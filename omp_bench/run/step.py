@@ -54,8 +54,6 @@ def optimisation(cfg, policy, total_steps: int):
     """The optimiser, learning-rate schedule and EMA that training uses for `policy`, from cfg.train:
     AdamW, a cosine schedule with linear warm-up over `total_steps`, DP3's EMA. Returns (optimizer, scheduler, ema).
     Training and both profilers build them here, so a profiled step carries the same state as a trained one."""
-    from diffusers.optimization import get_cosine_schedule_with_warmup
-
     from omp_bench.model.ema import EMA
 
     t = cfg.train
@@ -63,6 +61,18 @@ def optimisation(cfg, policy, total_steps: int):
                                   **optimizer_kernel(t.optimizer_impl))
     scheduler = get_cosine_schedule_with_warmup(optimizer, t.warmup_steps, total_steps)
     return optimizer, scheduler, EMA(policy, t.ema_power, t.ema_max)
+
+
+def get_cosine_schedule_with_warmup(optimizer, num_warmup_steps: int, num_training_steps: int):
+    """diffusers.optimization's schedule of that name (half a cosine cycle), without importing diffusers, which
+    costs every training process about 1.5 s of CPU (tests/run/test_step.py holds the two equal)."""
+    def lr_lambda(step: int) -> float:
+        if step < num_warmup_steps:
+            return float(step) / float(max(1, num_warmup_steps))
+        progress = float(step - num_warmup_steps) / float(max(1, num_training_steps - num_warmup_steps))
+        return max(0.0, 0.5 * (1.0 + math.cos(math.pi * 0.5 * 2.0 * progress)))
+
+    return torch.optim.lr_scheduler.LambdaLR(optimizer, lr_lambda)
 
 
 def optimizer_kernel(impl: str) -> dict:

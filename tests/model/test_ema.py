@@ -43,3 +43,38 @@ def test_ema_state_round_trips_through_its_state_dict():
     assert again._shadow.optimization_step == 3
     for a, b in zip(again._shadow.shadow_params, ema._shadow.shadow_params):
         assert torch.equal(a, b)
+
+
+def test_ema_state_dict_is_emamodels_both_ways():
+    """Checkpoints hold the EMA's state dict: ours and EMAModel's have the same keys and load into each other."""
+    net = _net()
+    ours = EMA(net, power=0.75, max_value=0.9999)
+    ref = EMAModel(net.parameters(), decay=0.9999, min_decay=0.0, update_after_step=0, use_ema_warmup=True,
+                   inv_gamma=1.0, power=0.75)
+    for _ in range(4):
+        ours.step(net)
+        ref.step(net.parameters())
+    assert {k: v for k, v in ours.state_dict().items() if k != "shadow_params"} == \
+        {k: v for k, v in ref.state_dict().items() if k != "shadow_params"}
+    again = EMA(_net())
+    again.load_state_dict(ref.state_dict())
+    assert again._shadow.optimization_step == 4
+    ref.load_state_dict(ours.state_dict())
+    assert ref.optimization_step == 4 and len(ref.shadow_params) == len(list(net.parameters()))
+
+
+def test_training_does_not_import_diffusers():
+    """Importing diffusers.training_utils or .optimization costs every worker process that trains about 1.5 s of
+    CPU (scipy.stats, its model zoo): the EMA and the cosine schedule are written out instead. Only DP3's own
+    DDIMScheduler (baselines/dp3.py) imports diffusers."""
+    import ast
+    from pathlib import Path
+
+    root = Path(__file__).resolve().parents[2]
+    found = []
+    for path in sorted((root / "omp_bench").rglob("*.py")):
+        for node in ast.walk(ast.parse(path.read_text())):
+            names = [a.name for a in node.names] if isinstance(node, ast.Import) else \
+                [node.module or ""] if isinstance(node, ast.ImportFrom) else []
+            found += [str(path.relative_to(root)) for n in names if n.split(".")[0] == "diffusers"]
+    assert not found, found

@@ -59,3 +59,21 @@ def test_unknown_optimizer_impl_is_refused():
 
     with pytest.raises(UserError, match="optimizer_impl"):
         resolve("omp-dde", "metaworld-reach", 0, "smoke", {"train": {"optimizer_impl": "fast"}})
+
+
+def test_cosine_schedule_with_warmup_is_diffusers_own():
+    from diffusers.optimization import get_cosine_schedule_with_warmup as reference
+
+    from omp_bench.run.step import get_cosine_schedule_with_warmup
+
+    for warmup, total in ((5, 15), (0, 7), (3, 3), (2, 40)):
+        lrs = []
+        for make in (get_cosine_schedule_with_warmup, reference):
+            opt = torch.optim.SGD([torch.nn.Parameter(torch.zeros(1))], lr=0.5)
+            sched, seen = make(opt, warmup, total), []
+            for _ in range(total + 2):
+                seen.append(opt.param_groups[0]["lr"])
+                opt.step()
+                sched.step()
+            lrs.append(seen)
+        assert lrs[0] == lrs[1], (warmup, total)

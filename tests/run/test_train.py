@@ -1,3 +1,6 @@
+import shutil
+from pathlib import Path
+
 import pytest
 
 from omp_bench.core import rundir, store
@@ -21,10 +24,26 @@ def train_until_killed(cfg, run_dir, at_epoch: int = 1) -> None:
         train.train_run(cfg, run_dir, show_progress=False, on_event=stop)
 
 
-def test_run_stopped_after_first_evaluation_resumes_without_repeating_or_losing(tmp_path, smoke_dataset):
-    cfg = resolve("omp-dde", "metaworld-drawer-close", 0, "smoke", {"train": {"epochs": 3}})
-    run_dir = tmp_path / "run"
-    train_until_killed(cfg, run_dir)
+def three_epochs():
+    return resolve("omp-dde", "metaworld-drawer-close", 0, "smoke", {"train": {"epochs": 3}})
+
+
+@pytest.fixture(scope="module")
+def _killed_at_epoch_1(tmp_path_factory, smoke_dataset):
+    """A 3-epoch smoke run killed at its epoch-1 evaluation, trained once for the module; read-only."""
+    run_dir = tmp_path_factory.mktemp("killed") / "run"
+    train_until_killed(three_epochs(), run_dir)
+    return run_dir
+
+
+@pytest.fixture
+def killed_run(_killed_at_epoch_1, tmp_path):
+    """The killed run copied into this test's own folder, to resume (or damage) there."""
+    return Path(shutil.copytree(_killed_at_epoch_1, tmp_path / "run"))
+
+
+def test_run_stopped_after_first_evaluation_resumes_without_repeating_or_losing(killed_run):
+    cfg, run_dir = three_epochs(), killed_run
     evals = store.read_jsonl(run_dir / "eval.jsonl")
     assert [r["epoch"] for r in evals] == [0, 1]
     assert rundir.read_status(run_dir)["state"] == "running"
@@ -47,14 +66,14 @@ def test_run_stopped_after_first_evaluation_resumes_without_repeating_or_losing(
     assert (run_dir / "checkpoints" / "best.pt").exists() and (run_dir / "export" / "model.safetensors").exists()
 
 
-def test_a_line_written_after_the_last_checkpoint_is_dropped_on_resume(tmp_path, smoke_dataset):
+def test_a_line_written_after_the_last_checkpoint_is_dropped_on_resume(killed_run):
     """A kill between the evaluation line and its checkpoint must not leave a duplicate."""
-    cfg = resolve("omp-dde", "metaworld-drawer-close", 0, "smoke", {"train": {"epochs": 2}})
-    run_dir = tmp_path / "run"
-    train_until_killed(cfg, run_dir)
+    run_dir = killed_run
     store.append_jsonl(run_dir / "eval.jsonl", {"epoch": 2, "step": 10, "success_rate": 0.0})  # orphan line
-    train.train_run(cfg, run_dir, show_progress=False)
-    assert [r["epoch"] for r in store.read_jsonl(run_dir / "eval.jsonl")] == [0, 1, 2]
+    train.train_run(three_epochs(), run_dir, show_progress=False)
+    evals = store.read_jsonl(run_dir / "eval.jsonl")
+    assert [r["epoch"] for r in evals] == [0, 1, 2, 3]
+    assert "seeds" in evals[2]  # epoch 2 evaluated again, not the orphan kept
 
 
 # A full pass over the smoke demos (no steps_per_epoch) at a batch that does not divide them; one episode an
@@ -117,6 +136,13 @@ def test_corrupt_checkpoint_is_a_clear_error(tmp_path):
         train.load_checkpoint(bad)
 
 
+@pytest.fixture(scope="module")
+def refused(request, run_ahead, cli):
+    """Each case's command with an --out folder of its own, run ahead two at a time."""
+    return run_ahead(request, "test_bad_input_is_one_line_exit_2", "args",
+                     lambda args, folder: cli(*args, "--out", str(folder / "run")))
+
+
 @pytest.mark.parametrize("args, needle", [
     (["train", "--method", "omp-xyz", "--task", "metaworld-reach"], "unknown method 'omp-xyz'"),
     (["train", "--method", "omp-dde", "--task", "metaworld-nope"], "unknown task 'metaworld-nope'"),
@@ -130,8 +156,8 @@ def test_corrupt_checkpoint_is_a_clear_error(tmp_path):
     (["train", "--method", "omp-dde", "--task", "metaworld-reach", "--dataset", "/nonexistent.zarr"],
      "missing dataset"),
 ])
-def test_bad_input_is_one_line_exit_2(cli, tmp_path, args, needle):
-    res = cli(*args, "--out", str(tmp_path / "run"))
+def test_bad_input_is_one_line_exit_2(refused, args, needle):
+    res = refused[tuple(args)].result()
     assert res.returncode == 2, res.stderr
     err = res.stderr.strip()
     assert needle in err and "Traceback" not in err
