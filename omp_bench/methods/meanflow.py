@@ -127,6 +127,14 @@ class MeanFlow(Objective):
         else:
             v_hat = v
         h = (t - r).clamp(0.0, 1.0).view(view)
+        u, d, feats = self.u_with_derivative(net, z, r, t, cond, v, v_hat)
+        return u, (v_hat - h * d).detach(), feats
+
+    def u_with_derivative(self, net, z, r, t, cond, v, v_hat):
+        """(u with its graph, du/dt, the features of u's pass) by the configured form: MP1's double backward, one
+        forward-mode pass, or u's own forward beside the derivative's passes on the moving samples only (samples
+        with r = t have (t - r) = 0: their derivative is never used)."""
+        moving = t > r
         if self.settings.derivative == "jvp" and self.settings.jvp_mode == "mp1":
             # MP1's code: double-backward JVP whose primal output is the u that is trained (its graph is kept).
             captured = {}
@@ -138,20 +146,19 @@ class MeanFlow(Objective):
 
             u, d = torch.autograd.functional.jvp(fn, (z, r, t), (v_hat, torch.zeros_like(r), torch.ones_like(t)),
                                                  create_graph=True)
-            return u, (v_hat - h * d).detach(), captured["features"]
-        moving = (t > r)  # samples with r = t have (t - r) = 0: their derivative is never used
+            return u, d, captured["features"]
         if self.one_pass_jvp(net):
             u, d, feats = self.u_and_dudt(net, z, r, t, cond, v_hat)
-            d = torch.where(moving.view(view), d, 0.0)  # h = 0 there; a non-finite tangent must not reach the target
-            return u, (v_hat - h * d).detach(), feats
+            view = (-1,) + (1,) * (z.dim() - 1)
+            return u, torch.where(moving.view(view), d, 0.0), feats  # a non-finite tangent where h = 0 stays out
         tangent = v_hat if self.settings.dde_tangent == "v_hat" or self.settings.derivative == "jvp" else v
         d = torch.zeros_like(z)
-        if moving.any():  # the derivative's own passes run on the moving samples only
+        if moving.any():
             idx = moving.nonzero(as_tuple=True)[0]
             # .to: under bf16 autocast the network's output may be bf16 while z (and so d) is float32
             d[idx] = self.dudt(net, z[idx], r[idx], t[idx], cond[idx], tangent[idx]).to(d.dtype)
         u, feats = self.u(net, z, r, t, cond, return_features=True)
-        return u, (v_hat - h * d).detach(), feats
+        return u, d, feats
 
     # -- objective ---------------------------------------------------------------------------------------------
     def loss(self, net, x, cond):

@@ -14,36 +14,35 @@ import torch
 from torch import nn
 
 
+# EMAModel's state entries that DP3's schedule fixes (warm-up with inv_gamma 1 from step 0, no floor): written so
+# that a checkpoint's EMA state loads into EMAModel too, and checked when one is loaded
+FIXED = {"min_decay": 0.0, "update_after_step": 0, "use_ema_warmup": True, "inv_gamma": 1.0}
+
+
 class _Shadow:
-    """EMAModel's state and schedule (decay, min_decay, optimization_step, ... and the shadow parameters)."""
+    """EMAModel's state and schedule under FIXED: decay cap, power, step count and the shadow parameters."""
 
     def __init__(self, parameters, decay: float, power: float):
         self.shadow_params = [p.clone().detach() for p in parameters]
-        self.decay, self.min_decay, self.power, self.inv_gamma = decay, 0.0, power, 1.0
-        self.optimization_step, self.update_after_step, self.use_ema_warmup = 0, 0, True
+        self.decay, self.power, self.optimization_step = decay, power, 0
         self.cur_decay_value = None
 
     def get_decay(self, optimization_step: int) -> float:
-        step = max(0, optimization_step - self.update_after_step - 1)
-        if step <= 0:
-            return 0.0
-        if self.use_ema_warmup:
-            value = 1 - (1 + step / self.inv_gamma) ** -self.power
-        else:
-            value = (1 + step) / (10 + step)
-        return max(min(value, self.decay), self.min_decay)
+        """EMAModel.get_decay under FIXED: 0 at the first step, then 1 - (1 + step)^-power, capped at decay."""
+        step = optimization_step - 1
+        return 0.0 if step <= 0 else min(1 - (1 + step) ** -self.power, self.decay)
 
     def state_dict(self) -> dict:
-        return {"decay": self.decay, "min_decay": self.min_decay, "optimization_step": self.optimization_step,
-                "update_after_step": self.update_after_step, "use_ema_warmup": self.use_ema_warmup,
-                "inv_gamma": self.inv_gamma, "power": self.power, "shadow_params": self.shadow_params}
+        return {"decay": self.decay, "optimization_step": self.optimization_step, "power": self.power, **FIXED,
+                "shadow_params": self.shadow_params}
 
     def load_state_dict(self, state: dict) -> None:
-        """EMAModel.load_state_dict: every key optional, a deep copy, the same checks."""
+        """EMAModel.load_state_dict (every key optional, a deep copy, its type checks), refusing another schedule."""
         state = copy.deepcopy(state)
-        for key, kinds in (("decay", (float, int)), ("min_decay", float), ("optimization_step", int),
-                           ("update_after_step", int), ("use_ema_warmup", bool), ("inv_gamma", (float, int)),
-                           ("power", (float, int))):
+        for key, value in FIXED.items():
+            if state.get(key, value) != value:
+                raise ValueError(f"EMA state with {key}={state[key]!r}; this EMA runs DP3's schedule ({key}={value!r})")
+        for key, kinds in (("decay", (float, int)), ("optimization_step", int), ("power", (float, int))):
             setattr(self, key, state.get(key, getattr(self, key)))
             if not isinstance(getattr(self, key), kinds):
                 raise ValueError(f"Invalid {key}")

@@ -70,7 +70,7 @@ def get_cosine_schedule_with_warmup(optimizer, num_warmup_steps: int, num_traini
         if step < num_warmup_steps:
             return float(step) / float(max(1, num_warmup_steps))
         progress = float(step - num_warmup_steps) / float(max(1, num_training_steps - num_warmup_steps))
-        return max(0.0, 0.5 * (1.0 + math.cos(math.pi * 0.5 * 2.0 * progress)))
+        return max(0.0, 0.5 * (1.0 + math.cos(math.pi * progress)))  # diffusers' num_cycles 0.5
 
     return torch.optim.lr_scheduler.LambdaLR(optimizer, lr_lambda)
 
