@@ -20,6 +20,7 @@ from omp_bench.core import rundir, store
 from omp_bench.core.config import RunConfig
 from omp_bench.data.demos import dataset_for_run
 from omp_bench.data.replay import SequenceDataset
+from omp_bench.envs import egl_device
 from omp_bench.core.errors import UserError
 from omp_bench.run import topk
 from omp_bench.run.evaluate import Evaluator, evaluation_seeds
@@ -85,8 +86,10 @@ def failure_message(exc: BaseException, run_dir: Path) -> str:
 def _train(cfg: RunConfig, run_dir: Path, device: str, show_progress: bool, on_event) -> dict:
     torch.set_num_threads(cfg.train.threads)
     precision.apply_tf32(cfg.train.tf32)  # before anything runs on the device; recorded in environment.json
+    rendering = egl_device.choose(device)  # before MuJoCo opens its first EGL display (demos, evaluation)
     store.atomic_write_json(rundir.environment_file(run_dir),
-                            envinfo.stack(device, autocast="bf16" if cfg.train.amp else None))
+                            {**envinfo.stack(device, autocast="bf16" if cfg.train.amp else None),
+                             "rendering": rendering})
     rundir.write_status(run_dir, state="running", config_hash=cfg.config_hash(), error=None)
     say = on_event or (lambda **kw: None)
 

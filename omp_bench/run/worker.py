@@ -69,13 +69,6 @@ def _stop_on_signals() -> None:
     signal.signal(signal.SIGTERM, handler)
 
 
-def egl_device_from_cuda() -> None:
-    """MuJoCo's EGL renderer picks its GPU by MUJOCO_EGL_DEVICE_ID; follow the CUDA device a scheduler gave us."""
-    visible = os.environ.get("CUDA_VISIBLE_DEVICES", "").split(",")[0].strip()
-    if visible.isdigit():
-        os.environ.setdefault("MUJOCO_EGL_DEVICE_ID", visible)
-
-
 class TensorBoardEvents:
     """train_run's events -> TensorBoard scalars (loss per epoch, success per evaluation) in RUN_DIR/tensorboard."""
 
@@ -130,8 +123,7 @@ def scheduler_fields() -> dict:
 
 def run_job(run_dir: str | Path, tensorboard: bool = False) -> int:
     """Train the run in RUN_DIR in this process and record its outcome; returns the exit code."""
-    os.environ.setdefault("MUJOCO_GL", "egl")
-    egl_device_from_cuda()
+    os.environ.setdefault("MUJOCO_GL", "egl")  # train_run then renders on the run's own GPU (envs.egl_device)
     run_dir = Path(run_dir)
     lock = rundir.try_lock(run_dir)
     if lock is None:

@@ -55,14 +55,12 @@ def default_stop_signals() -> None:
 
 
 def worker_env(gpu: str | None) -> dict[str, str]:
-    """A worker's environment: one CPU thread for torch/OpenMP, and (on a GPU machine) its own GPU for CUDA and
-    for MuJoCo's EGL renderer."""
+    """A worker's environment: one CPU thread for torch/OpenMP, and (on a GPU machine) its own GPU. The worker
+    finds the EGL device that is that GPU itself (envs.egl_device): an EGL index is no CUDA index."""
     env = dict(os.environ, OMP_NUM_THREADS="1", MKL_NUM_THREADS="1")
     env.setdefault("MUJOCO_GL", "egl")
     if gpu is not None:
         env["CUDA_VISIBLE_DEVICES"] = gpu
-        if gpu.isdigit():
-            env["MUJOCO_EGL_DEVICE_ID"] = gpu
     return env
 
 

@@ -61,8 +61,10 @@ def test_run_stopped_after_first_evaluation_resumes_without_repeating_or_losing(
 
     assert all(r["seed_protocol"] == "fresh" and r["seeds"] == evaluation_seeds(cfg, r["epoch"])[0] for r in evals)
     assert len({tuple(r["seeds"]) for r in evals}) == len(evals)
-    precision = store.read_json_or_empty(run_dir / "environment.json")["precision"]
+    environment = store.read_json_or_empty(run_dir / "environment.json")
+    precision = environment["precision"]
     assert precision["matmul"] == "ieee" and precision["autocast"] is None  # CPU float32, no train.amp
+    assert environment["rendering"]["egl_device"] is None  # a CPU run: MuJoCo's own choice of EGL device
     assert (run_dir / "checkpoints" / "best.pt").exists() and (run_dir / "export" / "model.safetensors").exists()
 
 

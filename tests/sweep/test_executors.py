@@ -49,7 +49,7 @@ def test_the_launcher_keeps_to_workers_and_each_run_gets_a_gpu_and_one_thread(tm
     assert states == {d: "done" for d in dirs}  # the worker's exit code read by worker.outcome
     envs = [json.loads((d / "env.json").read_text()) for d in dirs]
     assert {e["CUDA_VISIBLE_DEVICES"] for e in envs} == {"3", "5"}
-    assert all(e["MUJOCO_EGL_DEVICE_ID"] == e["CUDA_VISIBLE_DEVICES"] and e["OMP_NUM_THREADS"] == "1" for e in envs)
+    assert all(e["OMP_NUM_THREADS"] == "1" for e in envs)  # the EGL device: the worker's (envs.egl_device)
     cpu = executors.LocalExecutor(gpus=[], command=write_env)
     assert cpu.workers == cpu.max_in_flight == 1  # no GPU: one at a time unless --workers says otherwise
     [handle] = cpu.submit([dirs[0]])
