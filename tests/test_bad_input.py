@@ -38,6 +38,10 @@ CASES = [
     (TRAIN + ["--dataset", "missing.zarr"], "missing dataset"),
     (TRAIN + ["--dataset", "nan.zarr"], "data/action has NaN or inf in 2 of 30 rows (first: 3, 17)"),
     (TRAIN + ["--dataset", "adir"], "corrupt dataset adir"),
+    (TRAIN + ["--dataset", "pickle.zarr"], "corrupt dataset pickle.zarr: zarr cannot read data/action (ValueError: "
+                                           "No Zarr data type found that matches"),
+    (TRAIN + ["--dataset", "robot.zarr"], "dataset robot.zarr has 7-D data/action, but task metaworld-reach takes "
+                                          "4-D actions"),
     (["train", "--method", "nope", "--task", "metaworld-reach"], "unknown method 'nope'"),
     (["train", "--method", "mp1", "--task", "metaworld-nope"], "unknown task 'metaworld-nope'"),
     (["train", "--method", "mp1", "--task", "metaworld-reach", "--profile", "nope"], "unknown profile 'nope'"),
@@ -54,6 +58,7 @@ CASES = [
     (RUN + ["--set", "train.device=cuda:99"], "'cuda:99'"),
     (RUN + ["--set", "objective.flow_ratio=2"], "objective.flow_ratio=2: must be <= 1"),
     (RUN + ["--set", "data.dataset=nan.zarr"], "data/action has NaN or inf"),
+    (RUN + ["--set", "data.dataset=robot.zarr"], "robot.zarr has 7-D data/action, but task metaworld-reach takes"),
     (RUN[:-1] + ["--no-wait"], "--no-wait applies to --executor slurm only"),
     (["run", "--suite", "nope", "--methods", "mp1", "--dry-run"], "unknown suite 'nope'"),
     (["run", "--tasks", "metaworld-reach", "--methods", "nope", "--dry-run"], "unknown method 'nope'"),
@@ -139,11 +144,34 @@ def make_workdir(tmp_path: Path) -> Path:
     (tmp_path / "bad-grid.yaml").write_text("variants:\n  a: {}\n  b: {objective: {lambda_disp: -1}}\n")
     (tmp_path / "bad-profile.yaml").write_text("train: {batch_size: '8'}\n")  # a string where a number belongs
     rng = np.random.default_rng(0)
-    arrays = {"point_cloud": rng.normal(size=(30, 256, 6)), "state": rng.normal(size=(30, 39)),
-              "action": rng.normal(size=(30, 4))}
+    arrays = {"point_cloud": rng.normal(size=(30, 256, 6)), "state": rng.normal(size=(30, 9)),
+              "action": rng.normal(size=(30, 4))}  # Meta-World's sizes
     arrays["action"][[3, 17]] = np.nan  # the dataset a broken converter writes: refused on open
     write_dataset(tmp_path / "nan.zarr", {k: v.astype(np.float32) for k, v in arrays.items()}, np.array([10, 30]))
+    fine = {k: np.nan_to_num(v).astype(np.float32) for k, v in arrays.items()}
+    write_dataset(tmp_path / "robot.zarr", {**fine, "action": np.zeros((30, 7), np.float32)}, np.array([30]))
+    write_pickled_actions(tmp_path / "pickle.zarr", fine)
     return tmp_path
+
+
+def write_pickled_actions(path: Path, arrays: dict) -> None:
+    """A zarr format 2 dataset whose data/action is an object array behind numcodecs' pickle codec (what zarr 2
+    wrote for `dtype=object, object_codec=Pickle()`), which zarr 3 refuses to open. zarr 3 cannot write one, so
+    its metadata and its one chunk are written here as zarr 2 did, the chunk by numcodecs itself."""
+    import json
+
+    import numcodecs
+
+    write_dataset(path, {k: v for k, v in arrays.items() if k != "action"}, np.array([len(arrays["action"])]))
+    codec = numcodecs.Pickle()
+    rows = np.empty(len(arrays["action"]), dtype=object)
+    rows[:] = [list(r) for r in arrays["action"]]
+    folder = path / "data" / "action"
+    folder.mkdir()
+    (folder / ".zarray").write_text(json.dumps({
+        "zarr_format": 2, "shape": [len(rows)], "chunks": [len(rows)], "dtype": "|O", "compressor": None,
+        "fill_value": 0, "filters": [codec.get_config()], "order": "C", "dimension_separator": "."}))
+    (folder / "0").write_bytes(codec.encode(rows))
 
 
 def assert_refused(result: subprocess.CompletedProcess, needle: str, before: dict, after: dict) -> None:

@@ -85,13 +85,14 @@ def run_inputs(cfg, run_dir: Path) -> str:
     the device, the dataset. Returns the torch device."""
     folder_path(run_dir, "run folder")
     if cfg.data.dataset is not None:
-        dataset(Path(cfg.data.dataset).expanduser(), cfg.train.train_points)
+        dataset(Path(cfg.data.dataset).expanduser(), cfg.train.train_points, cfg.task)
     return device(cfg.train.device, "train.device")  # last: it imports torch
 
 
-def dataset(path: Path, train_points: int | None = None) -> None:
+def dataset(path: Path, train_points: int | None = None, task: str | None = None) -> None:
     """A dataset given by the user (--dataset, data.dataset) holds the reference layout with finite values
-    (zarr_io's checks), and clouds of at least train.train_points points."""
+    (zarr_io's checks), clouds of at least train.train_points points, and the action and state sizes of `task`
+    (a policy trained on 7-D actions cannot act in a 4-D task: refused here, not at its first evaluation)."""
     from omp_bench.data.zarr_io import read_dataset
 
     arrays, _ = read_dataset(path, keys=("point_cloud", "state", "action"))
@@ -99,3 +100,11 @@ def dataset(path: Path, train_points: int | None = None) -> None:
     if train_points is not None and train_points > stored:
         raise UserError(f"train.train_points={train_points} must be <= the {stored} points per cloud of dataset "
                         f"{path}")
+    if task is not None:
+        from omp_bench.envs import tasks
+
+        for key, wanted in zip(("action", "state"), tasks.dims(task)):
+            size = arrays[key].shape[1]
+            if size != wanted:
+                raise UserError(f"dataset {path} has {size}-D data/{key}, but task {task} takes {wanted}-D "
+                                f"{key}s; give a dataset recorded on {task}")

@@ -37,29 +37,56 @@ def write_dataset(path: Path, arrays: dict[str, np.ndarray], episode_ends: np.nd
 
 
 def read_dataset(path: Path, keys=REQUIRED_KEYS) -> tuple[dict[str, np.ndarray], np.ndarray]:
-    """Load the named arrays into memory, with a one-line error for a missing or corrupt dataset."""
+    """Load the named arrays into memory, with a one-line error for a missing or corrupt dataset: whatever zarr or
+    numcodecs raise while opening or decoding an array (an object dtype behind the pickle codec, a damaged chunk)
+    is refused naming that array."""
     path = Path(path)
     if not path.exists():
         raise UserError(f"missing dataset: {path}")
     try:
         root = zarr.open_group(str(path), mode="r")
         data, meta = root["data"], root["meta"]
+        if not (isinstance(data, zarr.Group) and isinstance(meta, zarr.Group)):
+            raise TypeError("data/ and meta/ must be groups")
     except Exception as exc:  # zarr raises several types for a folder that is not a dataset
         raise UserError(f"corrupt dataset {path}: not a zarr group with data/ and meta/ ({type(exc).__name__})") \
             from None
-    missing = [k for k in (*keys, ) if k not in data]
-    if "episode_ends" not in meta:
-        missing.append("meta/episode_ends")
+    opened = {f"data/{k}": _open_array(path, data, "data", k) for k in keys}
+    opened["meta/episode_ends"] = _open_array(path, meta, "meta", "episode_ends")
+    missing = [name.removeprefix("data/") for name, a in opened.items() if a is None]
     if missing:
         raise UserError(f"corrupt dataset {path}: missing {', '.join(missing)}; "
                         f"the reference layout needs data/{{{','.join(REQUIRED_KEYS)}}} and meta/episode_ends")
-    try:
-        arrays = {k: np.asarray(data[k][...]) for k in keys}
-        ends = np.asarray(meta["episode_ends"][...], dtype=np.int64)
-    except Exception as exc:
-        raise UserError(f"corrupt dataset {path}: cannot read its arrays ({type(exc).__name__}: {exc})") from None
+    arrays = {k: _read_array(path, f"data/{k}", opened[f"data/{k}"]) for k in keys}
+    ends = _read_array(path, "meta/episode_ends", opened["meta/episode_ends"]).astype(np.int64)
     check_layout(path, arrays, ends)
     return arrays, ends
+
+
+def _zarr_failure(path: Path, name: str, exc: Exception) -> UserError:
+    reason = str(exc).splitlines()[0][:200] if str(exc) else ""
+    return UserError(f"corrupt dataset {path}: zarr cannot read {name} ({type(exc).__name__}: {reason})")
+
+
+def _open_array(path: Path, group, group_name: str, key: str):
+    """group[key] as a zarr array, None when the group has no such member. Opening parses the array's metadata,
+    where zarr refuses what it has no data type or codec for."""
+    try:
+        member = group[key]
+    except KeyError:
+        return None
+    except Exception as exc:
+        raise _zarr_failure(path, f"{group_name}/{key}", exc) from None
+    if not isinstance(member, zarr.Array):
+        raise UserError(f"corrupt dataset {path}: {group_name}/{key} is a group, not an array")
+    return member
+
+
+def _read_array(path: Path, name: str, array) -> np.ndarray:
+    try:
+        return np.asarray(array[...])
+    except Exception as exc:  # a chunk that its codecs cannot decode
+        raise _zarr_failure(path, name, exc) from None
 
 
 RANKS = {"point_cloud": 3, "state": 2, "action": 2}  # rows x points x channels, rows x D, rows x A
