@@ -60,6 +60,9 @@ CASES = [
     (RUN + ["--set", "data.dataset=nan.zarr"], "data/action has NaN or inf"),
     (RUN + ["--set", "data.dataset=robot.zarr"], "robot.zarr has 7-D data/action, but task metaworld-reach takes"),
     (RUN[:-1] + ["--no-wait"], "--no-wait applies to --executor slurm only"),
+    (RUN + ["--gpus", "2"], "--gpus 2: a run trains on one GPU; allowed: 0 or 1"),  # it used one of the two
+    (RUN + ["--set", "train.compile=true", "--set", "objective.jvp_mode=mp1"],
+     "objective.jvp_mode=mp1 cannot run with train.compile=true"),
     (["run", "--suite", "nope", "--methods", "mp1", "--dry-run"], "unknown suite 'nope'"),
     (["run", "--tasks", "metaworld-reach", "--methods", "nope", "--dry-run"], "unknown method 'nope'"),
     # demos

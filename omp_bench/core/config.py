@@ -342,6 +342,10 @@ def resolve(method: str, task: str, seed: int, profile: str = "paper", overrides
         values = deep_update(values, layer)
     cfg = build(RunConfig, values)  # first, and without torch: a bad section value is refused in a blink
     cfg.objective = spec.objective_settings(cfg.objective)  # fills defaults; imports the objective (and torch)
+    if cfg.train.compile and cfg.objective.get("derivative") == "jvp" and cfg.objective.get("jvp_mode") == "mp1":
+        raise UserError("objective.jvp_mode=mp1 cannot run with train.compile=true (MP1's JVP is a double backward, "
+                        "which torch.compile's aot_autograd does not support); use jvp_mode forward or "
+                        "forward-nograd, or train.compile=false")
     return cfg
 
 

@@ -370,8 +370,8 @@ def check(name: str, workers: int | None = None, *, time_min: int | None = None,
     for flag, value in (("--time", time_min), ("--cpus", cpus)):
         if value is not None and value < 1:
             raise UserError(f"{flag} must be at least 1, not {value}")
-    if gpus is not None and gpus < 0:
-        raise UserError(f"--gpus must be 0 or more, not {gpus}")
+    if gpus is not None and not 0 <= gpus <= 1:  # a run trains on one device: N > 1 would leave N - 1 idle
+        raise UserError(f"--gpus {gpus}: a run trains on one GPU; allowed: 0 or 1 (more runs at once: --workers)")
     parse_slurm_options(slurm_options)
     module = BACKEND_PACKAGE.get(name)
     if module is not None and importlib.util.find_spec(module) is None:

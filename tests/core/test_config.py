@@ -83,6 +83,17 @@ def test_the_baselines_settings_are_typed_and_bounded(method, setting, message):
         resolve(method, "metaworld-reach", 0, "smoke", parse_set([setting]))
 
 
+def test_mp1_jvp_under_torch_compile_is_refused_in_one_line():
+    """Fails on the code before the rule: resolve accepted it, and the run failed at its first step deep inside
+    aot_autograd ("does not currently support double backward"). The other JVP forms compile."""
+    for method in ("mp1", "omp-jvp"):
+        with pytest.raises(UserError, match="^objective.jvp_mode=mp1 cannot run with train.compile=true") as exc:
+            resolve(method, "metaworld-reach", 0, "smoke", parse_set(["train.compile=true", "objective.jvp_mode=mp1"]))
+        assert len(str(exc.value).splitlines()) == 1
+    resolve("omp-jvp", "metaworld-reach", 0, "smoke", parse_set(["train.compile=true"]))  # forward: fine
+    resolve("omp-dde", "metaworld-reach", 0, "smoke", parse_set(["train.compile=true", "objective.jvp_mode=mp1"]))
+
+
 def test_an_exponent_without_a_dot_is_a_number_not_a_string():
     """YAML 1.1 reads 1e-4 as a string; --set train.lr=1e-4 is what people type."""
     assert parse_set(["train.lr=1e-4", "train.weight_decay=-2.5E+3"]) == {"train": {"lr": 1e-4,

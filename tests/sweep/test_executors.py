@@ -194,3 +194,11 @@ def test_extra_sbatch_options_and_the_signal_before_a_time_limit():
     assert [executors.slurm_signal_delay_s(m) for m in (2, 5, 6, 60, 24 * 60)] == [30, 75, 90, 90, 90]
     with pytest.raises(UserError, match="--time must be at least 1, not 0"):
         executors.make("slurm", time_min=0)
+
+
+def test_more_than_one_gpu_per_run_is_refused_on_every_executor():
+    """Fails on the code before the rule: --gpus 2 was accepted, and each run used one of its two GPUs."""
+    for name in executors.NAMES:
+        with pytest.raises(UserError, match=r"^--gpus 2: a run trains on one GPU; allowed: 0 or 1"):
+            executors.check(name, gpus=2)
+    executors.check("local", gpus=1)
