@@ -89,4 +89,11 @@ class EMA:
         return self._shadow.state_dict()
 
     def load_state_dict(self, state: dict) -> None:
+        """Load a state dict (EMAModel's too), its shadow weights placed on their parameters' device and dtype:
+        a checkpoint is read to the CPU, and the next step lerps each shadow into a parameter on the run's device."""
         self._shadow.load_state_dict(state)
+        params = list(self.model.parameters())
+        shadow = self._shadow.shadow_params
+        if len(shadow) != len(params):
+            raise ValueError(f"EMA state with {len(shadow)} shadow parameters for a model of {len(params)}")
+        self._shadow.shadow_params = [s.to(p.device, p.dtype) for s, p in zip(shadow, params)]

@@ -43,10 +43,44 @@ def load_checkpoint(path: Path) -> dict:
 
 def save_checkpoint(path: Path, policy, ema, optimizer, scheduler, gen, epoch: int, step: int, last_eval: int,
                     best: float) -> None:
+    """latest.pt: everything a resumed run needs to continue as if never stopped, the RNG streams included (the
+    CUDA ones where the run trains on CUDA: its noise and (t, r) draws are made there)."""
+    rng = {"torch_rng": torch.get_rng_state()}
+    if policy.device.type == "cuda":
+        rng["cuda_rng"] = torch.cuda.get_rng_state_all()
     store.atomic_torch_save({
         "policy": policy.state_dict(), "ema": ema.state_dict(), "optimizer": optimizer.state_dict(),
-        "scheduler": scheduler.state_dict(), "sampler_rng": gen.get_state(), "torch_rng": torch.get_rng_state(),
+        "scheduler": scheduler.state_dict(), "sampler_rng": gen.get_state(), **rng,
         "epoch": epoch, "step": step, "last_eval": last_eval, "best_success": best}, path)
+
+
+def restore(ck: dict, policy, ema, optimizer, scheduler, gen, optimizer_impl: str) -> None:
+    """Load latest.pt's training state (read to the CPU) into a run built on its own device: afterwards every tensor
+    the next step touches (weights, normaliser buffers, EMA shadow, optimiser moments and step counts) sits on its
+    parameter's device and dtype. A checkpoint from before the CUDA RNG was saved loads too (that stream restarts)."""
+    policy.load_state_dict(ck["policy"])  # copies into the policy's own tensors, on its device
+    ema.load_state_dict(ck["ema"])
+    optimizer.load_state_dict(ck["optimizer"])  # casts the moments to each parameter's device and dtype
+    use_optimizer_kernel(optimizer, optimizer_impl)
+    place_step_counts(optimizer)
+    scheduler.load_state_dict(ck["scheduler"])
+    gen.set_state(ck["sampler_rng"])
+    torch.set_rng_state(ck["torch_rng"])
+    if "cuda_rng" in ck and torch.cuda.is_available():
+        for index, state in enumerate(ck["cuda_rng"][:torch.cuda.device_count()]):
+            torch.cuda.set_rng_state(state, index)
+
+
+def place_step_counts(optimizer) -> None:
+    """Adam's step counts where the kernel now chosen reads them: on the parameter's device for the fused and
+    capturable kernels, on the CPU otherwise (as torch makes them). optimizer.load_state_dict placed them for the
+    kernel the checkpoint was written with, which train.optimizer_impl (not hashed) may have changed since."""
+    for group in optimizer.param_groups:
+        on_device = group.get("fused") or group.get("capturable")
+        for p in group["params"]:
+            state = optimizer.state.get(p, {})
+            if isinstance(state.get("step"), torch.Tensor):
+                state["step"] = state["step"].to(p.device if on_device else "cpu", torch.float32)
 
 
 def seed_everything(seed: int) -> torch.Generator:
@@ -114,13 +148,7 @@ def _train(cfg: RunConfig, run_dir: Path, device: str, show_progress: bool, on_e
     saved = None  # the epoch of the latest checkpoint
     if latest.exists():
         ck = load_checkpoint(latest)
-        policy.load_state_dict(ck["policy"])
-        ema.load_state_dict(ck["ema"])
-        optimizer.load_state_dict(ck["optimizer"])
-        use_optimizer_kernel(optimizer, cfg.train.optimizer_impl)
-        scheduler.load_state_dict(ck["scheduler"])
-        gen.set_state(ck["sampler_rng"])
-        torch.set_rng_state(ck["torch_rng"])
+        restore(ck, policy, ema, optimizer, scheduler, gen, cfg.train.optimizer_impl)
         epoch, step, last_eval, best = ck["epoch"], ck["step"], ck["last_eval"], ck["best_success"]
         saved = epoch
         # evaluation lines written after this checkpoint would be repeated: drop them
