@@ -98,6 +98,20 @@ def _episodes(evaluator, policy, seeds: list[int], videos: int, video_path, labe
     return per_episode
 
 
+def checkpoint_result(info: dict, per_episode: list[float]) -> dict:
+    """One re-evaluated checkpoint: its info, every episode's success (Adroit's can be a half), their sum and rate."""
+    return {**info, "per_episode": per_episode, "successes": float(sum(per_episode)),
+            "success_rate": float(sum(per_episode) / len(per_episode))}
+
+
+def top_result(rows: list[dict]) -> dict:
+    """The top-5 re-evaluation of its checkpoints' results: the mean of their success rates (the logged top5's
+    counterpart) and the episodes behind it, pooled, for its Wilson interval."""
+    return {"success_rate": float(sum(r["success_rate"] for r in rows) / len(rows)),
+            "successes": float(sum(r["successes"] for r in rows)),
+            "episodes_total": sum(len(r["per_episode"]) for r in rows)}
+
+
 def reevaluate(run_dir: Path, episodes: int = 100, checkpoint: str = "best", device: str | None = None,
                progress=None, videos: int = 0, workers: int | None = None) -> dict:
     """Evaluate a run's fixed checkpoint (or each of its top-5) on `episodes` fresh seeded episodes; writes
@@ -132,19 +146,15 @@ def reevaluate(run_dir: Path, episodes: int = 100, checkpoint: str = "best", dev
                                     lambda s, n=name: rundir.reeval_video_file(run_dir, n, s),
                                     f"{cfg.method} {name}", progress, len(rows) * len(seeds),
                                     len(targets) * len(seeds))
-            rows.append({**info, "per_episode": per_episode, "successes": float(sum(per_episode)),
-                         "success_rate": float(sum(per_episode) / len(per_episode))})
+            rows.append(checkpoint_result(info, per_episode))
     finally:
         evaluator.close()
     common = {"config_hash": cfg.config_hash(), "task": cfg.task, "method": cfg.method, "seed": cfg.seed,
               "episodes": len(seeds), "seeds": seeds, "seconds": round(time.time() - t0, 2),
               "workers": evaluator.workers, "seed_offset": SEED_OFFSET, "environment": envinfo.stack(device)}
     if checkpoint == TOP:
-        successes = sum(r["successes"] for r in rows)
-        result = {"checkpoint": TOP, "checkpoints": rows, **common,
-                  "success_rate": float(sum(r["success_rate"] for r in rows) / len(rows)),
-                  "logged_top5": scoring.score(rundir.evaluations(run_dir), "top5"),
-                  "successes": successes, "episodes_total": len(rows) * len(seeds)}
+        result = {"checkpoint": TOP, "checkpoints": rows, **common, **top_result(rows),
+                  "logged_top5": scoring.score(rundir.evaluations(run_dir), "top5")}
     else:
         result = {**rows[0], **common}
     store.atomic_write_json(rundir.reeval_file(run_dir, checkpoint), result)

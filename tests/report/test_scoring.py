@@ -46,6 +46,31 @@ def test_scores_follow_epoch_order_not_line_order_and_count_an_epoch_once():
     assert scoring.score(repeated, "top5") == pytest.approx((0.7 + 0.6 + 0.5 + 0.4 + 0.3) / 5)
 
 
+@pytest.mark.parametrize("name, expected", [
+    # (score, successes, episodes) of RATES at 20 episodes an evaluation: the evaluations each score averages
+    ("top5", ((0.9 + 0.7 + 0.6 + 0.5 + 0.4) / 5, 18 + 14 + 12 + 10 + 8, 100)),
+    ("top-2", ((0.9 + 0.7) / 2, 18 + 14, 40)),
+    ("max", (0.9, 18, 20)),
+    ("last", (0.4, 8, 20)),
+    ("last-3", ((0.2 + 0.6 + 0.4) / 3, 4 + 12 + 8, 60)),
+])
+def test_the_episodes_behind_a_score_are_those_of_the_evaluations_it_averages(tmp_path, name, expected):
+    score, successes, episodes = scoring.score_with_episodes(tmp_path, log(*RATES), name)
+    assert (score, successes, episodes) == pytest.approx(expected)
+
+
+def test_top5_reeval_score_is_the_mean_of_the_reevaluated_checkpoints(tmp_path):
+    from omp_bench.core import rundir
+
+    assert scoring.score_with_episodes(tmp_path, log(*RATES), "top5-reeval") == (None, 0.0, 0)  # not re-evaluated
+    # five checkpoints, 4 episodes each: 4, 3, 2.5 (an Adroit half success), 1 and 0 successes
+    store.atomic_write_json(rundir.reeval_file(tmp_path, "top5"), {
+        "checkpoints": [{"success_rate": r} for r in (1.0, 0.75, 0.625, 0.25, 0.0)],
+        "successes": 10.5, "episodes_total": 20})
+    score, successes, episodes = scoring.score_with_episodes(tmp_path, log(*RATES), "top5-reeval")
+    assert (score, successes, episodes) == pytest.approx((10.5 / 20, 10.5, 20))
+
+
 def test_empty_log_has_no_score():
     assert scoring.score([], "top5") is None
 

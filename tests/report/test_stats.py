@@ -43,6 +43,20 @@ def test_iqm_mean_median_and_optimality_gap_match_hand_computation():
     assert point[3] == pytest.approx(1 - X.mean())
 
 
+# seeds x tasks success rates on three tasks whose means are skewed (0.1, 0.2, 0.9): their mean (0.4) and median
+# (0.2) differ, as two tasks' mean and median never do
+SKEWED = np.array([[0.1, 0.2, 0.9], [0.0, 0.3, 1.0], [0.2, 0.1, 0.8]])
+
+
+def test_mean_and_median_of_skewed_per_task_means_match_hand_values():
+    iqm, mean, median, gap = stats.aggregate_metrics(SKEWED)
+    # IQM: 9 values sorted 0, .1, .1, .2, .2, .3, .8, .9, 1; floor(9 / 4) = 2 dropped each side, the middle 5 kept
+    assert iqm == pytest.approx((0.1 + 0.2 + 0.2 + 0.3 + 0.8) / 5)
+    assert mean == pytest.approx((0.1 + 0.2 + 0.9) / 3)
+    assert median == pytest.approx(0.2)
+    assert gap == pytest.approx(1 - 0.4)
+
+
 def test_stratified_bootstrap_interval_matches_an_independent_resampling():
     """Seed the global RNG as stats.seeded does and resample runs within each task by hand: same percentiles."""
     reps = 300
@@ -218,6 +232,16 @@ def test_single_seed_cells_say_n1_with_a_wilson_interval(results):
     rows, cols = tables.build_rows("main", [r for r in tables.collect(results, "exp", "last") if r.method == "dp3"],
                                    with_paper=False)
     assert "60.0 (n=1)" in tables.render(rows, cols, "markdown", False, "cap")
+
+
+def test_single_seed_top5_interval_pools_the_episodes_of_the_five_best_evaluations(tmp_path):
+    """One seed, seven evaluations of 10 episodes: top5 averages 0.9, 0.7, 0.6, 0.5, 0.2 (58.0%) and its Wilson
+    interval is over those 50 episodes, 29 successes: [44.2, 70.6] by the closed form. The five worst would give
+    14 of 50, [17, 42]."""
+    make_run(tmp_path, "dp3", "metaworld-reach", 0, [0.0, 0.2, 0.9, 0.5, 0.7, 0.1, 0.6])
+    reach = next(line for line in tables.per_task_table(tmp_path, "top5", "exp").splitlines()
+                 if line.startswith("| metaworld-reach |"))
+    assert "58.0 [44, 71] (n=1, 50 ep.)" in reach, reach
 
 
 # -- every table in every format --------------------------------------------------------------------------------

@@ -81,7 +81,6 @@ def test_top5_checkpoints_reevaluated_on_fresh_seeds_and_scored(tmp_path, smoke_
     from typer.testing import CliRunner
 
     from omp_bench.cli import app
-    from omp_bench.report import scoring
     from omp_bench.run import train
 
     cfg = smoke_cfg(smoke_dataset, seed=1, train={"epochs": 5, "eval_every": 1, "keep_top_k": 5},
@@ -103,14 +102,26 @@ def test_top5_checkpoints_reevaluated_on_fresh_seeds_and_scored(tmp_path, smoke_
     assert len(out["checkpoints"]) == 5 and out["episodes"] == 2
     assert not {s for r in evals for s in r["seeds"]} & set(out["seeds"])  # fresh seeds
     assert [c["checkpoint_epoch"] for c in out["checkpoints"]] == [e for _, e in topk.ranked(run_dir)]
-    assert out["success_rate"] == pytest.approx(np.mean([c["success_rate"] for c in out["checkpoints"]]))
-    assert out["logged_top5"] == pytest.approx(scoring.score(evals, "top5"))
+    per_episode = [c["per_episode"] for c in out["checkpoints"]]  # what reeval.top_result summed (tested below)
+    assert out["successes"] == sum(map(sum, per_episode)) and out["episodes_total"] == 10
+    assert out["logged_top5"] == pytest.approx(sum(sorted((r["success_rate"] for r in evals), reverse=True)[:5]) / 5)
     mp4s = sorted(run_dir.glob("reeval-top5-epoch*-seed*.mp4"))
     assert len(mp4s) == 5 and iio.imread(mp4s[0]).shape[0] == EPISODE + 1
     table = runner.invoke(app, ["table", "--results", str(tmp_path), "--experiment", "exp", "--per-task",
                                 "--score", "top5-reeval"])
     assert table.exit_code == 0, table.output
     assert f"{100 * out['success_rate']:.1f} [" in table.output and "(n=1, 10 ep.)" in table.output
+
+
+def test_top5_reevaluation_summary_against_hand_values():
+    from omp_bench.run import reeval
+
+    episodes = [[1, 1, 1, 1], [1, 1, 0, 1], [1, 0.5, 0, 1], [0, 0, 1, 0], [0, 0, 0, 0]]  # Adroit: a half success
+    rows = [reeval.checkpoint_result({"checkpoint_epoch": e}, p) for e, p in zip((9, 7, 3, 8, 1), episodes)]
+    assert [r["success_rate"] for r in rows] == [1.0, 0.75, 0.625, 0.25, 0.0]
+    assert [r["successes"] for r in rows] == [4.0, 3.0, 2.5, 1.0, 0.0] and rows[2]["checkpoint_epoch"] == 3
+    assert reeval.top_result(rows) == {"success_rate": pytest.approx(2.625 / 5), "successes": 10.5,
+                                       "episodes_total": 20}
 
 
 def test_top5_reevaluation_refuses_a_run_with_fewer_kept_checkpoints(tmp_path):
