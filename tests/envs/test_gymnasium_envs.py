@@ -60,31 +60,64 @@ def test_every_paper_task_passes_gymnasiums_env_checker(task):
     env.close()  # closing twice is allowed
 
 
+class HandToGoalBox:
+    """A scripted Meta-World reach policy, for evaluations that succeed in some episodes and fail in others: the hand
+    moves over the middle of reach's goal box, then down through it, plus 0.2 x the episode's sampler noise (so the
+    per-episode generators matter as they do for a network). It reads agent_pos only, never the goal: whether an
+    episode succeeds depends on where its seed put the goal."""
+
+    TARGET = (0.0, 0.85, 0.05)  # reach-v3's goal box: x [-0.1, 0.1], y [0.8, 0.9], z [0.05, 0.3]
+
+    def __init__(self, cfg, noise: float = 0.2):
+        h = cfg.horizon
+        self.horizon, self.n_obs_steps, self.n_action_steps = h.horizon, h.n_obs_steps, h.n_action_steps
+        self.action_dim, self.noise = 4, noise
+
+    def reset(self) -> None:
+        pass
+
+    def predict_action(self, obs: dict, generator=None, noise=None) -> dict:
+        hand = obs["agent_pos"][:, -1, :3]
+        b = hand.shape[0]
+        if noise is None:  # one worker: drawn from the episode's generator, as Policy.predict_action does
+            noise = torch.randn(b, self.horizon, self.action_dim, generator=generator)
+        err = torch.tensor(self.TARGET) - hand
+        over_the_box = err[:, :2].norm(dim=1, keepdim=True) < 0.02
+        move = (10 * torch.where(over_the_box, err, torch.cat([err[:, :2], torch.zeros(b, 1)], 1))).clamp(-1, 1)
+        action = torch.cat([move, torch.zeros(b, 1)], 1)[:, None] + self.noise * noise[:, :self.n_action_steps]
+        return {"action": action}
+
+
 @pytest.mark.slow
 def test_parallel_evaluation_equals_one_worker():
     """Same seeds, same successes and success steps; returns equal to float rounding (a batch of one is summed by
-    a matrix-vector kernel, a batch of N by a matrix-matrix one, so actions agree to ~1e-6, not bitwise)."""
+    a matrix-vector kernel, a batch of N by a matrix-matrix one, so actions agree to ~1e-6, not bitwise). Once with
+    an untrained network (which never succeeds) and once with a scripted policy that succeeds in some episodes."""
     from omp_bench.bench.profiling import build
     from omp_bench.core.config import resolve
     from omp_bench.run.evaluate import Evaluator
 
-    cfg = resolve("omp-dde", "metaworld-reach", 0, "smoke", {"env": {"episode_length": 24}})
+    cfg = resolve("omp-dde", "metaworld-reach", 0, "smoke", {"env": {"episode_length": 40}})
     torch.manual_seed(0)
-    policy = build(cfg, "cpu").eval()
-    seeds = [7, 8, 9]  # 3 episodes on 2 workers: the last round is padded
+    policies = {"network": build(cfg, "cpu").eval(), "scripted": HandToGoalBox(cfg)}
+    seeds = [7, 10, 11]  # 3 episodes on 2 workers: the last round is padded
     results = {}
     for workers in (1, 2):
         evaluator = Evaluator(cfg, "cpu", workers=workers)
         try:
-            results[workers] = evaluator.rollouts(policy, seeds)
+            for name, policy in policies.items():
+                results[name, workers] = evaluator.rollouts(policy, seeds)
         finally:
             evaluator.close()
-    serial, parallel = results[1], results[2]
-    for key in ("seed", "success", "success_steps"):
-        assert [e[key] for e in parallel] == [e[key] for e in serial]
-    np.testing.assert_allclose([e["return"] for e in parallel], [e["return"] for e in serial], rtol=1e-4)
-    # the three episodes differ from each other: a seed mix-up could not pass
-    assert len({round(e["return"], 3) for e in serial}) == 3
+    for name in policies:
+        serial, parallel = results[name, 1], results[name, 2]
+        for key in ("seed", "success", "success_steps"):
+            assert [e[key] for e in parallel] == [e[key] for e in serial], (name, key)
+        np.testing.assert_allclose([e["return"] for e in parallel], [e["return"] for e in serial], rtol=1e-4)
+        # the three episodes differ from each other: a seed mix-up could not pass
+        assert len({round(e["return"], 3) for e in serial}) == 3, name
+    # a success hard-coded to 0 (or 1) in either evaluator could not pass
+    assert [e["success"] for e in results["scripted", 1]] == [1.0, 0.0, 1.0]
 
 
 def test_eval_workers_below_one_is_refused_before_anything_runs(tmp_path):
