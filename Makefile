@@ -6,7 +6,7 @@ TORCH_SPEC ?= torch==2.13.0
 BIN := $(VENV)/bin
 export MUJOCO_GL ?= egl
 
-.PHONY: install sysdeps demo test test-fast test-cluster bench gpu-check clean
+.PHONY: install sysdeps demo test test-fast test-cluster test-mutants bench gpu-check clean
 
 install: $(VENV)/.installed
 
@@ -57,6 +57,12 @@ test: install
 
 test-fast: install
 	$(BIN)/python -m pytest -q -m "not slow"
+
+# Can the tests fail? Each mutant of tests/mutants/mutants.toml (a small patch of real code) is applied to a temporary
+# copy of the repository and the tests that own that code run there: killed or survived, exit 1 if one survives.
+# Not part of `make test`; several minutes (each killed mutant's tests also run once unpatched). docs/testing.md.
+test-mutants: install
+	$(BIN)/python tests/mutants/run.py
 
 # The sweep against a real one-node Slurm (Debian's packages, installed when missing; needs root) and a real Ray
 # cluster: .ci/slurm-one-node starts munged, slurmctld and slurmd in a temporary folder, runs the tests, and takes
