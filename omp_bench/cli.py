@@ -693,7 +693,8 @@ def run_sweep(suite: Optional[str] = typer.Option(None, help="Task suite (omp-be
               partition: Optional[str] = typer.Option(None, help="Slurm partition."),
               time_min: Optional[int] = typer.Option(None, "--time", help="Slurm time limit per run, minutes "
                                                      "(a run past it is requeued and resumes)."),
-              gpus: Optional[int] = typer.Option(None, help="GPUs per run (slurm, ray): 0 or 1 (a run trains on one)."),
+              gpus: Optional[int] = typer.Option(None, help="GPUs per run (slurm, ray): 0 or 1 (a run trains on "
+                                                 "one)."),
               cpus: Optional[int] = typer.Option(None, help="CPUs per run (slurm: default 2, ray: default 1)."),
               slurm_option: Optional[List[str]] = typer.Option(None, "--slurm-option", help="Any other sbatch "
                                                                "option, KEY=VALUE without the dashes (repeatable): "

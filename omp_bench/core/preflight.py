@@ -5,6 +5,7 @@ one-line UserError and leaves nothing on disk, never a traceback half-way throug
 """
 from __future__ import annotations
 
+import os
 import re
 from pathlib import Path
 
@@ -53,9 +54,44 @@ def file_path(path: Path, what: str) -> Path:
     return path
 
 
+def gpus_given(environ=None) -> list[str] | None:
+    """The GPUs a scheduler or the sweep gave this process (CUDA_VISIBLE_DEVICES: the local pool, Slurm's gres and
+    Ray set it), as its entries; [] when it names none (empty, -1, Slurm's NoDevFiles); None when it is unset."""
+    environ = os.environ if environ is None else environ
+    if "CUDA_VISIBLE_DEVICES" not in environ:
+        return None
+    entries = [g.strip() for g in environ["CUDA_VISIBLE_DEVICES"].split(",")]
+    return [g for g in entries if g and g not in ("-1", "NoDevFiles")]
+
+
+def no_cuda_reason() -> str:
+    """Why torch sees no CUDA here, in its own words (a CPU build, no driver, a driver that fails to start)."""
+    import torch
+
+    if torch.version.cuda is None:
+        return f"torch {torch.__version__} is built without CUDA"
+    try:
+        torch.cuda.init()  # raises the error that is_available() keeps to itself
+    except Exception as exc:
+        return f"{type(exc).__name__}: {str(exc).strip().splitlines()[0][:200] if str(exc).strip() else ''}"
+    return f"torch {torch.__version__} finds no CUDA device"
+
+
+def auto_choice() -> tuple[str, str]:
+    """What `auto` resolves to here, and why, in words for stderr and environment.json."""
+    import torch
+
+    if torch.cuda.is_available():
+        return "cuda", f"CUDA available ({torch.cuda.device_count()} device(s); cuda:0 is " \
+                       f"{torch.cuda.get_device_name(0)})"
+    return "cpu", f"no CUDA here: {no_cuda_reason()}"
+
+
 def device(requested: str, what: str = "device") -> str:
     """The torch device for `requested` (auto: cuda when available, else cpu); a CUDA device that this machine
-    does not have is refused. Imports torch for any device but cpu."""
+    does not have is refused, and so is `auto` on the CPU in a process that was given a GPU (gpus_given): a run
+    asked for a GPU never falls back to the CPU, where a paper-size step takes seconds. Imports torch for any
+    device but cpu."""
     requested = str(requested)
     if requested == "cpu":
         return requested
@@ -65,14 +101,19 @@ def device(requested: str, what: str = "device") -> str:
     import torch
 
     if requested == "auto":
-        return "cuda" if torch.cuda.is_available() else "cpu"
+        chosen, why = auto_choice()
+        if chosen == "cpu" and gpus_given():
+            raise UserError(f"{what} auto: this process was given GPU(s) (CUDA_VISIBLE_DEVICES="
+                            f"{os.environ['CUDA_VISIBLE_DEVICES']}) but {why}; it does not fall back to the CPU "
+                            f"(train.device=cpu trains there)")
+        return chosen
     if requested == "mps":
         if not (hasattr(torch.backends, "mps") and torch.backends.mps.is_available()):
             raise UserError(f"{what} 'mps' is not available on this machine; use cpu")
         return requested
     if not torch.cuda.is_available():
-        raise UserError(f"{what} {requested!r} asked for, but CUDA is not available here (torch "
-                        f"{torch.__version__}); use --device cpu or auto")
+        raise UserError(f"{what} {requested!r} asked for, but CUDA is not available here ({no_cuda_reason()}); "
+                        f"use --device cpu or auto")
     index = int(match.group(2) or 0)
     if index >= torch.cuda.device_count():
         raise UserError(f"{what} {requested!r}: this machine has {torch.cuda.device_count()} CUDA device(s) "

@@ -26,15 +26,22 @@ def device_name(device: str) -> str:
     return f"cpu ({platform.processor() or platform.machine()}, {__import__('os').cpu_count()} cores)"
 
 
-def stack(device: str, autocast: str | None = None) -> dict:
-    """`autocast`: the dtype a run's forward passes are autocast to (train.amp: "bf16"), None when they are not."""
+def stack(device: str, autocast: str | None = None, requested: str | None = None) -> dict:
+    """`autocast`: the dtype a run's forward passes are autocast to (train.amp: "bf16"), None when they are not.
+    `requested`: the device setting `device` was resolved from; for `auto`, what it chose and why is recorded."""
     import torch
 
     from omp_bench.core.precision import effective
+    from omp_bench.core.preflight import auto_choice
 
-    return {"versions": versions(), "device": str(device), "device_name": device_name(device),
-            "torch_threads": torch.get_num_threads(), "platform": platform.platform(),
-            "precision": {**effective(device), "autocast": autocast}}
+    record = {"versions": versions(), "device": str(device), "device_name": device_name(device),
+              "torch_threads": torch.get_num_threads(), "platform": platform.platform(),
+              "precision": {**effective(device), "autocast": autocast}}
+    if requested is not None:
+        record["device_requested"] = str(requested)
+        if requested == "auto":
+            record["device_choice"] = f"auto -> {device}: {auto_choice()[1]}"
+    return record
 
 
 def resolve_device(requested: str) -> str:

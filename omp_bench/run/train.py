@@ -8,6 +8,7 @@ an evaluation.
 from __future__ import annotations
 
 import random
+import sys
 import time
 from pathlib import Path
 
@@ -121,9 +122,10 @@ def _train(cfg: RunConfig, run_dir: Path, device: str, show_progress: bool, on_e
     torch.set_num_threads(cfg.train.threads)
     precision.apply_tf32(cfg.train.tf32)  # before anything runs on the device; recorded in environment.json
     rendering = egl_device.choose(device)  # before MuJoCo opens its first EGL display (demos, evaluation)
-    store.atomic_write_json(rundir.environment_file(run_dir),
-                            {**envinfo.stack(device, autocast="bf16" if cfg.train.amp else None),
-                             "rendering": rendering})
+    environment = envinfo.stack(device, autocast="bf16" if cfg.train.amp else None, requested=cfg.train.device)
+    store.atomic_write_json(rundir.environment_file(run_dir), {**environment, "rendering": rendering})
+    if "device_choice" in environment:  # train.device auto: say where it trains, a silent CPU run costs days
+        print(f"train.device {environment['device_choice']}", file=sys.stderr, flush=True)
     rundir.write_status(run_dir, state="running", config_hash=cfg.config_hash(), error=None)
     say = on_event or (lambda **kw: None)
 

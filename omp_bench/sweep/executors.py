@@ -21,7 +21,7 @@ import sys
 import time
 from pathlib import Path
 
-from omp_bench.core import rundir
+from omp_bench.core import preflight, rundir
 from omp_bench.core.errors import UserError, unknown
 from omp_bench.sweep.handles import STOP_GRACE_S, ProcessHandle, RayHandle, RunHandle, SubmititHandle
 
@@ -66,8 +66,9 @@ def worker_env(gpu: str | None) -> dict[str, str]:
 
 def visible_gpus() -> list[str]:
     """The GPUs this process may use, as CUDA_VISIBLE_DEVICES entries (honouring a CUDA_VISIBLE_DEVICES we got)."""
-    if "CUDA_VISIBLE_DEVICES" in os.environ:
-        return [g.strip() for g in os.environ["CUDA_VISIBLE_DEVICES"].split(",") if g.strip() and g.strip() != "-1"]
+    given = preflight.gpus_given()
+    if given is not None:
+        return given
     try:
         import torch
     except ImportError:

@@ -1,6 +1,7 @@
 """`omp-bench run --executor ray --ray-address ...` against a real Ray cluster started with `ray start --head`
 (on 127.0.0.1, 2 CPUs and one declared GPU: there is no GPU here, so the GPU is tested as the resource request
-and the CUDA_VISIBLE_DEVICES Ray hands the run)."""
+and the CUDA_VISIBLE_DEVICES Ray hands the run, which trains on the CPU it names: given a GPU, `auto` would refuse
+to fall back to the CPU)."""
 import os
 import signal
 import socket
@@ -79,7 +80,8 @@ def test_ray_cluster_by_address_worker_killed_then_resumed_with_a_gpu_request(tm
     args = ["run", "--tasks", TASK, "--methods", "mp1", "--seeds", 0, "--profile", "smoke", "--set",
             "eval.episodes=1", "--set", f"train.epochs={epochs}", "--set", f"train.eval_every={every}", "--set",
             "train.checkpoint_every=2", "--results", results, "--experiment", "ray", "--executor", "ray",
-            "--ray-address", ray_head, "--gpus", 1]
+            "--ray-address", ray_head, "--gpus", 1,
+            "--set", "train.device=cpu"]  # the declared GPU is no CUDA device: auto would refuse the CPU
     run = results / "ray" / "mp1" / TASK / "seed0"
     sweep = subprocess.Popen([sys.executable, "-m", "omp_bench.cli", *map(str, args)], stdout=subprocess.PIPE,
                              stderr=subprocess.STDOUT, text=True)
