@@ -17,7 +17,7 @@ from __future__ import annotations
 
 import re
 from pathlib import Path
-from typing import Callable
+from typing import Callable, TypeVar
 
 from omp_bench.core.errors import UserError
 from omp_bench.core import rundir
@@ -25,27 +25,20 @@ from omp_bench.core.store import read_json_or_empty
 
 _TOP = re.compile(r"top-?(\d+)$")
 _LAST_K = re.compile(r"last-(\d+)$")
-
-
-def _top(k: int) -> Callable[[list[float]], float]:
-    return lambda rates: sum(sorted(rates, reverse=True)[:k]) / min(k, len(rates))
-
-
-def _last(k: int) -> Callable[[list[float]], float]:
-    return lambda rates: sum(rates[-k:]) / min(k, len(rates))
-
-
 REEVAL_SCORES = {"top5-reeval": "top5"}  # score -> the re-evaluation it reads (reeval-top5.json)
 
+T = TypeVar("T")
 
-def _selector(name: str) -> Callable[[list[dict]], list[dict]]:
-    """Which evaluations a score averages (records in epoch order -> the chosen records)."""
+
+def _choice(name: str) -> Callable[[list[T], Callable[[T], float]], list[T]]:
+    """Which evaluations a score averages: (evaluations in epoch order, how to read one's success rate) -> the
+    chosen ones. One choice serves the score (on rates) and the episodes behind it (on eval.jsonl records)."""
     if name == "max":
-        return lambda recs: [max(recs, key=lambda r: r["success_rate"])]
+        return lambda items, rate: [max(items, key=rate)]
     if name == "last":
-        return lambda recs: recs[-1:]
-    for pattern, pick in ((_TOP, lambda k: lambda recs: sorted(recs, key=lambda r: -r["success_rate"])[:k]),
-                          (_LAST_K, lambda k: lambda recs: recs[-k:])):
+        return lambda items, rate: items[-1:]
+    for pattern, pick in ((_TOP, lambda k: lambda items, rate: sorted(items, key=rate, reverse=True)[:k]),
+                          (_LAST_K, lambda k: lambda items, rate: items[-k:])):
         m = pattern.match(name)
         if m and int(m.group(1)) >= 1:
             return pick(int(m.group(1)))
@@ -57,20 +50,17 @@ def _unknown_score(name: str) -> UserError:
                      f"{', '.join(REEVAL_SCORES)}")
 
 
+def _mean(rates: list[float]) -> float:
+    return sum(rates) / len(rates)
+
+
 def scorer(name: str) -> Callable[[list[float]], float]:
     """The score function for a name (rates in epoch order -> score); UserError for an unknown name."""
     name = name.strip().lower()
     if name in REEVAL_SCORES:
-        return lambda rates: sum(rates) / len(rates)  # the mean of the re-evaluated checkpoints
-    if name == "max":
-        return max
-    if name == "last":
-        return _last(1)
-    for pattern, make in ((_TOP, _top), (_LAST_K, _last)):
-        m = pattern.match(name)
-        if m and int(m.group(1)) >= 1:
-            return make(int(m.group(1)))
-    raise _unknown_score(name)
+        return _mean  # the mean of the re-evaluated checkpoints
+    choose = _choice(name)
+    return lambda rates: _mean(choose(rates, float))
 
 
 def success_rates(evals: list[dict]) -> list[float]:
@@ -103,9 +93,10 @@ def score_with_episodes(run_dir: Path, evals: list[dict], name: str = "top5") ->
     records = [by_epoch[e] for e in sorted(by_epoch)]
     if not records:
         return None, 0.0, 0
-    chosen = _selector(name)(records)
+    chosen = _choice(name)(records, lambda r: float(r["success_rate"]))
     successes = sum(float(r.get("successes", r["success_rate"] * r.get("episodes", 0))) for r in chosen)
-    return score(evals, name), successes, sum(int(r.get("episodes", 0)) for r in chosen)
+    return (_mean([float(r["success_rate"]) for r in chosen]), successes,
+            sum(int(r.get("episodes", 0)) for r in chosen))
 
 
 def score_run(run_dir: Path, name: str = "top5") -> float | None:
