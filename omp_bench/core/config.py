@@ -218,12 +218,23 @@ NOT_HASHED = {"train": ("keep_top_k", "optimizer_impl"), "eval": ("video_episode
 # Hashed settings added after run folders were written: (section, key) -> the value every earlier folder ran with.
 # That value is left out of the hash, so an earlier folder keeps its recorded hash, and rundir.read_config_dict
 # fills it into a config.yaml that lacks the key: the folder reads back, and resumes, as what it was.
-SINCE_ADDED = {("train", "drop_last"): True}
+# objective.dde_precision: every earlier OMP-DDE ran its difference passes at the step's precision (inherit).
+SINCE_ADDED = {("train", "drop_last"): True, ("objective", "dde_precision"): "inherit"}
+# An objective setting exists only in the objectives that declare it: (section, key) -> a key its section then
+# holds too (objective.derivative: MeanFlow's family, OMP and MP1; FlowPolicy's and DP3's settings have neither).
+SINCE_ADDED_BESIDE = {("objective", "dde_precision"): "derivative"}
+
+
+def since_added_applies(section: str, key: str, values: dict) -> bool:
+    """Whether the SINCE_ADDED setting (section, key) belongs in a stored section holding `values`."""
+    beside = SINCE_ADDED_BESIDE.get((section, key))
+    return beside is None or beside in values
 
 
 def _unmeasured(config_dict: dict) -> dict[str, set]:
-    """section -> the keys left out of the hash: NOT_HASHED, a SINCE_ADDED setting at its earlier value, and
-    train.drop_last where steps_per_epoch is set (no pass, so no last batch)."""
+    """section -> the keys left out of the hash: NOT_HASHED, a SINCE_ADDED setting at its earlier value,
+    train.drop_last where steps_per_epoch is set (no pass, so no last batch), and objective.dde_precision where
+    du/dt is not a difference (a JVP: the setting acts on nothing, so OMP-JVP's and MP1's hashes stay)."""
     out = {section: set(keys) for section, keys in NOT_HASHED.items()}
     for (section, key), earlier in SINCE_ADDED.items():
         values = config_dict.get(section)
@@ -232,6 +243,9 @@ def _unmeasured(config_dict: dict) -> dict[str, set]:
     train = config_dict.get("train")
     if isinstance(train, dict) and train.get("steps_per_epoch") is not None:
         out.setdefault("train", set()).add("drop_last")
+    objective = config_dict.get("objective")
+    if isinstance(objective, dict) and objective.get("derivative") != "dde":
+        out.setdefault("objective", set()).add("dde_precision")
     return out
 
 

@@ -241,11 +241,11 @@ def _added_settings(cfg: dict) -> dict:
     """A setting added since the folder was written gets the value the folder ran with (config.SINCE_ADDED: e.g.
     train.drop_last true, every epoch having dropped its partial last batch), never the new default: the folder
     then reads back, hashes and resumes as what it was."""
-    from omp_bench.core.config import SINCE_ADDED
+    from omp_bench.core.config import SINCE_ADDED, since_added_applies
 
     for (section, key), earlier in SINCE_ADDED.items():
         values = cfg.get(section)
-        if isinstance(values, dict) and key not in values:
+        if isinstance(values, dict) and key not in values and since_added_applies(section, key, values):
             cfg = {**cfg, section: {**values, key: earlier}}
     return cfg
 

@@ -14,6 +14,7 @@ from torch.autograd import forward_ad
 from pydantic import Field
 from pydantic.dataclasses import dataclass
 
+from omp_bench.core import precision
 from omp_bench.methods.losses import adaptive_l2, directional_alignment, dispersive
 from omp_bench.core.validation import Count, NonNegative, Positive, Probability, Real
 from omp_bench.methods.objective import Objective
@@ -40,6 +41,10 @@ class MeanFlowSettings:
     jvp_mode: JvpMode = "forward"
     epsilon: Annotated[Real, Field(gt=0, le=0.5)] = 0.005  # DDE step
     dde_tangent: Literal["v_hat", "v"] = "v_hat"  # the direction DDE moves z along: v_hat (the JVP tangent) or v
+    # the precision of DDE's two passes: fp32 = IEEE float32 whatever train.tf32 and train.amp choose for the rest of
+    # the step (their difference of two nearby outputs is otherwise mostly rounding: docs/results.md); inherit =
+    # the step's (the references' CUDA defaults: cuDNN convolutions in TF32)
+    dde_precision: Literal["fp32", "inherit"] = "fp32"
     # loss
     # MeanFlow's exponent p of w = 1 / (d + c)^p (MP1 writes p = 1 - gamma with gamma 0.5; official MeanFlow p 1.0)
     adaptive_p: NonNegative = 0.5
@@ -102,7 +107,10 @@ class MeanFlow(Objective):
             with torch.no_grad():
                 return torch.func.jvp(fn, (z, t), (tangent, torch.ones_like(t)))[1]
         eps = self.settings.epsilon
-        with torch.no_grad():
+        ieee = self.settings.dde_precision == "fp32"
+        with torch.no_grad(), precision.ieee_float32(z.device.type, enabled=ieee):
+            if ieee:  # the condition and guidance's u(z, t, t) may come from bf16 autocast
+                z, tangent, cond = precision.at_least_float32(z, tangent, cond)
             t_hi, t_lo = (t + eps).clamp(max=1.0), (t - eps).clamp(min=0.0)
             view = (-1,) + (1,) * (z.dim() - 1)
             z_hi = z + (t_hi - t).view(view) * tangent

@@ -122,7 +122,9 @@ def _train(cfg: RunConfig, run_dir: Path, device: str, show_progress: bool, on_e
     torch.set_num_threads(cfg.train.threads)
     precision.apply_tf32(cfg.train.tf32)  # before anything runs on the device; recorded in environment.json
     rendering = egl_device.choose(device)  # before MuJoCo opens its first EGL display (demos, evaluation)
-    environment = envinfo.stack(device, autocast="bf16" if cfg.train.amp else None, requested=cfg.train.device)
+    environment = envinfo.stack(device, autocast="bf16" if cfg.train.amp else None, requested=cfg.train.device,
+                                dde_precision=cfg.objective.get("dde_precision")
+                                if cfg.objective.get("derivative") == "dde" else None)
     store.atomic_write_json(rundir.environment_file(run_dir), {**environment, "rendering": rendering})
     if "device_choice" in environment:  # train.device auto: say where it trains, a silent CPU run costs days
         print(f"train.device {environment['device_choice']}", file=sys.stderr, flush=True)

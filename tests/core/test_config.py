@@ -10,10 +10,15 @@ from omp_bench.core.errors import UserError
 # Updated for issue 11 (new settings lr_schedule_epochs, tf32, fresh_seeds; grad_clip null; Adroit 512 points),
 # then for issue 16 (new hashed settings train.amp and train.compile), then for train.drop_last: `paper` keeps the
 # partial last batch now (a different run); the old behaviour (true) is left out of the hash, so the old hashes
-# are those of drop_last true, and smoke (steps_per_epoch set: no last batch) keeps its hash.
+# are those of drop_last true, and smoke (steps_per_epoch set: no last batch) keeps its hash; then for
+# objective.dde_precision: OMP-DDE's difference passes at IEEE float32 by default (a different run on CUDA); the old
+# behaviour (inherit) is left out of the hash, and so is the setting where du/dt is a JVP (OMP-JVP, MP1 keep theirs).
 PINNED = [
-    ("omp-dde", "metaworld-reach", "paper", {}, "bb088257dbb3522c"),
-    ("omp-dde", "metaworld-reach", "paper", {"train": {"drop_last": True}}, "ecf33a93b5f47f48"),  # paper before
+    ("omp-dde", "metaworld-reach", "paper", {}, "ebb23d3c0efceefe"),
+    ("omp-dde", "metaworld-reach", "paper", {"objective": {"dde_precision": "inherit"}}, "bb088257dbb3522c"),
+    ("omp-jvp", "metaworld-reach", "paper", {"objective": {"dde_precision": "inherit"}}, "ba7f1ec5c69f8988"),
+    ("omp-dde", "metaworld-reach", "paper", {"train": {"drop_last": True}, "objective": {"dde_precision": "inherit"}},
+     "ecf33a93b5f47f48"),  # paper before drop_last
     ("mp1", "adroit-door", "smoke", {}, "8fefdd2a893214ea"),
     ("omp-jvp", "metaworld-reach", "paper", {"objective": {"lambda_da": 0}}, "7f9c0680c105b0b0"),  # an int 0
     ("flowpolicy", "adroit-door", "paper", {"horizon": {"horizon": 16, "n_action_steps": 8, "n_obs_steps": 2}},
@@ -53,6 +58,7 @@ def test_config_hash_of_default_configs_is_pinned(method, task, profile, overrid
     ("objective.epsilon=-0.1", "objective.epsilon=-0.1: must be > 0"),
     ("objective.flow_ratio=1.5", "objective.flow_ratio=1.5: must be <= 1"),
     ("objective.derivative=xyz", "objective.derivative='xyz': allowed: 'jvp' or 'dde'"),
+    ("objective.dde_precision=bf16", "objective.dde_precision='bf16': allowed: 'fp32' or 'inherit'"),
 ])
 def test_a_bad_value_is_one_line_naming_key_value_and_what_is_allowed(setting, message):
     with pytest.raises(UserError) as exc:

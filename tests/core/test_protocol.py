@@ -167,6 +167,21 @@ def test_a_run_trained_under_bf16_autocast_says_so_in_its_record_and_caption():
     assert precision.describe(old_record) == "float32 matmul ieee, conv ieee"
 
 
+def test_an_omp_dde_run_says_at_what_precision_its_difference_passes_ran():
+    """objective.dde_precision reaches environment.json and the caption (tables, --stats, figures read describe)."""
+    from omp_bench.core import stack
+
+    fp32 = stack.stack("cpu", autocast="bf16", dde_precision="fp32")["precision"]
+    assert precision.describe(fp32) == ("bf16 autocast of the forward passes (weights and optimiser float32 matmul "
+                                        "ieee, conv ieee); OMP-DDE's du/dt passes IEEE float32 "
+                                        "(objective.dde_precision fp32)")
+    inherit = stack.stack("cpu", dde_precision="inherit")["precision"]
+    assert precision.describe(inherit) == ("float32 matmul ieee, conv ieee; OMP-DDE's du/dt passes at the step's "
+                                           "precision (objective.dde_precision inherit)")
+    assert stack.stack("cpu")["precision"]["dde_precision"] is None  # a JVP or another method: nothing said
+    assert "OMP-DDE" not in precision.describe(stack.stack("cpu")["precision"])
+
+
 # -- 6. DP3's legacy DDIM step ----------------------------------------------------------------------------------
 def test_legacy_ddim_step_is_diffusers_0_11_1s_formula():
     from baselines.dp3 import legacy_ddim_step

@@ -58,6 +58,7 @@ def test_a_folder_written_before_drop_last_reads_back_as_what_it_was(tmp_path):
 
     old = resolve("omp-dde", "metaworld-reach", 0, "paper").to_dict()
     del old["train"]["drop_last"]
+    del old["objective"]["dde_precision"]  # older than that setting too
     run_dir = tmp_path / "old"
     run_dir.mkdir()
     rundir.config_file(run_dir).write_text(yaml.safe_dump({"config_hash": "ecf33a93b5f47f48", "config": old}))
@@ -70,8 +71,34 @@ def test_a_folder_written_before_drop_last_reads_back_as_what_it_was(tmp_path):
     assert today.train.drop_last is False
     with pytest.raises(UserError, match="holds a different config"):
         rundir.claim(run_dir, today.config_hash(), today.to_dict())
-    assert resolve("omp-dde", "metaworld-reach", 0, "paper", {"train": {"drop_last": True}}).config_hash() == \
+    before = {"train": {"drop_last": True}, "objective": {"dde_precision": "inherit"}}
+    assert resolve("omp-dde", "metaworld-reach", 0, "paper", before).config_hash() == \
         "ecf33a93b5f47f48"  # the old behaviour, asked for by name, is the old run
+
+
+def test_a_folder_written_before_dde_precision_reads_back_as_what_it_was(tmp_path):
+    """An OMP-DDE config.yaml from before objective.dde_precision ran its difference passes at the step's precision:
+    it reads back as inherit with the hash it recorded; today's default (IEEE float32 passes) is another run. The key
+    is filled only where the objective has it (MeanFlow's family), and a JVP's hash ignores it."""
+    import yaml
+
+    from omp_bench.core.config import resolve
+
+    for method, hash_before in (("omp-dde", "bb088257dbb3522c"), ("omp-jvp", "ba7f1ec5c69f8988"), ("dp3", None)):
+        old = resolve(method, "metaworld-reach", 0, "paper").to_dict()
+        old["objective"].pop("dde_precision", None)
+        run_dir = tmp_path / method
+        run_dir.mkdir()
+        rundir.config_file(run_dir).write_text(yaml.safe_dump({"config_hash": "recorded", "config": old}))
+        cfg = rundir.read_config(run_dir)  # dp3's objective would refuse an unknown key here
+        if hash_before is None:
+            assert "dde_precision" not in cfg.objective
+            continue
+        assert cfg.objective["dde_precision"] == "inherit"
+        assert cfg.config_hash() == hash_before  # the pinned hash before the setting
+    today = resolve("omp-dde", "metaworld-reach", 0, "paper")
+    assert today.objective["dde_precision"] == "fp32" and today.config_hash() != "bb088257dbb3522c"
+    assert resolve("omp-jvp", "metaworld-reach", 0, "paper").config_hash() == "ba7f1ec5c69f8988"
 
 
 def test_a_folder_without_config_is_refused(tmp_path):

@@ -24,6 +24,32 @@ def test_jvp_and_dde_targets_agree(tiny_unet):
     assert (targets["jvp"] - v).norm() / v.norm() > 1e-2
 
 
+def test_dde_precision_fp32_runs_the_difference_at_ieee_float32_under_bf16_autocast(tiny_unet):
+    """objective.dde_precision fp32: under the step's bf16 autocast (CPU's is real) both DDE passes run at float32,
+    the condition from autocast (bf16) lifted to float32: du/dt is the float32 step's exactly. inherit follows
+    autocast (the du/dt is then bf16's). The step's flags are as they were after, and a device without autocast
+    (meta, a CUDA stand-in) runs."""
+    net = tiny_unet(cond_dim=16, down_dims=(16, 32, 64), conv_impl="torch")
+    torch.manual_seed(6)
+    b = 4
+    z, v, cond = torch.randn(b, 4, 4), torch.randn(b, 4, 4), torch.randn(b, 16)
+    t, r = torch.rand(b) * 0.8 + 0.1, torch.zeros(b)
+    settings = {"derivative": "dde", "guidance_w": 1.0}
+    ieee = MeanFlow(MeanFlowSettings(**settings, dde_precision="fp32"))
+    inherit = MeanFlow(MeanFlowSettings(**settings, dde_precision="inherit"))
+    plain = ieee.dudt(net, z, r, t, cond.bfloat16().float(), v)
+    flags = torch.backends.cuda.matmul.fp32_precision, torch.backends.cudnn.conv.fp32_precision
+    with torch.autocast("cpu", dtype=torch.bfloat16):
+        assert torch.equal(ieee.dudt(net, z, r, t, cond.bfloat16(), v), plain)
+        assert torch.is_autocast_enabled("cpu")  # restored after the passes
+        rounded = inherit.dudt(net, z, r, t, cond.bfloat16(), v)
+    assert (torch.backends.cuda.matmul.fp32_precision, torch.backends.cudnn.conv.fp32_precision) == flags
+    assert (rounded.float() - plain).norm() > 1e-2 * plain.norm()  # bf16 outputs differenced
+    meta = tiny_unet(cond_dim=16, down_dims=(16, 32, 64), conv_impl="torch").to("meta")
+    out = ieee.dudt(meta, *(a.to("meta") for a in (z, r, t, cond, v)))
+    assert out.device.type == "meta" and out.shape == z.shape
+
+
 def test_forward_and_mp1_double_backward_jvp_give_the_same_target(tiny_unet):
     net = tiny_unet(cond_dim=16, down_dims=(16, 32, 64))
     torch.manual_seed(2)

@@ -66,6 +66,7 @@ def test_run_stopped_after_first_evaluation_resumes_without_repeating_or_losing(
     assert precision["matmul"] == "ieee" and precision["autocast"] is None  # CPU float32, no train.amp
     assert environment["rendering"]["egl_device"] is None  # a CPU run: MuJoCo's own choice of EGL device
     assert environment["device_choice"].startswith("auto -> cpu: no CUDA here")  # what auto chose, and why
+    assert precision["dde_precision"] == "fp32"  # OMP-DDE's difference passes, for the captions
     assert (run_dir / "checkpoints" / "best.pt").exists() and (run_dir / "export" / "model.safetensors").exists()
 
 
