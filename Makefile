@@ -34,7 +34,7 @@ demo: install
 	$(BIN)/omp-bench table --experiment demo --per-task --score last
 
 # Both profilers, the train-step and du/dt comparisons (du/dt also on the paper network, where its goals are
-# set: about 2 minutes) -> results/bench/*.md
+# set: about 2 minutes), parallel evaluation and the paper sweep's dry run -> results/bench/*.md
 bench: install
 	$(BIN)/omp-bench bench memory --methods omp-jvp,omp-dde,mp1 --task adroit-hammer --horizons 4,16 \
 	  --points 512,1024 --batch 16 --profile quick --out results/bench/memory.json
@@ -46,6 +46,7 @@ bench: install
 	  --out results/bench/derivatives_quick.md
 	$(BIN)/omp-bench bench eval-workers --profile quick --workers 2 --episodes 4 --rounds 3 \
 	  --out results/bench/eval_workers.md
+	$(BIN)/omp-bench bench dry-run --rounds 5 --out results/bench/dry_run.md
 
 # On a CUDA machine: paper-profile training steps per method (float32 and bf16), both profilers and the du/dt
 # comparison -> results/bench/gpu_check.md. Without CUDA it says so and exits 0.

@@ -375,6 +375,34 @@ def bench_eval_workers(method: str = typer.Option("omp-dde", help="Method whose 
     print(md)
 
 
+@bench_app.command("dry-run")
+def bench_dry_run(suite: str = typer.Option("paper", help="Suite whose sweep is planned."),
+                  methods: str = typer.Option("all", help="Methods, as `run --methods` takes them."),
+                  seeds: str = typer.Option("0,10,20", help="Seeds, as `run --seeds` takes them."),
+                  rounds: int = typer.Option(5, min=1, help="Timed dry runs (after one untimed)."),
+                  out: Path = typer.Option(Path("results/bench/dry_run.md"), help="Markdown output.")):
+    """What planning a sweep costs: `omp-bench run --suite S --methods M --seeds K --dry-run` in a fresh interpreter,
+    wall and CPU time over rounds, against the goal of under 2 s of CPU for the paper's 666 runs."""
+    from omp_bench.core.store import atomic_write_text
+    from omp_bench.sweep.suites import load_suite
+
+    load_suite(suite)
+    preflight.file_path(out, "--out")
+    from omp_bench.bench import dry_run, interleaved, profiling
+
+    args = ["--suite", suite, "--methods", methods, "--seeds", seeds]
+    load_before = interleaved.load_average()
+    with console.status(f"{rounds + 1} dry runs of the {suite} sweep ..."):
+        rows, said = dry_run.time_dry_run(args, rounds)
+    head = profiling.header("cpu")
+    head.update(command=f"omp-bench run {' '.join(args)} --dry-run",
+                planned=dry_run.planned(said),
+                load=f"{load_before} before, {interleaved.load_average()} after")
+    md = profiling.markdown(head, rows, dry_run.COLUMNS)
+    atomic_write_text(out, md)
+    print(md)
+
+
 # the names before `bench` (the word "profile" now means the protocol profile only); hidden, still working
 for _old, _command in {"profile-memory": profile_memory, "profile-latency": profile_latency,
                        "profile-train-step": profile_train_step, "profile-derivatives": profile_derivatives}.items():

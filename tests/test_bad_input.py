@@ -101,6 +101,8 @@ CASES = [
     (["bench", "memory", "--out", "adir"], "--out adir is a folder"),
     (["bench", "memory", "--horizons", "4,x"], "got '4,x'"),
     (["bench", "train-step", "--profiles", "nope"], "unknown profile 'nope'"),
+    (["bench", "dry-run", "--suite", "nope"], "unknown suite 'nope'"),
+    (["bench", "dry-run", "--methods", "nope"], "unknown method 'nope'"),
     (["bench", "train-step", "--method", "nope"], "unknown method 'nope'"),
     (["bench", "derivatives", "--rounds", "0"], "--rounds must be >= 1, got 0"),
     (["profile-latency", "--device", "gpu"], "unknown device 'gpu'"),

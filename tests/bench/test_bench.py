@@ -88,3 +88,16 @@ def test_eval_workers_compares_two_workers_with_one_on_the_same_episodes(cli, tm
     assert "same_per_episode_results: yes" in md
     rows = [line for line in md.splitlines() if line.startswith("| 1 worker") or line.startswith("| 2 workers")]
     assert len(rows) == 2 and rows[0].split("|")[6].strip() == "1.00"  # the reference's ratio to itself
+
+
+def test_dry_run_benchmark_times_the_plan_in_a_fresh_interpreter(cli, tmp_path):
+    """`bench dry-run`: wall and CPU medians of real dry runs, what was planned, and the 2 s CPU goal's verdict."""
+    out = tmp_path / "dry_run.md"
+    res = cli("bench", "dry-run", "--suite", "smoke", "--methods", "omp-dde", "--seeds", "0,1", "--rounds", "1",
+              "--out", str(out), timeout=300)
+    assert res.returncode == 0, res.stderr
+    md = out.read_text()
+    assert "command: omp-bench run --suite smoke --methods omp-dde --seeds 0,1 --dry-run" in md
+    assert "planned: 4 runs" in md
+    cpu = next(line for line in md.splitlines() if line.startswith("| cpu |"))
+    assert 0 < float(cpu.split("|")[2]) and ("< 2.0 s: met" in cpu or "NOT met" in cpu)
