@@ -187,6 +187,8 @@ def profile_memory(methods_: str = typer.Option("omp-jvp,omp-dde,mp1", "--method
                    jvp_modes: str = typer.Option("forward,forward-nograd,mp1",
                                                  help="JVP forms for JVP methods: forward, forward-nograd, mp1."),
                    device: str = typer.Option("auto", help="cuda, cpu, ..."),
+                   amp: bool = typer.Option(False, "--amp", help="The step under bf16 autocast (train.amp; a "
+                                            "profile's train.amp is honoured too)."),
                    out: Path = typer.Option(Path("results/bench/memory.json"), help="JSON for `table --memory`.")):
     """Training memory of one step per configuration, each in a fresh subprocess."""
     from omp_bench.core import stack as envinfo
@@ -209,7 +211,7 @@ def profile_memory(methods_: str = typer.Option("omp-jvp,omp-dde,mp1", "--method
     for method in chosen:
         is_jvp = methods.get(method).objective_settings({}).get("derivative") == "jvp"
         for mode in (modes if is_jvp else [None]):
-            over = {"objective": {"jvp_mode": mode}} if mode else None
+            over = {**({"objective": {"jvp_mode": mode}} if mode else {}), **({"train": {"amp": True}} if amp else {})}
             for h in sizes[0]:
                 for p in sizes[1]:
                     with console.status(f"{method} {mode or ''} horizon {h} points {p} ..."):
@@ -218,7 +220,7 @@ def profile_memory(methods_: str = typer.Option("omp-jvp,omp-dde,mp1", "--method
                         r.method = f"{method} ({mode} JVP)"
                     rows.append(r)
     head = profiling.header(dev, batch=batch)
-    head.update(profile=profile, task=task)
+    head.update(profile=profile, task=task, autocast="bf16" if any(r.amp for r in rows) else "none")
     profiling.save_json(out, head, rows)
     cols = [("method", "method"), ("horizon", "horizon"), ("points", "points"), ("params_m", "params (M)"),
             ("saved_for_backward_mb", "saved for backward (MB)"),

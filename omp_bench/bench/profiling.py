@@ -50,9 +50,9 @@ def build(cfg, device):
 
 def training_step(cfg, policy, batch: dict):
     """A call that runs one training step on `batch` exactly as training does (run/step.py `train_step`, with
-    training's AdamW, cosine schedule, EMA and gradient clip from cfg.train)."""
+    training's AdamW, cosine schedule, EMA, gradient clip and bf16 autocast (train.amp) from cfg.train)."""
     optimizer, scheduler, ema = optimisation(cfg, policy, total_steps=10**6)  # its length changes no work
-    return lambda: train_step(policy, batch, optimizer, scheduler, ema, cfg.train.grad_clip)
+    return lambda: train_step(policy, batch, optimizer, scheduler, ema, cfg.train.grad_clip, amp=cfg.train.amp)
 
 
 def sync(device) -> None:
@@ -132,6 +132,7 @@ class MemoryResult:
     peak_allocated_mb: float | None = None  # CUDA
     peak_reserved_mb: float | None = None  # CUDA
     peak_rss_above_baseline_mb: float | None = None  # CPU
+    amp: bool = False  # train.amp: the step's forward passes under bf16 autocast
 
 
 def measure_step_memory(method: str, task: str, horizon: int, points: int, batch: int, profile: str,
@@ -163,7 +164,8 @@ def measure_step_memory(method: str, task: str, horizon: int, points: int, batch
     sync(device)
     seconds = time.perf_counter() - t0
     res = MemoryResult(method, task, horizon, points, batch, str(device),
-                       sum(p.numel() for p in policy.parameters()) / 1e6, seconds, counter.bytes / 2**20)
+                       sum(p.numel() for p in policy.parameters()) / 1e6, seconds, counter.bytes / 2**20,
+                       amp=cfg.train.amp)
     if is_cuda:
         res.peak_allocated_mb = torch.cuda.max_memory_allocated(device) / 2**20
         res.peak_reserved_mb = torch.cuda.max_memory_reserved(device) / 2**20

@@ -56,15 +56,20 @@ def at_least_float32(*tensors):
     return tuple(x.to(torch.promote_types(x.dtype, torch.float32)) for x in tensors)
 
 
-def effective(device: str) -> dict[str, str]:
-    """The float32 precision that matmuls and cuDNN convolutions on `device` run at, and the raw torch flags."""
+def effective(device: str, conv_impl: str | None = None) -> dict[str, str]:
+    """The float32 precision that matmuls and the UNet's convolutions on `device` run at, and the raw torch flags.
+    `conv_impl` is the network's resolved form (model.conv.resolve_conv_impl): the unfold form computes its
+    convolutions as matmuls, so they run at the matmul precision, whatever cuDNN's flag says."""
     matmul, conv = _backends()
     flags = {"cuda_matmul_fp32_precision": matmul.fp32_precision, "cudnn_conv_fp32_precision": conv.fp32_precision}
+    if conv_impl is not None:
+        flags["conv_impl"] = conv_impl
     if not str(device).startswith("cuda"):
         return {"matmul": "ieee", "conv": "ieee", **flags, "note": "TF32 is CUDA-only: CPU float32 is IEEE"}
     # "none" inherits the global default, which is IEEE float32 for matmul
-    return {"matmul": "tf32" if matmul.fp32_precision == "tf32" else "ieee",
-            "conv": "tf32" if conv.fp32_precision == "tf32" else "ieee", **flags}
+    matmul_precision = "tf32" if matmul.fp32_precision == "tf32" else "ieee"
+    conv_precision = "tf32" if conv.fp32_precision == "tf32" else "ieee"
+    return {"matmul": matmul_precision, "conv": matmul_precision if conv_impl == "unfold" else conv_precision, **flags}
 
 
 # what a caption says of OMP-DDE's difference passes, by objective.dde_precision

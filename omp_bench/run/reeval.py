@@ -128,6 +128,7 @@ def reevaluate(run_dir: Path, episodes: int = 100, checkpoint: str = "best", dev
     cfg = rundir.read_config(run_dir)  # refuses a folder without config.yaml
     import torch  # after the checks above: a bad option is refused without loading torch and the simulator
 
+    from omp_bench.model.conv import resolve_conv_impl
     from omp_bench.report import scoring
     from omp_bench.run.evaluate import Evaluator
 
@@ -151,7 +152,8 @@ def reevaluate(run_dir: Path, episodes: int = 100, checkpoint: str = "best", dev
         evaluator.close()
     common = {"config_hash": cfg.config_hash(), "task": cfg.task, "method": cfg.method, "seed": cfg.seed,
               "episodes": len(seeds), "seeds": seeds, "seconds": round(time.time() - t0, 2),
-              "workers": evaluator.workers, "seed_offset": SEED_OFFSET, "environment": envinfo.stack(device)}
+              "workers": evaluator.workers, "seed_offset": SEED_OFFSET, "environment": envinfo.stack(
+                  device, conv_impl=resolve_conv_impl(cfg.network.conv_impl, device))}
     if checkpoint == TOP:
         result = {"checkpoint": TOP, "checkpoints": rows, **common, **top_result(rows),
                   "logged_top5": scoring.score(rundir.evaluations(run_dir), "top5")}

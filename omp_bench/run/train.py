@@ -26,6 +26,7 @@ from omp_bench.core.errors import UserError
 from omp_bench.run import topk
 from omp_bench.run.evaluate import Evaluator, evaluation_seeds
 from omp_bench.run.step import NonFiniteStep, optimisation, schedule_steps, train_step, use_optimizer_kernel
+from omp_bench.model.conv import resolve_conv_impl
 from omp_bench.model.policy import build_policy
 
 
@@ -124,7 +125,8 @@ def _train(cfg: RunConfig, run_dir: Path, device: str, show_progress: bool, on_e
     rendering = egl_device.choose(device)  # before MuJoCo opens its first EGL display (demos, evaluation)
     environment = envinfo.stack(device, autocast="bf16" if cfg.train.amp else None, requested=cfg.train.device,
                                 dde_precision=cfg.objective.get("dde_precision")
-                                if cfg.objective.get("derivative") == "dde" else None)
+                                if cfg.objective.get("derivative") == "dde" else None,
+                                conv_impl=resolve_conv_impl(cfg.network.conv_impl, device))
     store.atomic_write_json(rundir.environment_file(run_dir), {**environment, "rendering": rendering})
     if "device_choice" in environment:  # train.device auto: say where it trains, a silent CPU run costs days
         print(f"train.device {environment['device_choice']}", file=sys.stderr, flush=True)

@@ -59,9 +59,9 @@ def test_profilers_time_and_measure_the_training_step(monkeypatch, tmp_path):
 
     calls = []
 
-    def recording_step(policy, batch, optimizer, scheduler=None, ema=None, grad_clip=None, step=None):
+    def recording_step(policy, batch, optimizer, scheduler=None, ema=None, grad_clip=None, step=None, amp=False):
         calls.append((scheduler is not None, ema is not None, grad_clip))
-        return step_mod.train_step(policy, batch, optimizer, scheduler, ema, grad_clip, step)
+        return step_mod.train_step(policy, batch, optimizer, scheduler, ema, grad_clip, step, amp=amp)
 
     monkeypatch.setattr(profiling, "train_step", recording_step)
     clipped = tmp_path / "smoke-clipped.yaml"
@@ -70,3 +70,14 @@ def test_profilers_time_and_measure_the_training_step(monkeypatch, tmp_path):
     mem = profiling.measure_step_memory("omp-dde", "metaworld-reach", 4, 32, 2, str(clipped), "cpu")
     assert calls == [(True, True, 0.5)] * 4  # a warm-up and a timed step each, with the profile's clip
     assert mem.saved_for_backward_mb > 0
+
+
+def test_the_memory_profiler_measures_the_step_under_train_amp():
+    """Fails on the code before: the profiler's step ignored train.amp, so a bf16 configuration was measured (and
+    reported) as float32. Under bf16 autocast the forward saves bf16 activations for backward: fewer bytes
+    (here 5.1 against 5.9 MB; the weights' bf16 copies and GroupNorm's float32 keep it from halving)."""
+    sizes = ("omp-jvp", "metaworld-reach", 4, 64, 4, "smoke", "cpu")
+    fp32 = profiling.measure_step_memory(*sizes)
+    bf16 = profiling.measure_step_memory(*sizes, overrides={"train": {"amp": True}})
+    assert (fp32.amp, bf16.amp) == (False, True)
+    assert bf16.saved_for_backward_mb < 0.95 * fp32.saved_for_backward_mb  # equal when amp was ignored

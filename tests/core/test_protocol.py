@@ -156,6 +156,19 @@ def test_tf32_setting_sets_torchs_flags_and_the_record_says_what_ran(restore_tf3
     assert record["autocast"] is None
 
 
+def test_the_unfold_convolutions_run_at_the_matmul_precision_and_the_record_says_so(restore_tf32):
+    """Fails on the code before conv_impl reached the record: a CUDA run with conv_impl=unfold was recorded as TF32
+    convolutions (cuDNN's flag), though its convolutions are matmuls at IEEE float32."""
+    from omp_bench.core import stack
+
+    torch.backends.cuda.matmul.fp32_precision, torch.backends.cudnn.conv.fp32_precision = "none", "tf32"
+    assert precision.effective("cuda", conv_impl="torch")["conv"] == "tf32"  # cuDNN, at its default
+    unfold = stack.stack("cuda", conv_impl="unfold")["precision"]
+    assert (unfold["matmul"], unfold["conv"], unfold["conv_impl"]) == ("ieee", "ieee", "unfold")
+    torch.backends.cuda.matmul.fp32_precision = "tf32"
+    assert precision.effective("cuda", conv_impl="unfold")["conv"] == "tf32"  # the matmuls' TF32 is its TF32
+
+
 def test_a_run_trained_under_bf16_autocast_says_so_in_its_record_and_caption():
     """train.amp reaches environment.json and the caption: a bf16 run must not be captioned as float32."""
     from omp_bench.core import stack
