@@ -10,12 +10,14 @@ export MUJOCO_GL ?= egl
 
 install: $(VENV)/.installed
 
-# Headless MuJoCo rendering needs EGL and Mesa's drivers (software rendering without a GPU).
+# Headless MuJoCo rendering needs EGL and Mesa's drivers (software rendering without a GPU); the results site's
+# browser test (tests/report/test_site.py) needs Debian's chromium and its matching chromedriver.
+SYSDEPS := libegl1 libgl1-mesa-dri chromium chromium-driver
 sysdeps:
-	@if command -v dpkg >/dev/null && ! dpkg -s libegl1 libgl1-mesa-dri >/dev/null 2>&1; then \
-	  echo "installing EGL / Mesa for headless MuJoCo rendering"; \
+	@if command -v dpkg >/dev/null && ! dpkg -s $(SYSDEPS) >/dev/null 2>&1; then \
+	  echo "installing EGL / Mesa for headless MuJoCo rendering, chromium for the results site's test"; \
 	  if [ "$$(id -u)" = 0 ]; then SUDO=; else SUDO=sudo; fi; \
-	  $$SUDO apt-get update -qq && $$SUDO apt-get install -y -qq libegl1 libgl1-mesa-dri >/dev/null; \
+	  $$SUDO apt-get update -qq && $$SUDO env DEBIAN_FRONTEND=noninteractive apt-get install -y -qq $(SYSDEPS) >/dev/null; \
 	fi
 
 $(VENV)/.installed: pyproject.toml
@@ -30,7 +32,7 @@ $(VENV)/.installed: pyproject.toml
 # drawer-close, OMP-DDE trained with the quick profile for 25 epochs, evaluated on 20 seeded episodes.
 demo: install
 	$(BIN)/omp-bench run --tasks metaworld-drawer-close --methods omp-dde --seeds 0 --profile quick \
-	  --set train.epochs=25 --experiment demo
+	  --set train.epochs=25 --set eval.video_episodes=2 --experiment demo
 	$(BIN)/omp-bench table --experiment demo --per-task --score last
 
 # Both profilers, the train-step and du/dt comparisons (du/dt also on the paper network, where its goals are

@@ -517,6 +517,34 @@ def plot(kind: str = typer.Argument(..., help="curves, speed-success, velocity, 
         console.print(f"wrote {p}")
 
 
+@app.command()
+def report(experiment: str = typer.Option(..., help="The experiment folder under --results."),
+           out: Path = typer.Option(Path("site"), help="Folder for the site (open OUT/index.html)."),
+           results: Path = typer.Option(RESULTS, "--results", help="Results folder."),
+           score: str = typer.Option("top5", help="Per-run score: top5, max, last, last-K, top5-reeval."),
+           reps: int = typer.Option(2000, help="Bootstrap resamples of the statistics."),
+           stats_seed: int = typer.Option(0, "--stats-seed", help="Seed of the bootstrap."),
+           watch: float = typer.Option(0.0, "--watch", help="Rebuild whenever the experiment's files change, "
+                                       "checking every this many seconds, until Ctrl-C (0: build once).")):
+    """A static results site of one experiment (no server, no network): the paper table, per-task table,
+    statistics, learning and loss curves, and a page per run with its config, evaluations and videos."""
+    import shlex
+
+    from omp_bench.report import site
+
+    if reps < 100:
+        raise UserError(f"--reps must be at least 100 for a 95% interval, got {reps}")
+    if watch < 0:
+        raise UserError(f"--watch must be 0 (build once) or a positive number of seconds, got {watch:g}")
+    command = shlex.join(["omp-bench", *sys.argv[1:]])
+    kw = dict(score=score, reps=reps, seed=stats_seed, command=command)
+    if watch:
+        site.watch(results, experiment, out, watch, report=lambda m: console.print(m, highlight=False), **kw)
+    with console.status(f"writing the site of {experiment} ..."):
+        index = site.build(results, experiment, out, **kw)
+    console.print(f"wrote {index} (open it in a browser)", highlight=False)
+
+
 @list_app.command("suites")
 def list_suites():
     """The task suites (suites/*.yaml) with their groups and task counts."""

@@ -149,7 +149,10 @@ def test_the_wheel_installed_outside_the_tree_runs_the_commands_and_a_smoke_job(
     shipped |= {f"omp_bench/paper/{p.name}" for p in (ROOT / "results" / "paper").glob("*.csv")}
     shipped |= {f"omp_bench/envs/dapg/{n}" for n in ("hammer-v0.pickle", "door-v0.pickle", "pen-v0.pickle",
                                                       "SHA256SUMS", "LICENSE")}
-    assert {"omp_bench/suites/profiles/smoke.yaml", "omp_bench/suites/ablations/loss.yaml"} <= shipped
+    shipped |= {f"omp_bench/report/templates/{p.name}" for p in (ROOT / "omp_bench/report/templates").iterdir()
+                if p.suffix in (".html", ".css", ".js")}  # the results site's pages (omp-bench report)
+    assert {"omp_bench/suites/profiles/smoke.yaml", "omp_bench/suites/ablations/loss.yaml",
+            "omp_bench/report/templates/index.html"} <= shipped
     assert shipped <= names, sorted(shipped - names)
 
     venv, env = _fresh_env(tmp_path)

@@ -3,6 +3,8 @@ the demonstrations' action-velocity magnitudes (its evidence for gradient starva
 from __future__ import annotations
 
 import json
+import warnings
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -11,6 +13,37 @@ from omp_bench.core import rundir
 from omp_bench.report import tables
 from omp_bench.core.errors import UserError
 from omp_bench.report.plots import pyplot, save_figure
+
+
+@dataclass
+class Curve:
+    """One method's success (%) against epoch on one task: mean and std over its seeds at each epoch."""
+    label: str
+    epochs: list[int]
+    mean: np.ndarray
+    std: np.ndarray
+    seeds: int
+
+
+def success_curves(runs: list[tables.RunScore]) -> dict[str, list[Curve]]:
+    """task -> its curves, one per method/variant in name order, from the runs' eval.jsonl (the training-curve
+    figure and the results site draw the same numbers)."""
+    by_task: dict[str, dict[str, list[dict[int, float]]]] = {}
+    for r in runs:
+        label = tables.METHOD_DISPLAY.get(r.method, r.method) + (f" {r.variant}" if r.variant else "")
+        curve = {int(e["epoch"]): 100 * float(e["success_rate"]) for e in rundir.evaluations(r.path)}
+        if curve:
+            by_task.setdefault(r.task, {}).setdefault(label, []).append(curve)
+    out = {}
+    for task, by_label in sorted(by_task.items()):
+        out[task] = []
+        for label, per_seed in sorted(by_label.items()):
+            epochs = sorted(set().union(*per_seed))
+            values = np.array([[c.get(e, np.nan) for e in epochs] for c in per_seed])
+            with warnings.catch_warnings():  # an epoch that no seed has reached yet is NaN, not a warning
+                warnings.simplefilter("ignore", RuntimeWarning)
+                out[task].append(Curve(label, epochs, np.nanmean(values, 0), np.nanstd(values, 0), len(per_seed)))
+    return out
 
 
 def training_curves(results: Path, out: Path, experiment: str | None = None) -> list[Path]:
@@ -23,20 +56,11 @@ def training_curves(results: Path, out: Path, experiment: str | None = None) -> 
     cols = min(4, len(task_names))
     rows_n = int(np.ceil(len(task_names) / cols))
     fig, axes = plt.subplots(rows_n, cols, figsize=(4 * cols, 3 * rows_n), squeeze=False)
+    curves = success_curves(runs)
     for ax, task in zip(axes.flat, task_names):
-        by_key: dict[str, list[dict[int, float]]] = {}
-        for r in runs:
-            if r.task != task:
-                continue
-            label = tables.METHOD_DISPLAY.get(r.method, r.method) + (f" {r.variant}" if r.variant else "")
-            curve = {e["epoch"]: 100 * e["success_rate"] for e in rundir.evaluations(r.path)}
-            by_key.setdefault(label, []).append(curve)
-        for label, curves in sorted(by_key.items()):
-            epochs = sorted(set().union(*curves))
-            values = np.array([[c.get(e, np.nan) for e in epochs] for c in curves])
-            mean, std = np.nanmean(values, 0), np.nanstd(values, 0)
-            ax.plot(epochs, mean, label=f"{label} ({len(curves)} seeds)")
-            ax.fill_between(epochs, mean - std, mean + std, alpha=0.2)
+        for c in curves.get(task, []):
+            ax.plot(c.epochs, c.mean, label=f"{c.label} ({c.seeds} seeds)")
+            ax.fill_between(c.epochs, c.mean - c.std, c.mean + c.std, alpha=0.2)
         ax.set_title(task, fontsize=9)
         ax.set_xlabel("epoch")
         ax.set_ylabel("success (%)")

@@ -213,6 +213,16 @@ def render(aggs: list[Aggregate], imps: list[Improvement], fmt: str, score: str,
     """The --stats section: aggregates, then pairwise P(X > Y), then what each aggregate covers. `provenance`: how
     the runs' numbers were obtained (tables.provenance_line, as every table says it): in the caption, and in CSV
     a column of every row."""
+    if fmt == "csv":
+        return _csv(aggs, imps, provenance)
+    return "\n".join(table_text(head, rows, fmt, caption=caption)
+                     for head, rows, caption in stats_tables(aggs, imps, score, reps, seed, provenance))
+
+
+def stats_tables(aggs: list[Aggregate], imps: list[Improvement], score: str, reps: int, seed: int,
+                 provenance: str = "") -> list[tuple[list[str], list[list[str]], str]]:
+    """The --stats section's two tables, aggregates then pairwise P(X > Y), as (headers, rows, caption): what
+    render writes as Markdown or LaTeX and the results site as HTML."""
     agg_head = ["Method", "Group", "Runs", "Tasks", "Seeds"] + list(METRICS)
     agg_rows = [[a.method, a.group, str(a.block.runs), f"{len(a.block.tasks)}/{a.tasks_expected}",
                  ",".join(map(str, a.block.seeds))]
@@ -228,10 +238,7 @@ def render(aggs: list[Aggregate], imps: list[Improvement], fmt: str, score: str,
                      if left else [])
     imp_note = ("P(X > Y): probability that a run of X scores above a run of Y on the same task (ties count "
                 "one half), averaged over the tasks both methods cover; [95% interval].")
-    if fmt == "csv":
-        return _csv(aggs, imps, provenance)
-    return (table_text(agg_head, agg_rows, fmt, caption=" ".join(notes)) + "\n"
-            + table_text(imp_head, imp_rows, fmt, caption=imp_note))
+    return [(agg_head, agg_rows, " ".join(notes)), (imp_head, imp_rows, imp_note)]
 
 
 def _csv(aggs: list[Aggregate], imps: list[Improvement], provenance: str = "") -> str:

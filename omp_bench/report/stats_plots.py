@@ -19,7 +19,7 @@ def _scored_runs(results: Path, experiment: str | None, score: str):
     return runs
 
 
-def _colors(labels) -> dict[str, str]:
+def method_colors(labels) -> dict[str, str]:
     import seaborn as sns
 
     return dict(zip(labels, sns.color_palette("colorblind", len(labels)).as_hex()))
@@ -50,7 +50,7 @@ def intervals(results: Path, out: Path, experiment: str | None = None, score: st
                                     [100 * a.high[m] for m in stats.METRICS]]) for a in aggs}
     labels = [a.method for a in aggs]
     fig, axes = plot_utils.plot_interval_estimates(point, interval, metric_names=list(stats.METRICS),
-                                                   algorithms=labels[::-1], colors=_colors(labels), xlabel="",
+                                                   algorithms=labels[::-1], colors=method_colors(labels), xlabel="",
                                                    subfigure_width=2.6, row_height=0.5)
     for ax in np.atleast_1d(axes):  # rliable draws for a slide (xx-large); a README figure wants smaller text
         ax.tick_params(labelsize=8)
@@ -75,7 +75,7 @@ def profiles(results: Path, out: Path, experiment: str | None = None, score: str
     prof, bands, blocks = stats.performance_profiles(runs, taus, reps, seed)
     fig, ax = plt.subplots(figsize=(5.5, 3.6))
     plot_utils.plot_performance_profiles(prof, taus * 100, performance_profile_cis=bands, ax=ax,
-                                         colors=_colors(list(prof)), xlabel=r"success threshold $\tau$ (%)",
+                                         colors=method_colors(list(prof)), xlabel=r"success threshold $\tau$ (%)",
                                          ylabel=r"fraction of runs with score $> \tau$", labelsize="small",
                                          ticklabelsize="small")
     ax.legend(handles=ax.get_lines(), fontsize=8, loc="upper right", frameon=False)  # the lines, not the bands
@@ -99,7 +99,7 @@ def improvement(results: Path, out: Path, experiment: str | None = None, score: 
     point = {f"{i.x},{i.y}": np.array([i.point]) for i in imps}
     interval = {f"{i.x},{i.y}": np.array([[i.low], [i.high]]) for i in imps}
     fig, ax = plt.subplots(figsize=(4.6, 0.8 + 0.5 * len(imps)))
-    plot_utils.plot_probability_of_improvement(point, interval, ax=ax, colors=list(_colors(list(point)).values()),
+    plot_utils.plot_probability_of_improvement(point, interval, ax=ax, colors=list(method_colors(list(point)).values()),
                                                xticks=[0.0, 0.25, 0.5, 0.75, 1.0], labelsize="small",
                                                ticklabelsize="small")
     ax.set_title(f"Probability of improvement, per-run score {score}", fontsize=9)

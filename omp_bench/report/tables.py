@@ -361,10 +361,17 @@ def cell_text(cell: Cell, with_paper: bool, fmt: str) -> str:
     return text
 
 
-def render(rows: list[Row], columns: list[Column], fmt: str, with_paper: bool, caption: str) -> str:
+def method_table_cells(rows: list[Row], columns: list[Column], with_paper: bool,
+                       fmt: str = "markdown") -> tuple[list[str], list[list[str]]]:
+    """The method table's headers and cell texts (the Markdown text also serves the results site)."""
     headers = ["Method", "NFE"] + [c.title for c in columns] + ["Average"]
     keys = [c.key for c in columns] + ["average"]
-    body = [[r.label, r.nfe] + [cell_text(r.cells[k], with_paper, fmt) for k in keys] for r in rows]
+    return headers, [[r.label, r.nfe] + [cell_text(r.cells[k], with_paper, fmt) for k in keys] for r in rows]
+
+
+def render(rows: list[Row], columns: list[Column], fmt: str, with_paper: bool, caption: str) -> str:
+    headers, body = method_table_cells(rows, columns, with_paper, fmt)
+    keys = [c.key for c in columns] + ["average"]
     if fmt == "markdown":
         lines = ["| " + " | ".join(headers) + " |", "|" + "---|" * len(headers)]
         lines += ["| " + " | ".join(row) + " |" for row in body]
@@ -508,7 +515,12 @@ def grid_table(results: Path, grid: str, fmt: str = "markdown", score: str = "to
 def per_task_table(results: Path, score: str = "top5", experiment: str | None = None, fmt: str = "markdown") -> str:
     """Every task (rows) x method/variant (columns): mean ± std over seeds (n seeds); a one-seed cell shows its
     run's score with the Wilson 95% interval of the episodes behind it."""
-    runs = collect(results, experiment, score)
+    headers, rows, caption = per_task_cells(collect(results, experiment, score), score)
+    return table_text(headers, rows, fmt, caption)
+
+
+def per_task_cells(runs: list[RunScore], score: str) -> tuple[list[str], list[list[str]], str]:
+    """The per-task table's headers, rows of cell text and caption (rendered by table_text and the results site)."""
     keys = sorted({(r.method, r.variant) for r in runs})
     heads = [f"{METHOD_DISPLAY.get(m, m)}{' ' + v if v else ''}" for m, v in keys]
 
@@ -531,7 +543,7 @@ def per_task_table(results: Path, score: str = "top5", experiment: str | None = 
                "[Wilson 95% interval] over the episodes behind it (pooled over the evaluations the score averages, "
                "which the selection of top-k and last-k makes dependent, so for them the interval is indicative). "
                + provenance_line(runs))
-    return table_text(["Task"] + heads, rows, fmt, caption)
+    return ["Task"] + heads, rows, caption
 
 
 def runs_protocol_line(runs: list[RunScore]) -> str:
