@@ -13,6 +13,7 @@ from rich.table import Table
 
 from omp_bench.core import preflight, rundir
 from omp_bench.core.errors import UserError
+from omp_bench.run import stopping
 
 os.environ.setdefault("MUJOCO_GL", "egl")
 warnings.filterwarnings("ignore", message="Constant\\(s\\) may be too high")
@@ -61,6 +62,7 @@ def train(method: str = typer.Option(..., help="Method name (omp-bench list meth
     from omp_bench.run import train as train_mod
 
     console.print(f"run folder [bold]{run_dir}[/]  config {cfg.config_hash()}  epochs {cfg.epochs}")
+    stopping.stop_on_signals()  # SIGINT/SIGTERM: `stopped` in status.json, exit 130, the same command resumes
     status = train_mod.train_run(cfg, run_dir, show_progress=not quiet)
     evals = rundir.evaluations(run_dir)
     _print_curve(evals)
@@ -901,6 +903,9 @@ def main() -> None:
     except KeyboardInterrupt:
         Console(stderr=True).print("interrupted; run the same command again to resume")
         sys.exit(130)
+    except stopping.Stopped as exc:  # train's SIGINT or SIGTERM, recorded in the run's status.json
+        Console(stderr=True).print(f"stopped by {exc}; run the same command again to resume", highlight=False)
+        sys.exit(stopping.EXIT_STOPPED)
 
 
 if __name__ == "__main__":

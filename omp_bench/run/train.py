@@ -23,7 +23,7 @@ from omp_bench.data.demos import dataset_for_run
 from omp_bench.data.replay import SequenceDataset
 from omp_bench.envs import egl_device
 from omp_bench.core.errors import UserError
-from omp_bench.run import topk
+from omp_bench.run import stopping, topk
 from omp_bench.run.evaluate import Evaluator, evaluation_seeds
 from omp_bench.run.step import NonFiniteStep, optimisation, schedule_steps, train_step, use_optimizer_kernel
 from omp_bench.model.conv import resolve_conv_impl
@@ -95,12 +95,14 @@ def seed_everything(seed: int) -> torch.Generator:
 def train_run(cfg: RunConfig, run_dir: Path, show_progress: bool = True, on_event=None) -> dict:
     """Train one run to completion (resuming if its folder has a checkpoint). Returns the final status; a run
     that raises is recorded as `failed` with its error (a non-finite step: its step and loss terms) before the
-    exception goes on, and its last good checkpoint stays as it was."""
+    exception goes on, and its last good checkpoint stays as it was; one stopped by a signal (run.stopping) is
+    recorded as `stopped`."""
     run_dir = Path(run_dir)
     device = preflight.run_inputs(cfg, run_dir)
     prepare_run_dir(cfg, run_dir)
     try:
-        return _train(cfg, run_dir, device, show_progress, on_event)
+        with stopping.recorded(run_dir):
+            return _train(cfg, run_dir, device, show_progress, on_event)
     except Exception as exc:
         error = failure_message(exc, run_dir)
         rundir.write_status(run_dir, state="failed", error=error, finished=time.time())
@@ -178,22 +180,24 @@ def _train(cfg: RunConfig, run_dir: Path, device: str, show_progress: bool, on_e
                        **evaluator.evaluate(ema_policy, seeds, cfg.eval.video_episodes,
                                             lambda s, e=epoch: rundir.eval_video_file(run_dir, e, s),
                                             f"{cfg.method} epoch {epoch}")}
-                store.append_jsonl(eval_log, rec)
-                topk.offer(run_dir, cfg.train.keep_top_k, epoch, rec["success_rate"], ema_policy.state_dict())
-                last_eval, last_success = epoch, rec["success_rate"]
-                if rec["success_rate"] > best:
-                    best = rec["success_rate"]
-                    store.atomic_torch_save({"policy": ema_policy.state_dict(), "epoch": epoch,
-                                             "success_rate": best}, best_file)
-                save_checkpoint(latest, policy, ema, optimizer, scheduler, gen, epoch, step,
-                                last_eval, best)
-                saved = epoch
+                with stopping.held():  # a stop now waits for the evaluation's line and checkpoints
+                    store.append_jsonl(eval_log, rec)
+                    topk.offer(run_dir, cfg.train.keep_top_k, epoch, rec["success_rate"], ema_policy.state_dict())
+                    last_eval, last_success = epoch, rec["success_rate"]
+                    if rec["success_rate"] > best:
+                        best = rec["success_rate"]
+                        store.atomic_torch_save({"policy": ema_policy.state_dict(), "epoch": epoch,
+                                                 "success_rate": best}, best_file)
+                    save_checkpoint(latest, policy, ema, optimizer, scheduler, gen, epoch, step,
+                                    last_eval, best)
+                    saved = epoch
                 say(kind="eval", epoch=epoch, success=rec["success_rate"], videos=rec.get("videos", []))
                 progress.evaluated(epoch, rec)
             elif epoch % ckpt_every == 0 and epoch > 0:
-                save_checkpoint(latest, policy, ema, optimizer, scheduler, gen, epoch, step,
-                                last_eval, best)
-                saved = epoch
+                with stopping.held():
+                    save_checkpoint(latest, policy, ema, optimizer, scheduler, gen, epoch, step,
+                                    last_eval, best)
+                    saved = epoch
             rundir.write_status(run_dir, epoch=epoch, epochs=epochs, last_success=last_success, best_success=best,
                                 checkpoint_epoch=saved)
             if epoch >= epochs:

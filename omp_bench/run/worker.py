@@ -20,9 +20,9 @@ import traceback
 from pathlib import Path
 
 from omp_bench.core import rundir
-from omp_bench.run import video
+from omp_bench.run import stopping, video
 
-EXIT_DONE, EXIT_FAILED, EXIT_BUSY, EXIT_STOPPED = 0, 1, 75, 130
+EXIT_DONE, EXIT_FAILED, EXIT_BUSY, EXIT_STOPPED = 0, 1, 75, stopping.EXIT_STOPPED
 FINAL_STATES = ("done", "failed", "stopped")
 
 
@@ -47,26 +47,6 @@ def outcome(run_dir: Path, code: int | None, stopping: bool = False) -> str:
     state = "stopped" if stopping else "failed"
     rundir.write_status(run_dir, state=state, error=describe_exit(code), finished=time.time())
     return state
-
-
-class Stopped(BaseException):
-    """SIGINT/SIGTERM (the sweep's stop) as an exception, so the run's `finally` blocks run. A BaseException, like
-    KeyboardInterrupt, so that no `except Exception` on the way (a checkpoint loader, say) mistakes it for a bug."""
-
-
-_stop_signal: list[str] = []  # set once a stop signal came: code that wraps the exception cannot hide it
-
-
-def _stop_on_signals() -> None:
-    def handler(signum, frame):
-        # later signals are ignored so that the cleanup (closing the renderer, writing status.json) completes
-        signal.signal(signal.SIGINT, signal.SIG_IGN)
-        signal.signal(signal.SIGTERM, signal.SIG_IGN)
-        _stop_signal.append(signal.Signals(signum).name)
-        raise Stopped(_stop_signal[0])
-
-    signal.signal(signal.SIGINT, handler)
-    signal.signal(signal.SIGTERM, handler)
 
 
 class TensorBoardEvents:
@@ -130,26 +110,23 @@ def run_job(run_dir: str | Path, tensorboard: bool = False) -> int:
         return EXIT_BUSY
     events = None
     try:
-        start_epoch = rundir.read_status(run_dir).get("epoch") or 0  # for the ETA: epochs done before this worker
-        rundir.write_status(run_dir, state="running", pid=os.getpid(), host=socket.gethostname(),
-                            started=time.time(), start_epoch=start_epoch, error=None, finished=None,
-                            **scheduler_fields())
-        import torch
+        with stopping.recorded(run_dir):  # a stop before train_run began, too (its imports take seconds)
+            start_epoch = rundir.read_status(run_dir).get("epoch") or 0  # for the ETA: epochs done before this one
+            rundir.write_status(run_dir, state="running", pid=os.getpid(), host=socket.gethostname(),
+                                started=time.time(), start_epoch=start_epoch, error=None, finished=None,
+                                **scheduler_fields())
+            import torch
 
-        torch.set_num_threads(1)  # train_run then applies train.threads (1 unless a config asks for more)
-        from omp_bench.run import train
+            torch.set_num_threads(1)  # train_run then applies train.threads (1 unless a config asks for more)
+            from omp_bench.run import train
 
-        cfg = rundir.read_config(run_dir)
-        events = TensorBoardEvents(run_dir) if tensorboard else None
-        train.train_run(cfg, run_dir, show_progress=True, on_event=events)  # plain lines in a log: no terminal here
+            cfg = rundir.read_config(run_dir)
+            events = TensorBoardEvents(run_dir) if tensorboard else None
+            train.train_run(cfg, run_dir, show_progress=True, on_event=events)  # plain lines in a log: no terminal
         return EXIT_DONE
-    except (Stopped, KeyboardInterrupt) as exc:
-        rundir.write_status(run_dir, state="stopped", error=f"stopped by {exc or 'SIGINT'}", finished=time.time())
+    except stopping.Stopped:
         return EXIT_STOPPED
     except Exception as exc:  # a failed run is recorded, never fatal to the sweep
-        if _stop_signal:  # the stop arrived inside code that re-raised it as another error (an import, say)
-            rundir.write_status(run_dir, state="stopped", error=f"stopped by {_stop_signal[0]}", finished=time.time())
-            return EXIT_STOPPED
         rundir.error_log(run_dir).write_text(traceback.format_exc())
         status = rundir.read_status(run_dir)
         if status.get("state") == "failed" and status.get("error"):  # train_run recorded it (a NaN step, say)
@@ -172,7 +149,7 @@ def main(argv: list[str] | None = None) -> int:
     if len(args) != 1:
         print("usage: python -m omp_bench.worker RUN_DIR [--tensorboard]", file=sys.stderr)
         return 2
-    _stop_on_signals()
+    stopping.stop_on_signals()
     return run_job(args[0], tensorboard)
 
 
