@@ -407,6 +407,30 @@ def bench_dry_run(suite: str = typer.Option("paper", help="Suite whose sweep is 
     print(md)
 
 
+@bench_app.command("report")
+def bench_report(runs: int = typer.Option(100, help="Run folders in the synthetic experiment."),
+                 rounds: int = typer.Option(3, min=1, help="Timed rounds of each case."),
+                 reps: int = typer.Option(2000, help="Bootstrap resamples of the site's statistics."),
+                 out: Path = typer.Option(Path("results/bench/report_site.md"), help="Markdown output.")):
+    """What `omp-bench report` costs on a synthetic experiment of N finished runs, in a fresh interpreter: cold
+    (an empty site folder), warm (nothing changed) and after one new evaluation (the statistics recomputed)."""
+    from omp_bench.bench import interleaved, profiling, report_site
+    from omp_bench.core.store import atomic_write_text
+
+    preflight.file_path(out, "--out")
+    if reps < 100:
+        raise UserError(f"--reps must be at least 100 for a 95% interval, got {reps}")
+    load_before = interleaved.load_average()
+    with console.status(f"{runs} synthetic runs, {3 * rounds} reports ..."):
+        rows, made = report_site.time_report(runs, rounds, reps)
+    head = profiling.header("cpu")
+    head.update(command=f"omp-bench report --experiment bench --reps {reps}", runs=made,
+                load=f"{load_before} before, {interleaved.load_average()} after")
+    md = profiling.markdown(head, rows, report_site.COLUMNS)
+    atomic_write_text(out, md)
+    print(md)
+
+
 # the names before `bench` (the word "profile" now means the protocol profile only); hidden, still working
 for _old, _command in {"profile-memory": profile_memory, "profile-latency": profile_latency,
                        "profile-train-step": profile_train_step, "profile-derivatives": profile_derivatives}.items():

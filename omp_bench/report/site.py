@@ -33,7 +33,9 @@ TEMPLATES = "templates"
 ASSETS = "assets"
 STATIC_FILES = ("site.css", "site.js")  # from the templates folder into site/assets/
 LOSS_POINTS = 400  # a loss curve is thinned to at most this many points (a long run logs thousands)
-FIGURE_KEY = "stats-key.json"  # the scores the statistics (tables and PNGs) were last computed from
+# what a re-run reads back instead of recomputing, inside the site folder
+FIGURE_KEY = ".cache/stats.json"  # the statistics (tables, PNGs, colours) and the scores they came from
+PROFILE_CACHE = ".cache/profile-configs.json"  # what each run's profile resolves to (ProfileConfigs)
 
 
 @dataclass
@@ -83,8 +85,11 @@ def build(results: Path, experiment: str, out: Path, score: str = "top5", reps: 
     env = _jinja()
     generated = time.strftime("%Y-%m-%d %H:%M:%S %Z")
     common = {"experiment": experiment, "generated": generated, "command": command, "score": score}
+    profiles = ProfileConfigs(out / PROFILE_CACHE)
     for v in views:
-        _write(out / v.page, env.get_template("run.html").render(**common, root="../", run=v, **_run_context(v)))
+        _write(out / v.page, env.get_template("run.html").render(**common, root="../", run=v,
+                                                                 **_run_context(v, profiles)))
+    profiles.save()
     _write(out / "index.html", env.get_template("index.html").render(
         **common, root="", **_index_context(results, experiment, out, runs, views, score, reps, seed)))
     return out / "index.html"
@@ -96,20 +101,25 @@ def _index_context(results, experiment, out, runs, views, score, reps, seed) -> 
     head, body = tables.method_table_cells(rows, columns, True)
     task_head, task_rows, task_caption = tables.per_task_cells(runs, score)
     labels = sorted({v.label for v in views})
-    colors = stats_plots.method_colors(labels)
+    section = _statistics(results, experiment, out, runs, score, reps, seed)
+    colors = section["colors"]
     states: dict[str, int] = {}
     for v in views:
         states[v.status.get("state", "queued")] = states.get(v.status.get("state", "queued"), 0) + 1
     return {"provenance": tables.provenance_line(runs), "states": states, "runs": views,
             "main_table": (head, body, caption), "task_table": (task_head, task_rows, task_caption),
-            "stats": _statistics(results, experiment, out, runs, score, reps, seed),
+            "stats": section,
             "methods": labels, "tasks": sorted({r.task for r in runs}),
             "curves": _success_figures(runs, colors), "losses": _loss_figures(views, colors)}
 
 
 def _write(path: Path, text: str) -> None:
+    store.atomic_write_text(_mkdir(path), text)
+
+
+def _mkdir(path: Path) -> Path:
     path.parent.mkdir(parents=True, exist_ok=True)
-    store.atomic_write_text(path, text)
+    return path
 
 
 def _jinja():
@@ -163,20 +173,23 @@ def _copy_if_changed(src: Path, dst: Path) -> None:
 
 # -- statistics -----------------------------------------------------------------------------------------------
 def _statistics(results, experiment, out, runs, score, reps, seed) -> dict:
-    """The --stats tables and the three rliable figures, recomputed only when the scores behind them changed."""
-    scored = [r for r in runs if r.score is not None]
-    if not scored:
-        return {"tables": [], "figures": [], "note": f"No run has a {score!r} score yet."}
+    """The --stats tables, the three rliable figures and the methods' colours (seaborn's, as in the figures),
+    recomputed only when the scores behind them changed: a re-run imports neither rliable nor seaborn."""
     key = hashlib.sha256(json.dumps([score, reps, seed, sorted(
         (r.method, r.variant, r.task, r.seed, r.score, r.successes, r.episodes, r.seed_protocol) for r in runs),
         tables.provenance_line(runs)]).encode()).hexdigest()
     folder = out / "figures"
-    cached = store.read_json_or_empty(folder / FIGURE_KEY)
+    cached = store.read_json_or_empty(out / FIGURE_KEY)
     if cached.get("key") == key:
         return cached["stats"]
+    colors = stats_plots.method_colors(sorted({stats.method_label(r.method, r.variant) for r in runs}))
+    if not any(r.score is not None for r in runs):
+        section = {"tables": [], "figures": [], "note": f"No run has a {score!r} score yet.", "colors": colors}
+        store.atomic_write_json(_mkdir(out / FIGURE_KEY), {"key": key, "stats": section})
+        return section
     aggs, imps = stats.aggregates(runs, reps, seed), stats.improvements(runs, reps, seed)
     section = {"tables": stats.stats_tables(aggs, imps, score, reps, seed, tables.provenance_line(runs)),
-               "figures": [], "note": ""}
+               "figures": [], "note": "", "colors": colors}
     for kind, draw in stats_plots.KINDS.items():
         try:
             paths = draw(results, folder, experiment, score, reps, seed)
@@ -184,7 +197,7 @@ def _statistics(results, experiment, out, runs, score, reps, seed) -> dict:
             section["note"] += f"{kind}: {exc}. "
             continue
         section["figures"] += [f"figures/{p.name}" for p in paths if p.suffix == ".png"]
-    store.atomic_write_json(folder / FIGURE_KEY, {"key": key, "stats": section})
+    store.atomic_write_json(_mkdir(out / FIGURE_KEY), {"key": key, "stats": section})
     return section
 
 
@@ -296,7 +309,7 @@ def _reeval_outcome(run_dir: Path, m: re.Match) -> bool | None:
     return None
 
 
-def _run_context(view: RunView) -> dict:
+def _run_context(view: RunView, profiles: ProfileConfigs) -> dict:
     import yaml
 
     from omp_bench.core.precision import describe
@@ -310,7 +323,7 @@ def _run_context(view: RunView) -> dict:
     top = [{"epoch": e, "success": s, "fresh": fresh.get(e),
             "file": str(rundir.top_checkpoint_file(run_dir, e).relative_to(run_dir))}
            for s, e in topk.ranked(run_dir)[:5]]
-    return {"config_yaml": yaml.safe_dump(cfg, sort_keys=False), "config_diff": config_difference(cfg),
+    return {"config_yaml": yaml.safe_dump(cfg, sort_keys=False), "config_diff": config_difference(cfg, profiles),
             "profile": cfg.get("profile", "?"),
             "environment": environment, "precision": describe(environment.get("precision")),
             "evaluations": rundir.evaluations(run_dir), "top": top, "reeval": reeval,
@@ -328,22 +341,50 @@ def _flatten(d: dict, prefix: str = "") -> dict[str, object]:
     return out
 
 
-@lru_cache(maxsize=256)
-def _profile_config(method: str, task: str, seed: int, profile: str) -> str:
-    """The config the profile alone gives (method defaults < profile), as JSON (cached: a sweep repeats it)."""
-    from omp_bench.core import config
+@lru_cache(maxsize=1)
+def _code_stamp() -> list:
+    """The files that decide what a profile resolves to (config, the methods and their objectives' settings): a
+    change to one of them invalidates the cached profile configs."""
+    root = Path(__file__).resolve().parents[1]
+    files = [root / "core" / "config.py", *sorted((root / "methods").glob("*.py"))]
+    return [[f.name, f.stat().st_mtime_ns, f.stat().st_size] for f in files if f.exists()]
 
-    return json.dumps(config.resolve(method, task, seed, profile).to_dict())
+
+class ProfileConfigs:
+    """What each (method, task, profile) resolves to with no override, kept in the site folder (PROFILE_CACHE)
+    with the profile's own settings and the code stamp it came from: resolving imports the method's objective (and
+    torch), which a re-run of the report should not pay for every time."""
+
+    def __init__(self, path: Path):
+        self.path = path
+        self.entries = store.read_json_or_empty(path)
+        self.changed = False
+
+    def get(self, method: str, task: str, seed: int, profile: str) -> dict:
+        from omp_bench.core import config
+
+        layers = json.dumps([config.load_profile(profile), _code_stamp()], sort_keys=True, default=str)
+        key = f"{method} {task} {profile}"
+        entry = self.entries.get(key)
+        if entry is None or entry["layers"] != layers:
+            entry = {"layers": layers, "config": config.resolve(method, task, 0, profile).to_dict()}
+            self.entries[key] = entry
+            self.changed = True
+        return {**entry["config"], "seed": seed}
+
+    def save(self) -> None:
+        if self.changed:
+            store.atomic_write_json(_mkdir(self.path), self.entries)
 
 
 _ABSENT = object()
 
 
-def config_difference(cfg: dict) -> dict:
+def config_difference(cfg: dict, profiles: ProfileConfigs) -> dict:
     """The run's settings that differ from what its profile gives (its --set overrides, its grid variant):
     {"rows": [(setting, run value, profile value)], "note": why there is no comparison, or ""}."""
     try:
-        base = json.loads(_profile_config(cfg["method"], cfg["task"], int(cfg["seed"]), str(cfg["profile"])))
+        base = profiles.get(cfg["method"], cfg["task"], int(cfg["seed"]), str(cfg["profile"]))
     except (UserError, KeyError, ValueError) as exc:
         return {"rows": [], "note": f"the profile's defaults are not available here ({exc})"}
     run, default = _flatten(cfg), _flatten(base)

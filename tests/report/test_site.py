@@ -86,7 +86,7 @@ def test_a_rerun_recomputes_no_statistics_until_a_score_changes(built, experimen
     try:
         site.build(experiment, "exp", out, reps=200)
         assert figure.stat().st_mtime_ns != before
-        assert "MP1" in json.loads((out / "figures" / site.FIGURE_KEY).read_text())["stats"]["tables"][0][1][0][0]
+        assert "MP1" in json.loads((out / site.FIGURE_KEY).read_text())["stats"]["tables"][0][1][0][0]
     finally:
         store.rewrite_jsonl(rundir.eval_log(run), evals)
 
@@ -192,3 +192,35 @@ def check_in_browser(index: Path, experiment_results: Path, experiment: str, scr
 def test_the_page_in_a_real_headless_browser(built, experiment, tmp_path):
     check_in_browser(built / "index.html", experiment, "exp", tmp_path / "index.png")
     assert (tmp_path / "index.png").stat().st_size > 20_000
+
+
+@pytest.mark.slow
+def test_watch_rebuilds_when_a_run_writes(built, experiment, tmp_path):
+    import subprocess
+    import sys
+
+    out = tmp_path / "site"
+    shutil.copytree(built, out)  # its statistics are cached: each rebuild is the cheap one
+    index = out / "index.html"
+    first = index.stat().st_mtime_ns
+    proc = subprocess.Popen([sys.executable, "-m", "omp_bench.cli", "report", "--experiment", "exp", "--results",
+                             str(experiment), "--out", str(out), "--reps", "200", "--watch", "0.2"],
+                            stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    run = rundir.RunKey("omp-dde", "", TASK, 0).path(experiment / "exp")
+    before = rundir.read_status(run)
+    try:
+        deadline = time.time() + 60
+        while index.stat().st_mtime_ns == first:  # the first build, at start
+            assert time.time() < deadline and proc.poll() is None, proc.stdout.read() if proc.poll() else ""
+            time.sleep(0.2)
+        built_once = index.stat().st_mtime_ns
+        time.sleep(1.0)
+        assert index.stat().st_mtime_ns == built_once  # nothing changed: no rebuild
+        rundir.write_status(run, state="running")  # a run writes: the page follows
+        while "1 running" not in index.read_text():
+            assert time.time() < deadline and proc.poll() is None
+            time.sleep(0.2)
+    finally:
+        proc.terminate()
+        proc.wait(timeout=30)
+        rundir.write_status(run, **before)
