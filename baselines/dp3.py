@@ -14,6 +14,7 @@ import torch.nn.functional as F
 from pydantic import model_validator
 from pydantic.dataclasses import dataclass
 
+from omp_bench.core.transfer import to_device
 from omp_bench.core.validation import Count, Flag, NonNegativeInt, Positive
 from omp_bench.methods.objective import Objective
 
@@ -78,7 +79,7 @@ class DP3(Objective):
         pred = net(x_k, k, cond)
         target = x if self.settings.prediction_type == "sample" else noise
         loss = F.mse_loss(pred, target)
-        return loss, {"loss": loss.item()}
+        return loss, {"loss": loss.detach()}
 
     @torch.no_grad()
     def sample(self, net, noise, cond):
@@ -87,8 +88,10 @@ class DP3(Objective):
         # add_noise moves alphas_cumprod to the training device; sampling may run elsewhere (CPU evaluation)
         sched.alphas_cumprod = sched.alphas_cumprod.to(noise.device)
         z = noise
-        for k in sched.timesteps:
-            pred = net(z, k.to(z.device).expand(z.shape[0]), cond)
+        # the net's timesteps copied to the device once, not once a step; the scheduler indexes with the host's
+        on_device = to_device(sched.timesteps, z.device)
+        for k, k_net in zip(sched.timesteps, on_device):
+            pred = net(z, k_net.expand(z.shape[0]), cond)
             z = legacy_ddim_step(sched, pred, int(k)) if self.settings.legacy_ddim else sched.step(pred, k, z).prev_sample
         return z
 

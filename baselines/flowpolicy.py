@@ -85,7 +85,7 @@ class FlowPolicy(Objective):
             mask = ((t < s.boundary) & far).to(x.dtype)
             loss_v = mask * (v_t - v_r).pow(2).flatten(1).mean(1)
         total = (loss_f + s.alpha * loss_v).mean()
-        return total, {"loss": total.item(), "loss_f": loss_f.mean().item(), "loss_v": loss_v.mean().item()}
+        return total, {"loss": total.detach(), "loss_f": loss_f.detach().mean(), "loss_v": loss_v.detach().mean()}
 
     @torch.no_grad()
     def sample(self, net, noise, cond):

@@ -310,6 +310,42 @@ def profile_train_step(method: str = typer.Option("omp-dde", help="Method."),
     print(md)
 
 
+@bench_app.command("syncs")
+def profile_syncs(methods_: str = typer.Option("all", "--methods", help="Methods, or 'all'."),
+                  profile: str = typer.Option("smoke", help="Profile whose network and settings are stepped."),
+                  device: str = typer.Option("meta", help="meta (a stand-in for CUDA: nothing is computed) or cuda."),
+                  out: Path = typer.Option(Path("results/bench/syncs.md"), help="Markdown output.")):
+    """Host waits for the device in one steady-state training step per method (the goal: at most one)."""
+    from dataclasses import asdict
+
+    from omp_bench.core.config import load_profile
+    from omp_bench.core.store import atomic_write_text
+
+    chosen = _methods_arg(methods_)
+    load_profile(profile)
+    preflight.file_path(out, "--out")
+    if device != "meta":
+        if not device.startswith("cuda"):
+            raise UserError(f"--device {device!r}: allowed: meta (a stand-in for CUDA), cuda, cuda:N (nothing waits "
+                            f"for a CPU)")
+        device = preflight.device(device, "--device")
+    from omp_bench.bench import host_syncs, profiling  # torch: after the checks
+
+    rows = []
+    for method in chosen:
+        with console.status(f"{method} ..."):
+            row = asdict(host_syncs.step_syncs(method, device, profile))
+        rows.append({**row, "met": "met" if row["per_step"] <= 1 else "not met"})
+    head = profiling.header(device)
+    if device == "meta":
+        head["device"] = "meta (a stand-in for CUDA: each read of the device counted and answered, nothing computed)"
+    head.update(profile=profile)
+    md = profiling.markdown(head, rows, [("method", "method"), ("per_step", "host waits per step"),
+                                         ("events", "what waited"), ("met", "at most one")])
+    atomic_write_text(out, md)
+    print(md)
+
+
 @bench_app.command("derivatives")
 def profile_derivatives(task: str = typer.Option("adroit-hammer", help="Task whose action/state sizes are used."),
                         profile: str = typer.Option("paper", help="Profile whose network is timed."),

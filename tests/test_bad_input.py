@@ -105,6 +105,7 @@ CASES = [
     (["bench", "dry-run", "--methods", "nope"], "unknown method 'nope'"),
     (["bench", "train-step", "--method", "nope"], "unknown method 'nope'"),
     (["bench", "derivatives", "--rounds", "0"], "--rounds must be >= 1, got 0"),
+    (["bench", "syncs", "--device", "cpu"], "--device 'cpu': allowed: meta (a stand-in for CUDA), cuda, cuda:N"),
     (["profile-latency", "--device", "gpu"], "unknown device 'gpu'"),
     (["profile-memory", "--out", "afile/memory.json"], "afile is a file"),
     # experts

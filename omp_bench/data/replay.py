@@ -12,6 +12,7 @@ import numpy as np
 import torch
 
 from omp_bench.core.errors import UserError
+from omp_bench.core.transfer import to_device
 from omp_bench.data.zarr_io import read_dataset
 
 
@@ -115,12 +116,14 @@ class SequenceDataset:
         return self.state.shape[-1]
 
     def batch(self, ids: torch.Tensor) -> dict:
-        rows = self.index[ids.to(self.index.device)]  # (B, horizon)
+        """The windows `ids` (drawn on the host) gathered where the buffer is: the ids copied to the device without
+        blocking the host (a pageable copy would wait for the queued step to finish)."""
+        rows = self.index[to_device(ids, self.index.device)]  # (B, horizon)
         obs_rows = rows[:, : self.n_obs_steps]
         out = {"obs": {"point_cloud": self.point_cloud[obs_rows], "agent_pos": self.state[obs_rows]},
                "action": self.action[rows]}
         if self.placement == "pinned":  # a gather from pinned memory is pageable: pin the batch, copy async
-            out = _map(out, lambda t: t.pin_memory().to(self.device, non_blocking=True))
+            out = _map(out, lambda t: to_device(t, self.device))
         return out
 
     def batches_per_epoch(self, batch_size: int, drop_last: bool) -> int:

@@ -16,6 +16,7 @@ from pydantic.dataclasses import dataclass
 
 from omp_bench.core import precision
 from omp_bench.methods.losses import adaptive_l2, directional_alignment, dispersive
+from omp_bench.core.transfer import to_device
 from omp_bench.core.validation import Count, NonNegative, Positive, Probability, Real
 from omp_bench.methods.objective import Objective
 
@@ -60,6 +61,14 @@ class MeanFlowSettings:
     sample_steps: Count = 1
 
 
+def moving_indices(t: torch.Tensor, r: torch.Tensor, moving: torch.Tensor | None) -> torch.Tensor:
+    """The indices of the samples with t > r, on t's device: from the host's mask when given (their count is then
+    known without reading the device, which `nonzero` on the device would), else from t and r themselves."""
+    if moving is None:
+        return (t > r).nonzero(as_tuple=True)[0]
+    return to_device(moving.nonzero(as_tuple=True)[0], t.device)
+
+
 class MeanFlow(Objective):
     Settings = MeanFlowSettings
     renamed = {"adaptive_gamma": "adaptive_p"}  # it always held MeanFlow's p, never its gamma
@@ -75,10 +84,13 @@ class MeanFlow(Objective):
         k = self.settings.time_scale
         return net(z, t * k, cond, r=r * k, return_features=return_features)
 
-    def sample_times(self, batch: int, device) -> tuple[torch.Tensor, torch.Tensor]:
-        s = torch.sigmoid(torch.randn(batch, 2, device=device) * self.settings.time_sigma + self.settings.time_mu)
+    def sample_times(self, batch: int) -> tuple[torch.Tensor, torch.Tensor]:
+        """(t, r) per sample, on the host from the CPU's generator whatever the training device: the same draws on
+        every device (a CPU run's stream is what it always was), and which samples move (t > r) is known without
+        reading the device."""
+        s = torch.sigmoid(torch.randn(batch, 2) * self.settings.time_sigma + self.settings.time_mu)
         t, r = s.max(dim=1).values, s.min(dim=1).values
-        r = torch.where(torch.rand(batch, device=device) < self.settings.flow_ratio, t, r)
+        r = torch.where(torch.rand(batch) < self.settings.flow_ratio, t, r)
         return t, r
 
     def u_and_dudt(self, net, z, r, t, cond, tangent):
@@ -124,9 +136,10 @@ class MeanFlow(Objective):
         return (self.settings.derivative == "jvp" and self.settings.jvp_mode == "forward"
                 and getattr(net, "_compiled_call_impl", None) is None)
 
-    def target(self, net, z, r, t, cond, v):
+    def target(self, net, z, r, t, cond, v, moving=None):
         """The detached regression target u_tgt = v_hat - (t - r) du/dt, plus u itself (with gradient) and the
-        features of the gradient-carrying pass (for the dispersive loss)."""
+        features of the gradient-carrying pass (for the dispersive loss). `moving`: the host's mask of t > r, where
+        the times were drawn there (`sample_times`); None finds it from t and r (one read of the device)."""
         view = (-1,) + (1,) * (z.dim() - 1)
         if self.settings.guidance_w != 1.0:
             with torch.no_grad():
@@ -135,14 +148,13 @@ class MeanFlow(Objective):
         else:
             v_hat = v
         h = (t - r).clamp(0.0, 1.0).view(view)
-        u, d, feats = self.u_with_derivative(net, z, r, t, cond, v, v_hat)
+        u, d, feats = self.u_with_derivative(net, z, r, t, cond, v, v_hat, moving)
         return u, (v_hat - h * d).detach(), feats
 
-    def u_with_derivative(self, net, z, r, t, cond, v, v_hat):
+    def u_with_derivative(self, net, z, r, t, cond, v, v_hat, moving=None):
         """(u with its graph, du/dt, the features of u's pass) by the configured form: MP1's double backward, one
         forward-mode pass, or u's own forward beside the derivative's passes on the moving samples only (samples
         with r = t have (t - r) = 0: their derivative is never used)."""
-        moving = t > r
         if self.settings.derivative == "jvp" and self.settings.jvp_mode == "mp1":
             # MP1's code: double-backward JVP whose primal output is the u that is trained (its graph is kept).
             captured = {}
@@ -158,11 +170,12 @@ class MeanFlow(Objective):
         if self.one_pass_jvp(net):
             u, d, feats = self.u_and_dudt(net, z, r, t, cond, v_hat)
             view = (-1,) + (1,) * (z.dim() - 1)
-            return u, torch.where(moving.view(view), d, 0.0), feats  # a non-finite tangent where h = 0 stays out
+            # a non-finite tangent where h = 0 stays out
+            return u, torch.where((t > r).view(view), d, 0.0), feats
         tangent = v_hat if self.settings.dde_tangent == "v_hat" or self.settings.derivative == "jvp" else v
         d = torch.zeros_like(z)
-        if moving.any():
-            idx = moving.nonzero(as_tuple=True)[0]
+        idx = moving_indices(t, r, moving)
+        if len(idx):
             # .to: under bf16 autocast the network's output may be bf16 while z (and so d) is float32
             d[idx] = self.dudt(net, z[idx], r[idx], t[idx], cond[idx], tangent[idx]).to(d.dtype)
         u, feats = self.u(net, z, r, t, cond, return_features=True)
@@ -172,23 +185,24 @@ class MeanFlow(Objective):
     def loss(self, net, x, cond):
         s = self.settings
         e = torch.randn_like(x)
-        t, r = self.sample_times(x.shape[0], x.device)
+        t_host, r_host = self.sample_times(x.shape[0])
+        t, r = to_device(t_host, x.device), to_device(r_host, x.device)
         view = (-1,) + (1,) * (x.dim() - 1)
         z = (1 - t.view(view)) * x + t.view(view) * e
         v = e - x
-        u, u_tgt, feats = self.target(net, z, r, t, cond, v)
+        u, u_tgt, feats = self.target(net, z, r, t, cond, v, moving=t_host > r_host)
         l_mse = adaptive_l2(u - u_tgt, s.adaptive_p, s.adaptive_c, s.adaptive_reduce)
         total = l_mse
-        metrics = {"loss_mse": l_mse.item()}
+        metrics = {"loss_mse": l_mse.detach()}  # device tensors: the step reads them with its own check
         if s.lambda_disp:
             l_disp = dispersive(feats, s.disp_tau, s.disp_norm)
             total = total + s.lambda_disp * l_disp
-            metrics["loss_disp"] = l_disp.item()
+            metrics["loss_disp"] = l_disp.detach()
         if s.lambda_da:
             l_da = directional_alignment(u, v, s.eps_dir, s.da_reduce)
             total = total + s.lambda_da * l_da
-            metrics["loss_da"] = l_da.item()
-        metrics["loss"] = total.item()
+            metrics["loss_da"] = l_da.detach()
+        metrics["loss"] = total.detach()
         return total, metrics
 
     @torch.no_grad()

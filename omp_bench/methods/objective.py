@@ -55,8 +55,9 @@ class Objective(abc.ABC):
         """Network evaluations per predicted action chunk."""
 
     @abc.abstractmethod
-    def loss(self, net, x: torch.Tensor, cond: torch.Tensor) -> tuple[torch.Tensor, dict[str, float]]:
-        """The training loss on a normalised action chunk x (B, T, A) given cond (B, C), and its logged terms."""
+    def loss(self, net, x: torch.Tensor, cond: torch.Tensor) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
+        """The training loss on a normalised action chunk x (B, T, A) given cond (B, C), and its logged terms as
+        detached 0-dim tensors (never `.item()`: the training step reads them all in its one transfer)."""
 
     @abc.abstractmethod
     def sample(self, net, noise: torch.Tensor, cond: torch.Tensor) -> torch.Tensor:

@@ -2,7 +2,8 @@
 
 One function, used by the training loop, both profilers and the tests, so that what is timed and measured is what
 training runs. A non-finite loss or gradient raises `NonFiniteStep` before the optimiser touches the weights, so
-the last good state (and checkpoint) survives.
+the last good state (and checkpoint) survives. The step reads the device once (core/transfer.py): after backward,
+the loss, the gradient norm and every logged term in one transfer, which the finite check and the log both use.
 """
 from __future__ import annotations
 
@@ -12,6 +13,7 @@ import math
 import torch
 
 from omp_bench.core.errors import UserError
+from omp_bench.core.transfer import read_scalars
 
 
 class NonFiniteStep(UserError):
@@ -27,21 +29,33 @@ def train_step(policy, batch: dict, optimizer, scheduler=None, ema=None, grad_cl
     no loss scaling)."""
     with autocast(policy, amp):
         loss, metrics = policy.compute_loss(batch)
-    if not torch.isfinite(loss.detach()).all():
-        raise NonFiniteStep(f"non-finite loss at step {step}: {_terms(metrics)}")
     optimizer.zero_grad(set_to_none=True)
     loss.backward()
-    max_norm = math.inf if grad_clip is None else grad_clip
-    grad_norm = float(torch.nn.utils.clip_grad_norm_(policy.parameters(), max_norm))
-    if not math.isfinite(grad_norm):
+    grad_norm = gradient_norm(list(policy.parameters()), grad_clip)
+    # the step's one read of the device, after the host has queued the whole forward and backward and before the
+    # optimiser, which only a finite step may run: the check needs the loss and the norm, the log every term, and
+    # one transfer of a few floats costs what one of two does
+    loss_value, grad_value, *terms = read_scalars([loss.detach(), grad_norm, *metrics.values()])
+    terms = dict(zip(metrics, terms))
+    if not (math.isfinite(loss_value) and math.isfinite(grad_value)):
         optimizer.zero_grad(set_to_none=True)
-        raise NonFiniteStep(f"non-finite gradient (norm {grad_norm}) at step {step}: {_terms(metrics)}")
+        what = "loss" if not math.isfinite(loss_value) else f"gradient (norm {grad_value})"
+        raise NonFiniteStep(f"non-finite {what} at step {step}: {_terms(terms)}")
     optimizer.step()
     if scheduler is not None:
         scheduler.step()
     if ema is not None:
         ema.step(policy)
-    return {**metrics, "grad_norm": round(grad_norm, 6)}
+    return {**terms, "grad_norm": round(grad_value, 6)}
+
+
+def gradient_norm(parameters: list, grad_clip: float | None) -> torch.Tensor:
+    """The gradients' total 2-norm before clipping (a device tensor), clipping them to `grad_clip` if given: what
+    clip_grad_norm_ does, without multiplying every gradient by 1 when there is no clip."""
+    norm = torch.nn.utils.get_total_norm([p.grad for p in parameters if p.grad is not None])
+    if grad_clip is not None:
+        torch.nn.utils.clip_grads_with_norm_(parameters, grad_clip, norm)
+    return norm
 
 
 def schedule_steps(cfg, steps_per_epoch: int) -> int:

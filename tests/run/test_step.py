@@ -77,3 +77,36 @@ def test_cosine_schedule_with_warmup_is_diffusers_own():
                 sched.step()
             lrs.append(seen)
         assert lrs[0] == lrs[1], (warmup, total)
+
+
+class _Spoilt(torch.nn.Module):
+    """A loss that is NaN (`nan_loss`), or finite with an infinite gradient (d sqrt(w - 1) / dw at w = 1)."""
+
+    def __init__(self):
+        super().__init__()
+        self.w = torch.nn.Parameter(torch.ones(3))
+
+    def compute_loss(self, batch):
+        loss = (self.w - 1).sqrt().sum() + batch["offset"]
+        return loss, {"loss": loss.detach(), "part": (self.w * 2).sum().detach()}
+
+
+@pytest.mark.parametrize("offset, message", [(float("nan"), r"non-finite loss at step 7: loss=nan, part=6$"),
+                                             (0.0, r"non-finite gradient \(norm inf\) at step 7: loss=0, part=6$")])
+def test_a_non_finite_loss_or_gradient_stops_the_step_before_the_optimiser_touches_anything(offset, message):
+    """The one read of the device comes after backward, and the optimiser, schedule and EMA run only on a finite
+    loss and gradient norm: the weights, the optimiser's state and the schedules stay as they were."""
+    from omp_bench.model.ema import EMA
+    from omp_bench.run.step import NonFiniteStep
+
+    model = _Spoilt()
+    optimizer = torch.optim.AdamW(model.parameters(), lr=0.1)
+    scheduler = torch.optim.lr_scheduler.LambdaLR(optimizer, lambda i: 1.0)
+    ema = EMA(model)
+    before_ema = [s.clone() for s in ema.state_dict()["shadow_params"]]
+    with pytest.raises(NonFiniteStep, match=message):
+        train_step(model, {"offset": torch.tensor(offset)}, optimizer, scheduler, ema, grad_clip=1.0, step=7)
+    assert torch.equal(model.w.detach(), torch.ones(3)) and model.w.grad is None
+    assert optimizer.state_dict()["state"] == {} and scheduler.last_epoch == 0
+    assert ema.state_dict()["optimization_step"] == 0
+    assert all(torch.equal(a, b) for a, b in zip(ema.state_dict()["shadow_params"], before_ema))
