@@ -67,14 +67,19 @@ def schedule_steps(cfg, steps_per_epoch: int) -> int:
 def optimisation(cfg, policy, total_steps: int):
     """The optimiser, learning-rate schedule and EMA that training uses for `policy`, from cfg.train:
     AdamW, a cosine schedule with linear warm-up over `total_steps`, DP3's EMA. Returns (optimizer, scheduler, ema).
-    Training and both profilers build them here, so a profiled step carries the same state as a trained one."""
+    Training and both profilers build them here, so a profiled step carries the same state as a trained one.
+    With train.compile the EMA's evaluated policy runs a compiled UNet too: the EMA's copy of the policy loses the
+    trained one's compiled call (a deep copy drops it), and evaluation would run eagerly."""
     from omp_bench.model.ema import EMA
 
     t = cfg.train
     optimizer = torch.optim.AdamW(policy.parameters(), lr=t.lr, betas=tuple(t.betas), weight_decay=t.weight_decay,
                                   **optimizer_kernel(t.optimizer_impl))
     scheduler = get_cosine_schedule_with_warmup(optimizer, t.warmup_steps, total_steps)
-    return optimizer, scheduler, EMA(policy, t.ema_power, t.ema_max)
+    ema = EMA(policy, t.ema_power, t.ema_max)
+    if t.compile:
+        ema.model.compile_unet()  # lazy: compiled at the first evaluation
+    return optimizer, scheduler, ema
 
 
 def get_cosine_schedule_with_warmup(optimizer, num_warmup_steps: int, num_training_steps: int):

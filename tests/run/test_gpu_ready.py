@@ -1,11 +1,12 @@
 """The GPU-ready step, checked on the CPU: bf16 autocast trains (and is off by default), torch.compile is off by
 default and keeps the checkpoint keys, and the dataset sits where batches are trained on without changing them."""
+import pytest
 import torch
 
 from omp_bench.bench.profiling import build, synthetic_batch
 from omp_bench.core.config import resolve
 from omp_bench.data.replay import DEVICE_SHARE, placement
-from omp_bench.run.step import train_step
+from omp_bench.run.step import optimisation, train_step
 
 
 def test_amp_and_compile_are_off_by_default_under_every_profile():
@@ -43,6 +44,21 @@ def test_compile_keeps_the_unets_checkpoint_keys():
     keys = list(policy.state_dict())
     policy.compile_unet()  # lazy: compiles at the first call, so this test compiles nothing
     assert list(policy.state_dict()) == keys
+
+
+@pytest.mark.parametrize("compiled", [True, False])
+def test_with_train_compile_the_evaluated_ema_policy_runs_a_compiled_unet(compiled):
+    """The policy that training evaluates and exports (`ema.sync`) calls its UNet through torch.compile when
+    train.compile is on: the EMA's deep copy had dropped the compiled call. Checked on the wiring (nn.Module.compile
+    is lazy), so nothing is compiled here."""
+    cfg = resolve("mp1", "metaworld-reach", 0, "smoke", {"train": {"compile": compiled}})
+    policy = build(cfg, "cpu")
+    if compiled:
+        policy.compile_unet()  # as training does
+    _, _, ema = optimisation(cfg, policy, total_steps=10)
+    evaluated = ema.sync(policy)
+    assert (evaluated.unet._compiled_call_impl is not None) is compiled
+    assert list(evaluated.state_dict()) == list(policy.state_dict())  # checkpoints and exports keep their keys
 
 
 def test_dataset_placement_by_device_and_free_memory():
