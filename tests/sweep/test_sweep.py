@@ -218,13 +218,14 @@ def test_tensorboard_logging_writes_event_files(tmp_path):
     assert list((tmp_path / "tensorboard").glob("events.out.tfevents.*"))
 
 
-def test_tensorboard_without_the_package_is_a_clear_error(cli, tmp_path):
-    import importlib.util
-
-    if importlib.util.find_spec("tensorboard") is not None:
-        pytest.skip("tensorboard is installed here")
-    res = cli("run", "--tasks", "metaworld-reach", "--methods", "mp1", "--seeds", "0", "--profile", "smoke",
-              "--results", str(tmp_path), "--tensorboard")
+def test_tensorboard_without_the_package_is_a_clear_error(tmp_path):
+    """The CLI in an interpreter where tensorboard cannot be imported (None in sys.modules is Python's own "not
+    importable": find_spec says None, import raises), so the test runs where the dev extras installed it."""
+    args = ["run", "--tasks", "metaworld-reach", "--methods", "mp1", "--seeds", "0", "--profile", "smoke",
+            "--results", str(tmp_path), "--tensorboard"]
+    code = ("import sys; sys.modules['tensorboard'] = None; from omp_bench.cli import main; "
+            f"sys.argv = ['omp-bench', *{args!r}]; main()")
+    res = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
     assert res.returncode == 2 and "pip install 'omp-bench[tensorboard]'" in res.stderr, res.stderr
     assert not list(tmp_path.rglob("status.json"))
 
