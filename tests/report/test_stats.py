@@ -266,8 +266,7 @@ def test_every_table_in_latex_is_a_booktabs_table_without_markdown(results, tmp_
         assert text.count("\\begin{tabular}") == text.count("\\end{tabular}") >= 1, name
         assert "\\toprule" in text and "\\bottomrule" in text, name
         assert "`" not in text and "**" not in text and "| " not in text, name  # no Markdown left
-        outside_math = re.sub(r"\$[^$]*\$", "", text)
-        assert re.search(r"(?<!\\)[_%#]", outside_math) is None, name  # specials escaped
+        assert latex_problems(text) == [], name  # specials escaped, rows as wide as their tabular, ...
     memory = all_tables(results, tmp_path, "latex")["memory"]
     assert "\\texttt{peak\\_rss\\_above\\_baseline\\_mb}" in memory and "omp-jvp (forward JVP) & 900" in memory
 
@@ -279,17 +278,118 @@ def test_every_table_in_csv_parses_with_one_width(results, tmp_path):
         assert not any(cell.startswith("|") for r in rows for cell in r), name
 
 
-@pytest.mark.skipif(__import__("shutil").which("pdflatex") is None, reason="pdflatex is not installed")
+# -- the LaTeX tables compile: checked with a LaTeX parser (pylatexenc), since CI has no TeX ------------------------
+# What the tables may use: LaTeX 2e, booktabs and multirow (the packages a paper loads for them). Any other macro
+# would be pdflatex's "Undefined control sequence".
+LATEX_MACROS = {"centering", "scriptsize", "caption", "noindent", "textbf", "texttt", "toprule", "midrule",
+                "bottomrule", "multirow", "multicolumn", "pm", "\\", "%", "_", "#", "&", "$", "{", "}"}
+LATEX_ENVIRONMENTS = {"table", "table*", "tabular"}
+MACRO_GROUPS = {"multirow": 3, "multicolumn": 3, "caption": 1, "textbf": 1, "texttt": 1}  # arguments it takes
+
+
+def latex_problems(doc: str) -> list[str]:
+    """What pdflatex would refuse in tables (a document's body): unbalanced braces, environments or math (the parser's
+    own errors), an undefined macro or environment, a macro without its arguments, a comment (an unescaped %), a
+    math-only character (_ ^ #) outside math, & outside a tabular, and a tabular row with more or fewer cells than
+    its column spec."""
+    from pylatexenc import latexwalker as lw
+
+    try:
+        nodes = lw.LatexWalker(doc, tolerant_parsing=False).get_latex_nodes()[0]
+    except lw.LatexWalkerError as exc:
+        return [str(exc).splitlines()[0]]
+    problems: list[str] = []
+
+    def groups_after(siblings, i):  # the {...} groups right after a macro the parser does not know the arguments of
+        following = siblings[i + 1:]
+        return next((k for k, n in enumerate(following) if not isinstance(n, lw.LatexGroupNode)), len(following))
+
+    def walk(siblings, in_math=False, in_tabular=False):
+        for i, n in enumerate(siblings):
+            if isinstance(n, lw.LatexMacroNode):
+                if n.macroname not in LATEX_MACROS:
+                    problems.append(f"undefined control sequence \\{n.macroname}")
+                parsed = sum(a is not None for a in (n.nodeargd.argnlist if n.nodeargd else []))
+                if parsed + groups_after(siblings, i) < MACRO_GROUPS.get(n.macroname, 0):
+                    problems.append(f"\\{n.macroname} without its {MACRO_GROUPS[n.macroname]} arguments")
+                for a in (n.nodeargd.argnlist if n.nodeargd else []):
+                    if a is not None:
+                        walk([a], in_math, in_tabular)
+            elif isinstance(n, lw.LatexEnvironmentNode):
+                if n.environmentname not in LATEX_ENVIRONMENTS:
+                    problems.append(f"undefined environment {n.environmentname}")
+                if n.environmentname == "tabular":
+                    check_rows(n)
+                walk(n.nodelist, in_math, n.environmentname == "tabular")
+            elif isinstance(n, lw.LatexCommentNode):
+                problems.append(f"an unescaped % starts a comment: %{n.comment[:30]}")
+            elif isinstance(n, lw.LatexMathNode):
+                walk(n.nodelist, True, in_tabular)
+            elif isinstance(n, lw.LatexGroupNode):
+                walk(n.nodelist, in_math, in_tabular)
+            elif isinstance(n, lw.LatexSpecialsNode) and n.specials_chars == "&" and not in_tabular:
+                problems.append("& outside a tabular")
+            elif isinstance(n, lw.LatexCharsNode) and not in_math and re.search(r"[_^#]", n.chars):
+                problems.append(f"math-only character outside math in {n.chars.strip()[:40]!r}")
+
+    def check_rows(env):
+        spec = re.sub(r"@\{[^}]*\}|\|", "", env.nodeargd.argnlist[-1].latex_verbatim()[1:-1])
+        columns = len(re.findall(r"[lcr]|p\{[^}]*\}", spec))
+        cells, row, rows = 1, [], []
+        body = env.nodelist
+        for i, n in enumerate(body):
+            if isinstance(n, lw.LatexMacroNode) and n.macroname == "\\":
+                rows.append((cells, "".join(x.latex_verbatim() for x in row)))
+                cells, row = 1, []
+                continue
+            row.append(n)
+            if isinstance(n, lw.LatexSpecialsNode) and n.specials_chars == "&":
+                cells += 1
+            elif isinstance(n, lw.LatexMacroNode) and n.macroname == "multicolumn":
+                span = body[i + 1].latex_verbatim()[1:-1] if i + 1 < len(body) else "1"
+                cells += int(span) - 1 if span.isdigit() else 0
+        for cells, text in rows:
+            if cells != columns:
+                problems.append(f"a row of {cells} cells in a tabular of {columns} columns: {text.strip()[:60]!r}")
+        rest = "".join(x.latex_verbatim() for x in row)
+        if re.sub(r"\\(bottomrule|midrule)|\s", "", rest):
+            problems.append(f"a last row without \\\\: {rest.strip()[:60]!r}")
+
+    walk(nodes)
+    return problems
+
+
+def latex_document(body: str) -> str:
+    return ("\\documentclass{article}\\usepackage[utf8]{inputenc}\\usepackage{booktabs}\\usepackage{multirow}"
+            "\\begin{document}\n" + body + "\n\\end{document}\n")
+
+
 def test_every_latex_table_compiles(results, tmp_path):
+    """Checked with the parser everywhere; also compiled with pdflatex where TeX is installed (CI has none)."""
+    import shutil
     import subprocess
 
     body = "\n".join(all_tables(results, tmp_path, "latex").values())
-    # multirow ships in texlive-latex-extra; without it, a stand-in that keeps the cell's text
-    has_multirow = subprocess.run(["kpsewhich", "multirow.sty"], capture_output=True).returncode == 0
-    multirow = "\\usepackage{multirow}" if has_multirow else "\\newcommand{\\multirow}[3]{#3}"
-    doc = ("\\documentclass{article}\\usepackage[utf8]{inputenc}\\usepackage{booktabs}" + multirow
-           + "\\begin{document}\n" + body + "\n\\end{document}\n")
-    (tmp_path / "t.tex").write_text(doc)
-    res = subprocess.run(["pdflatex", "-interaction=nonstopmode", "-halt-on-error", "t.tex"], cwd=tmp_path,
-                         capture_output=True, text=True, timeout=120)
-    assert res.returncode == 0, res.stdout[-3000:]
+    assert latex_problems(body) == []
+    if shutil.which("pdflatex"):
+        (tmp_path / "t.tex").write_text(latex_document(body))
+        res = subprocess.run(["pdflatex", "-interaction=nonstopmode", "-halt-on-error", "t.tex"], cwd=tmp_path,
+                             capture_output=True, text=True, timeout=120)
+        assert res.returncode == 0, res.stdout[-3000:]
+
+
+@pytest.mark.parametrize("broken, problem", [
+    ("a & b & c \\\\", "a row of 3 cells in a tabular of 2 columns"),  # pdflatex: Extra alignment tab
+    ("\\multicolumn{2}{c}{x} & y \\\\", "a row of 3 cells"),
+    ("a & \\textsc{b} \\\\", "undefined control sequence \\textsc"),
+    ("a_1 & b \\\\", "math-only character outside math"),
+    ("10% & b \\\\", "an unescaped % starts a comment"),
+    ("{a & b \\\\", "Unexpected closing environment: 'tabular'"),  # an unclosed brace
+    ("a & b", "a last row without \\\\"),
+    ("a & \\multirow{2}{*} \\\\", "\\multirow without its 3 arguments"),
+])
+def test_the_latex_check_finds_what_pdflatex_refuses(broken, problem):
+    table = ("\\begin{table}[ht]\n\\begin{tabular}{@{}lc@{}}\n\\toprule\nx & y \\\\\n\\midrule\n" + broken
+             + "\n\\bottomrule\n\\end{tabular}\n\\caption{c}\n\\end{table}")
+    assert any(problem in p for p in latex_problems(table)), latex_problems(table)
+    assert latex_problems(table.replace(broken, "a & b \\\\")) == []  # the same table mended passes
