@@ -50,8 +50,9 @@ bench: install
 	  --out results/bench/eval_workers.md
 	$(BIN)/omp-bench bench dry-run --rounds 5 --out results/bench/dry_run.md
 
-# On a CUDA machine: paper-profile training steps per method (float32 and bf16), both profilers and the du/dt
-# comparison -> results/bench/gpu_check.md. Without CUDA it says so and exits 0.
+# The first thing to run on a lab's GPU machine: one row per check, each in a fresh process, met / not met
+# (paper-profile steps per method in fp32 and bf16, a killed-and-resumed run, host syncs per step, the EGL device a
+# run renders on, latency, du/dt) -> results/bench/gpu_check.md. Without CUDA: the CPU rows at the smoke size, exit 0.
 gpu-check: install
 	$(BIN)/python -m omp_bench.bench.gpu_check --out results/bench/gpu_check.md
 

@@ -73,6 +73,21 @@ def restore(ck: dict, policy, ema, optimizer, scheduler, gen, optimizer_impl: st
             torch.cuda.set_rng_state(state, index)
 
 
+def tensors_the_next_step_touches(policy, ema, optimizer):
+    """(name, tensor, the tensor whose device and dtype it must have) for what a resumed step reads: weights and
+    buffers, EMA shadow and evaluated copy, optimiser state (a step count only for the fused kernel, which reads it
+    on the device; the others keep it on the CPU)."""
+    params = list(policy.parameters())
+    yield from ((f"policy {n}", t, t) for n, t in [*policy.named_parameters(), *policy.named_buffers()])
+    yield from ((f"ema shadow {i}", s, p) for i, (s, p) in enumerate(zip(ema.state_dict()["shadow_params"], params)))
+    yield from ((f"ema model {n}", t, t) for n, t in [*ema.model.named_parameters(), *ema.model.named_buffers()])
+    for group in optimizer.param_groups:
+        for i, p in enumerate(group["params"]):
+            for key, value in optimizer.state[p].items():
+                if key != "step" or group["fused"]:
+                    yield f"optimizer {key} {i}", value, p
+
+
 def place_step_counts(optimizer) -> None:
     """Adam's step counts where the kernel now chosen reads them: on the parameter's device for the fused and
     capturable kernels, on the CPU otherwise (as torch makes them). optimizer.load_state_dict placed them for the

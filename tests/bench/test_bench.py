@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 import torch
 
-from omp_bench.bench import derivatives, interleaved, latency
+from omp_bench.bench import derivatives, gpu_check, interleaved, latency
 
 
 def test_rounds_rotate_so_no_configuration_always_runs_first():
@@ -54,26 +54,50 @@ def test_derivative_comparison_times_all_three_forms_on_one_network():
     assert "| omp-jvp (forward JVP) / mp1 (double-backward JVP) | wall |" in md
 
 
-@pytest.mark.skipif(torch.cuda.is_available(), reason="says so only without CUDA")
-def test_gpu_check_without_cuda_says_so_and_exits_0(tmp_path):
-    out = subprocess.run([sys.executable, "-m", "omp_bench.bench.gpu_check", "--out", str(tmp_path / "r.md")],
-                         capture_output=True, text=True, timeout=120)
+def _summary(report: str) -> dict[str, tuple[str, str]]:
+    """The report's summary table: row -> (result, value)."""
+    cells = [line.strip("| ").split(" | ") for line in report.splitlines() if line.startswith("| ")]
+    return {c[0]: (c[2], c[3]) for c in cells[1:] if len(c) == 4 and c[0] != "---"}
+
+
+@pytest.mark.skipif(torch.cuda.is_available(), reason="the path of a machine without CUDA")
+def test_gpu_check_without_cuda_says_so_runs_the_cpu_rows_each_in_its_process_and_exits_0(tmp_path):
+    """Fails on the code before: it printed "no CUDA device" and wrote nothing; now the same checks run as CPU rows,
+    each in a fresh process, and the report says they are CPU rows. The resume row kills a real training child and
+    resumes its latest.pt; the EGL row renders a frame."""
+    rows = "resume,egl-device"  # the others' row functions are tested in this process, below
+    out = subprocess.run([sys.executable, "-m", "omp_bench.bench.gpu_check", "--out", str(tmp_path / "r.md"),
+                          "--rows", rows], capture_output=True, text=True, timeout=600)
     assert out.returncode == 0, out.stderr
-    assert "no CUDA device" in out.stdout and not (tmp_path / "r.md").exists()
+    assert out.stdout.startswith("gpu-check: no CUDA (torch ") and "[CPU] resume: met" in out.stdout
+    report = (tmp_path / "r.md").read_text()
+    assert "**No CUDA here**" in report and "not GPU measurements" in report and "torch 2." in report
+    summary = _summary(report)
+    assert list(summary) == rows.split(",")
+    assert summary["resume"][0] == "met" and "every tensor on the device" in summary["resume"][1]
+    assert summary["egl-device"][0] == "met" and "frame rendered" in summary["egl-device"][1]
+    assert "killed with SIGKILL" in report and "## How each row was obtained" in report
+
+
+def test_gpu_check_refuses_an_unknown_row_in_one_line(capsys):
+    assert gpu_check.main(["--rows", "resume,nope"]) == 2
+    err = capsys.readouterr().err.strip()
+    assert err.startswith("gpu-check: unknown row 'nope'; allowed: train-step:omp-jvp:fp32") and "\n" not in err
 
 
 @pytest.mark.slow
-def test_gpu_check_report_on_the_cpu_at_the_smoke_size(tmp_path):
-    from omp_bench.bench import gpu_check
-
-    out = tmp_path / "gpu_check.md"
-    assert gpu_check.main(["--device", "cpu", "--profile", "smoke", "--steps", "1", "--rounds", "3", "--batch", "4",
-                           "--points", "32", "--out", str(out)]) == 0
-    text = out.read_text()
-    for section in ("Training steps", "Training memory", "Latency", "du/dt"):
-        assert section in text
-    for method in gpu_check.METHODS:
-        assert method in text
+def test_gpu_check_rows_in_this_process_on_the_cpu_at_the_smoke_size():
+    o = gpu_check.Options("cpu", "smoke", steps=1, rounds=3, batch=4, points=32)
+    latency_row = gpu_check.run_row_here("latency", o)
+    assert latency_row.met is None and all(m in latency_row.value for m in gpu_check.METHODS)
+    dudt = gpu_check.run_row_here("dudt-speed", o)
+    assert dudt.met is None and "paired ratio" in dudt.details  # issue 16's goals are the paper network's
+    step = gpu_check.run_row_here("train-step:omp-dde:bf16", o)
+    assert step.met is True and "bf16 autocast" in step.how and "synthetic batch 4 x 32 points" in step.how
+    syncs = gpu_check.run_row_here("host-syncs", o)
+    counts = dict(part.rsplit(" ", 1) for part in syncs.value.removesuffix(" per step").split(", "))
+    assert set(counts) == set(gpu_check.METHODS) and all(n.isdigit() for n in counts.values())
+    assert syncs.met == (max(map(int, counts.values())) <= 1)
 
 
 @pytest.mark.slow

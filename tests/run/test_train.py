@@ -80,19 +80,6 @@ def test_a_line_written_after_the_last_checkpoint_is_dropped_on_resume(killed_ru
     assert "seeds" in evals[2]  # epoch 2 evaluated again, not the orphan kept
 
 
-def _tensors_the_next_step_touches(policy, ema, optimizer):
-    """(name, tensor, the device and dtype it must have): weights and buffers, EMA shadow, optimiser state."""
-    params = list(policy.parameters())
-    yield from ((f"policy {n}", t, t) for n, t in [*policy.named_parameters(), *policy.named_buffers()])
-    yield from ((f"ema shadow {i}", s, p) for i, (s, p) in enumerate(zip(ema.state_dict()["shadow_params"], params)))
-    yield from ((f"ema model {n}", t, t) for n, t in [*ema.model.named_parameters(), *ema.model.named_buffers()])
-    for group in optimizer.param_groups:
-        for i, p in enumerate(group["params"]):
-            for key, value in optimizer.state[p].items():
-                if key != "step" or group["fused"]:  # the fused kernel reads its step count on the device
-                    yield f"optimizer {key} {i}", value, p
-
-
 @pytest.mark.filterwarnings("ignore:for .*copying from a non-meta parameter")
 @pytest.mark.parametrize("written_with", ["fused", "loop"])
 def test_a_checkpoint_read_to_the_cpu_resumes_a_run_on_another_device(_killed_at_epoch_1, written_with):
@@ -112,7 +99,8 @@ def test_a_checkpoint_read_to_the_cpu_resumes_a_run_on_another_device(_killed_at
     policy = build_policy(cfg, state["norm.action.scale"].shape[0], state["norm.agent_pos.scale"].shape[0], "meta")
     optimizer, scheduler, ema = optimisation(cfg, policy, 100)
     train.restore(ck, policy, ema, optimizer, scheduler, torch.Generator(), "fused")
-    wrong = [(name, t.device, t.dtype) for name, t, like in _tensors_the_next_step_touches(policy, ema, optimizer)
+    touched = train.tensors_the_next_step_touches(policy, ema, optimizer)
+    wrong = [(name, t.device, t.dtype) for name, t, like in touched
              if (t.device, t.dtype) != (like.device, like.dtype) or t.device.type != "meta"]
     assert not wrong, wrong
     assert optimizer.state, "the optimiser state was restored"
