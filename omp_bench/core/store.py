@@ -30,12 +30,13 @@ def _umask_mode() -> int:
 
 
 @contextlib.contextmanager
-def _replacing(path: Path) -> Iterator[Path]:
+def replacing(path: Path, suffix: str = ".tmp") -> Iterator[Path]:
     """A temporary file beside `path` (ordinary permissions) to write; renamed onto `path` when the block ends
-    without an error, removed otherwise: readers see the old or the new file, never half of one."""
+    without an error, removed otherwise: readers see the old or the new file, never half of one. `suffix`: for a
+    writer that picks its format by the file's extension (ffmpeg)."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=suffix)
     os.close(fd)
     os.chmod(tmp, _umask_mode())  # mkstemp's 0600 is for temporaries; the result is an ordinary file
     try:
@@ -49,7 +50,7 @@ def _replacing(path: Path) -> Iterator[Path]:
 
 def atomic_write_bytes(path: Path, data: bytes) -> None:
     """Write to a temporary file in the same folder, fsync, then rename: readers see the old or the new file."""
-    with _replacing(path) as tmp, open(tmp, "wb") as f:
+    with replacing(path) as tmp, open(tmp, "wb") as f:
         f.write(data)
         f.flush()
         os.fsync(f.fileno())
@@ -70,7 +71,7 @@ def atomic_write_yaml(path: Path, data: Any) -> None:
 def atomic_torch_save(obj: Any, path: Path) -> None:
     import torch
 
-    with _replacing(path) as tmp:
+    with replacing(path) as tmp:
         torch.save(obj, tmp)
 
 

@@ -6,9 +6,6 @@ Rendering colour costs 22-60 ms a frame on a CPU, so videos are opt-in: `omp-ben
 `eval.video_episodes` for the training evaluations."""
 from __future__ import annotations
 
-import contextlib
-import os
-import tempfile
 from pathlib import Path
 
 import numpy as np
@@ -63,24 +60,22 @@ def annotate(image: np.ndarray, lines: list[str], chunk_start: bool, success: bo
 
 
 def write_mp4(frames: list[np.ndarray], path: Path, fps: int = FPS) -> Path:
-    """H.264 MP4 through imageio-ffmpeg, written to a temp file in the same folder and renamed into place."""
+    """H.264 MP4 through imageio-ffmpeg, written to a temp file in the same folder and renamed into place; a write
+    that fails (a frame of another size, a full disk) leaves the old file, or none, and no temp file."""
     import imageio.v2 as imageio
+
+    from omp_bench.core.store import replacing
 
     if not frames:
         raise ValueError("a video needs at least one frame")
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.stem}.", suffix=".mp4")
-    os.close(fd)
-    try:
-        with imageio.get_writer(tmp, format="FFMPEG", fps=fps, codec="libx264", quality=7,
-                                pixelformat="yuv420p", macro_block_size=16, ffmpeg_log_level="error") as w:
+    with replacing(path, suffix=".mp4") as tmp:
+        writer = imageio.get_writer(tmp, format="FFMPEG", fps=fps, codec="libx264", quality=7, pixelformat="yuv420p",
+                                    macro_block_size=16, ffmpeg_log_level="error")
+        try:
             for f in frames:
-                w.append_data(f)
-        os.chmod(tmp, 0o644)
-        os.replace(tmp, path)
-    except BaseException:
-        with contextlib.suppress(FileNotFoundError):
-            os.unlink(tmp)
-        raise
-    return path
+                writer.append_data(f)
+        finally:
+            # closed on an error too, which waits for ffmpeg: imageio's `with` leaves it running then, and it wrote
+            # the temp file after it had been removed
+            writer.close()
+    return Path(path)

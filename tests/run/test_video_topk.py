@@ -1,5 +1,6 @@
 """Rollout videos from a real rendered episode, read back from the MP4; the top-k checkpoints of a real (smoke)
 run, kept by success with ties to the later epoch, re-evaluated on fresh seeds and scored as top5-reeval."""
+import gc
 import json
 from pathlib import Path
 
@@ -48,10 +49,23 @@ def test_video_of_a_real_episode_reads_back_with_its_frames_size_and_colour(tmp_
     assert (bottom[:, 0] > bottom[:, 1]).all() == (rec["per_episode"][0] == 0)
 
 
-def test_write_mp4_is_atomic_and_refuses_no_frames(tmp_path):
+def test_write_mp4_failing_mid_write_leaves_the_old_file_or_none(tmp_path):
+    """A frame of another size in the middle: ffmpeg has started writing when imageio refuses it. The video that
+    was there is untouched, a new one does not appear, and no temp file is left (one was, written by an ffmpeg
+    still running after the temp file had been removed)."""
+    good = [np.full((64, 64, 3), 40 * i, np.uint8) for i in range(4)]
+    broken = good[:2] + [np.zeros((32, 32, 3), np.uint8)] + good[2:]
+    old = video.write_mp4(good, tmp_path / "old.mp4")
+    before = old.read_bytes()
+    for path in (old, tmp_path / "new.mp4"):
+        with pytest.raises(ValueError, match="same size"):
+            video.write_mp4(broken, path)
+    gc.collect()  # a writer left open is closed now, and its ffmpeg finishes the file it was writing
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["old.mp4"] and old.read_bytes() == before
+    assert iio.imread(old).shape == (4, 64, 64, 3)
     with pytest.raises(ValueError, match="at least one frame"):
-        video.write_mp4([], tmp_path / "x.mp4")
-    assert list(tmp_path.iterdir()) == []  # nothing half-written left behind
+        video.write_mp4([], tmp_path / "none.mp4")
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["old.mp4"]
 
 
 def write_evals(run_dir, rates):
