@@ -225,7 +225,7 @@ def profile_memory(methods_: str = typer.Option("omp-jvp,omp-dde,mp1", "--method
     head.update(profile=profile, task=task, autocast="bf16" if any(r.amp for r in rows) else "none")
     profiling.save_json(out, head, rows)
     cols = [("method", "method"), ("horizon", "horizon"), ("points", "points"), ("params_m", "params (M)"),
-            ("saved_for_backward_mb", "saved for backward (MB)"),
+            ("saved_for_backward_mb", "saved for backward (MB)"), ("held_mb", "held between steps (MB)"),
             ("peak_allocated_mb" if dev.startswith("cuda") else "peak_rss_above_baseline_mb",
              "peak allocated (MB)" if dev.startswith("cuda") else "peak RSS above baseline (MB)"),
             ("step_seconds", "step (s)")]

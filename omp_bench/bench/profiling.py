@@ -48,11 +48,38 @@ def build(cfg, device):
     return policy.to(device)
 
 
-def training_step(cfg, policy, batch: dict):
+@dataclass
+class TrainingStep:
     """A call that runs one training step on `batch` exactly as training does (run/step.py `train_step`, with
-    training's AdamW, cosine schedule, EMA, gradient clip and bf16 autocast (train.amp) from cfg.train)."""
+    training's AdamW, cosine schedule, EMA, gradient clip and bf16 autocast (train.amp) from cfg.train); keeps
+    that state for held_mb."""
+
+    cfg: object
+    policy: torch.nn.Module
+    batch: dict
+    optimizer: torch.optim.Optimizer
+    scheduler: object
+    ema: object
+
+    def __call__(self) -> dict:
+        return train_step(self.policy, self.batch, self.optimizer, self.scheduler, self.ema, self.cfg.train.grad_clip,
+                          amp=self.cfg.train.amp)
+
+    def held_mb(self) -> float:
+        """The tensors training holds between steps, each storage once: weights, buffers and gradients, AdamW's
+        state, the EMA's (the same for every method; the paper's GPU table includes them, the peaks here do not)."""
+        tensors = [*self.policy.parameters(), *self.policy.buffers(),
+                   *(p.grad for p in self.policy.parameters() if p.grad is not None),
+                   *(v for state in self.optimizer.state.values() for v in state.values()
+                     if isinstance(v, torch.Tensor)),
+                   *self.ema.model.parameters(), *self.ema.model.buffers(), *self.ema.state_dict()["shadow_params"]]
+        storages = {t.untyped_storage().data_ptr(): t.untyped_storage().nbytes() for t in tensors}
+        return sum(storages.values()) / 2**20
+
+
+def training_step(cfg, policy, batch: dict) -> TrainingStep:
     optimizer, scheduler, ema = optimisation(cfg, policy, total_steps=10**6)  # its length changes no work
-    return lambda: train_step(policy, batch, optimizer, scheduler, ema, cfg.train.grad_clip, amp=cfg.train.amp)
+    return TrainingStep(cfg, policy, batch, optimizer, scheduler, ema)
 
 
 def sync(device) -> None:
@@ -129,6 +156,7 @@ class MemoryResult:
     params_m: float
     step_seconds: float
     saved_for_backward_mb: float
+    held_mb: float | None = None  # weights, gradients, AdamW and EMA state between steps (TrainingStep.held_mb)
     peak_allocated_mb: float | None = None  # CUDA
     peak_reserved_mb: float | None = None  # CUDA
     peak_rss_above_baseline_mb: float | None = None  # CPU
@@ -165,7 +193,7 @@ def measure_step_memory(method: str, task: str, horizon: int, points: int, batch
     seconds = time.perf_counter() - t0
     res = MemoryResult(method, task, horizon, points, batch, str(device),
                        sum(p.numel() for p in policy.parameters()) / 1e6, seconds, counter.bytes / 2**20,
-                       amp=cfg.train.amp)
+                       step.held_mb(), amp=cfg.train.amp)
     if is_cuda:
         res.peak_allocated_mb = torch.cuda.max_memory_allocated(device) / 2**20
         res.peak_reserved_mb = torch.cuda.max_memory_reserved(device) / 2**20

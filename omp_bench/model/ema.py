@@ -3,8 +3,11 @@
 The schedule, the bookkeeping and the checkpointed state are diffusers.training_utils.EMAModel's (use_ema_warmup,
 inv_gamma 1, no update_after_step), written out here: importing diffusers.training_utils costs about 1.5 s of
 CPU (scipy.stats, diffusers' model zoo), paid again by every worker process that trains. tests/model/test_ema.py
-holds both to EMAModel, and the state dict has EMAModel's keys, so checkpoints written either way load. The
-evaluated copy is a full module so that evaluation and checkpoints need no special handling.
+holds both to EMAModel, and the state dict has EMAModel's keys, so checkpoints written either way load.
+
+One copy of the weights, as DP3's own EMA keeps: the evaluated model (a full module, so that evaluation, checkpoints
+and the export need no special handling) *is* the shadow, its parameters averaged in place. EMAModel keeps a shadow
+list besides, which with a deep copy to evaluate made two extra copies (about 1 GB more than DP3 at the paper size).
 """
 from __future__ import annotations
 
@@ -20,12 +23,18 @@ FIXED = {"min_decay": 0.0, "update_after_step": 0, "use_ema_warmup": True, "inv_
 
 
 class _Shadow:
-    """EMAModel's state and schedule under FIXED: decay cap, power, step count and the shadow parameters."""
+    """EMAModel's state and schedule under FIXED: decay cap, power, step count and the shadow parameters, which
+    here are the evaluated model's own weights, not copies."""
 
-    def __init__(self, parameters, decay: float, power: float):
-        self.shadow_params = [p.clone().detach() for p in parameters]
+    def __init__(self, model: nn.Module, decay: float, power: float):
+        self.model = model
         self.decay, self.power, self.optimization_step = decay, power, 0
         self.cur_decay_value = None
+
+    @property
+    def shadow_params(self) -> list[torch.Tensor]:
+        """The evaluated model's weights, read each time (Module.to may give a parameter new storage)."""
+        return [p.detach() for p in self.model.parameters()]
 
     def get_decay(self, optimization_step: int) -> float:
         """EMAModel.get_decay under FIXED: 0 at the first step, then 1 - (1 + step)^-power, capped at decay."""
@@ -36,9 +45,12 @@ class _Shadow:
         return {"decay": self.decay, "optimization_step": self.optimization_step, "power": self.power, **FIXED,
                 "shadow_params": self.shadow_params}
 
+    @torch.no_grad()
     def load_state_dict(self, state: dict) -> None:
-        """EMAModel.load_state_dict (every key optional, a deep copy, its type checks), refusing another schedule."""
-        state = copy.deepcopy(state)
+        """EMAModel.load_state_dict (every key optional, its type checks), refusing another schedule. The shadow
+        is copied into this EMA's own tensors, so it lands on their device and dtype (a checkpoint is read to the
+        CPU; the next step lerps the shadow into the run's weights), and nothing of `state` is kept: EMAModel's
+        deep copy of the whole state is not needed."""
         for key, value in FIXED.items():
             if state.get(key, value) != value:
                 raise ValueError(f"EMA state with {key}={state[key]!r}; this EMA runs DP3's schedule ({key}={value!r})")
@@ -52,36 +64,45 @@ class _Shadow:
         if shadow is not None:
             if not isinstance(shadow, list) or not all(isinstance(p, torch.Tensor) for p in shadow):
                 raise ValueError("shadow_params must be a list of Tensors")
-            self.shadow_params = shadow
+            own = self.shadow_params
+            if len(shadow) != len(own):
+                raise ValueError(f"EMA state with {len(shadow)} shadow parameters for a model of {len(own)}")
+            torch._foreach_copy_(own, shadow)  # casts to each weight's device and dtype
 
 
 class EMA:
     def __init__(self, model: nn.Module, power: float = 0.75, max_value: float = 0.9999):
+        # the evaluated model, whose weights are the average: a copy of `model` (weights, buffers, settings) that
+        # never trains. deepcopy does not carry nn.Module.compile's compiled call: under train.compile,
+        # run/step.py's optimisation() compiles this copy's UNet too.
         self.model = copy.deepcopy(model).eval().requires_grad_(False)
-        self._shadow = _Shadow(model.parameters(), decay=max_value, power=power)
+        self._shadow = _Shadow(self.model, decay=max_value, power=power)
 
     @torch.no_grad()
     def step(self, model: nn.Module) -> None:
-        """EMAModel.step's schedule and bookkeeping, with the average as one in-place lerp per tensor: EMAModel's
-        own update allocates a temporary the size of the weights every step (per tensor: 0.9 s, foreach: 0.6 s of a
-        3 s step at the paper size on CPU, page faults mostly; lerp_: about 0.1 s). s + (1 - decay) (p - s) is
-        EMAModel's s - (1 - decay) (s - p), equal to float rounding (tests/model/test_ema.py)."""
+        """EMAModel.step's schedule and bookkeeping, with the average as one in-place foreach lerp over the
+        trained tensors (frozen ones are copied): one fused launch on CUDA where a loop made one per tensor
+        (about 172), and no weights-sized temporary as EMAModel's own update allocates every step (per tensor:
+        0.9 s, foreach: 0.6 s of a 3 s step at the paper size on CPU, page faults mostly; lerp_: about 0.1 s).
+        s + (1 - decay) (p - s) is EMAModel's s - (1 - decay) (s - p), equal to float rounding
+        (tests/model/test_ema.py)."""
         shadow = self._shadow
         shadow.optimization_step += 1
         decay = shadow.get_decay(shadow.optimization_step)
         shadow.cur_decay_value = decay
-        for s, p in zip(shadow.shadow_params, model.parameters(), strict=True):
-            if p.requires_grad:
-                s.lerp_(p, 1.0 - decay)
-            else:
-                s.copy_(p)
+        pairs = list(zip(self.model.parameters(), model.parameters(), strict=True))
+        trained = [(s, p) for s, p in pairs if p.requires_grad]
+        frozen = [(s, p) for s, p in pairs if not p.requires_grad]
+        if trained:
+            torch._foreach_lerp_(*map(list, zip(*trained)), 1.0 - decay)
+        if frozen:
+            torch._foreach_copy_(*map(list, zip(*frozen)))
 
     @torch.no_grad()
     def sync(self, model: nn.Module) -> nn.Module:
-        """Write the shadow weights into the evaluated copy (buffers such as the normaliser come from model)."""
-        for p_ema, s in zip(self.model.parameters(), self._shadow.shadow_params):
-            p_ema.data.copy_(s.to(p_ema.device).data)
-        for b_ema, b in zip(self.model.buffers(), model.buffers()):
+        """The evaluated model, with the buffers (the normaliser's statistics) of `model`, which the average does
+        not cover: the weights already are the shadow."""
+        for b_ema, b in zip(self.model.buffers(), model.buffers(), strict=True):
             b_ema.copy_(b)
         return self.model
 
@@ -89,11 +110,4 @@ class EMA:
         return self._shadow.state_dict()
 
     def load_state_dict(self, state: dict) -> None:
-        """Load a state dict (EMAModel's too), its shadow weights placed on their parameters' device and dtype:
-        a checkpoint is read to the CPU, and the next step lerps each shadow into a parameter on the run's device."""
         self._shadow.load_state_dict(state)
-        params = list(self.model.parameters())
-        shadow = self._shadow.shadow_params
-        if len(shadow) != len(params):
-            raise ValueError(f"EMA state with {len(shadow)} shadow parameters for a model of {len(params)}")
-        self._shadow.shadow_params = [s.to(p.device, p.dtype) for s, p in zip(shadow, params)]

@@ -1,3 +1,4 @@
+import pytest
 import torch
 
 from omp_bench.bench import profiling
@@ -70,6 +71,9 @@ def test_profilers_time_and_measure_the_training_step(monkeypatch, tmp_path):
     mem = profiling.measure_step_memory("omp-dde", "metaworld-reach", 4, 32, 2, str(clipped), "cpu")
     assert calls == [(True, True, 0.5)] * 4  # a warm-up and a timed step each, with the profile's clip
     assert mem.saved_for_backward_mb > 0
+    # held between steps: weights, gradients, AdamW's two moments and one EMA copy (the normalisers' few numbers)
+    copy_mb = mem.params_m * 1e6 * 4 / 2**20
+    assert mem.held_mb == pytest.approx(5 * copy_mb, rel=1e-3), (mem.held_mb, copy_mb)
 
 
 def test_the_memory_profiler_measures_the_step_under_train_amp():

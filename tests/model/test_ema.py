@@ -33,6 +33,30 @@ def test_ema_step_equals_diffusers_emamodel_to_rounding_with_its_schedule():
     assert torch.equal(ours._shadow.shadow_params[-1], net[2].bias)
 
 
+def test_the_evaluated_model_is_the_one_copy_of_the_average():
+    """One copy of the weights, as DP3 keeps: the shadow is the evaluated model's own storage, averaged in place,
+    and a shadow from elsewhere (a checkpoint, EMAModel) is copied into it, not kept beside it."""
+    net = _net()
+    ema = EMA(net)
+    ref = EMAModel(net.parameters(), decay=0.9999, min_decay=0.0, update_after_step=0, use_ema_warmup=True,
+                   inv_gamma=1.0, power=0.75)
+    storage = [p.untyped_storage().data_ptr() for p in ema.model.parameters()]
+    assert len(set(storage + [p.untyped_storage().data_ptr() for p in net.parameters()])) == 2 * len(storage)
+    for _ in range(3):
+        with torch.no_grad():
+            net[0].weight.mul_(1.5)
+        ema.step(net)
+        ref.step(net.parameters())
+    assert [s.untyped_storage().data_ptr() for s in ema.state_dict()["shadow_params"]] == storage
+    for p, r in zip(ema.sync(net).parameters(), ref.shadow_params):
+        torch.testing.assert_close(p, r, rtol=0, atol=1e-6)
+    again = EMA(_net())
+    again.load_state_dict(ref.state_dict())
+    assert [p.untyped_storage().data_ptr() for p in again.model.parameters()] == \
+        [s.untyped_storage().data_ptr() for s in again.state_dict()["shadow_params"]]
+    assert all(torch.equal(p, r) for p, r in zip(again.model.parameters(), ref.shadow_params))
+
+
 def test_ema_state_round_trips_through_its_state_dict():
     net = _net()
     ema = EMA(net)
