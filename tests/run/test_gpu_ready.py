@@ -68,14 +68,40 @@ def test_dataset_placement_by_device_and_free_memory():
     assert placement(10**9, "mps", None) == "device"
 
 
-def test_batches_are_the_same_after_placing_the_dataset(smoke_dataset):
+def _batch_tensors(batch: dict) -> dict[str, torch.Tensor]:
+    return {"point_cloud": batch["obs"]["point_cloud"], "agent_pos": batch["obs"]["agent_pos"],
+            "action": batch["action"]}
+
+
+def test_device_placement_moves_the_buffer_and_gathers_each_batch_there(smoke_dataset):
+    """Placement 'device' on a machine without an accelerator: the meta device stands in for one (not CUDA, so the
+    whole buffer goes there, as on MPS). Every tensor moves, and a batch is gathered there with the host's shapes
+    and dtypes; a batch gathered on the host, or a buffer left there, fails (meta tensors have no values to
+    compare: the CUDA test below compares them)."""
     from omp_bench.data.replay import SequenceDataset
 
     ds = SequenceDataset(smoke_dataset, 4, 2, 3)
     ids = torch.tensor([0, 3, 7])
-    before = ds.batch(ids)
-    assert ds.to_device("cpu") == "host"
-    after = ds.batch(ids)
-    for key in ("point_cloud", "agent_pos"):
-        assert torch.equal(before["obs"][key], after["obs"][key])
-    assert torch.equal(before["action"], after["action"])
+    host = _batch_tensors(ds.batch(ids))
+    assert ds.to_device("meta") == "device" and ds.placement == "device"
+    assert {t.device.type for t in ds.tensors().values()} == {"meta"}
+    placed = _batch_tensors(ds.batch(ids))
+    for key, t in placed.items():
+        assert (t.device.type, t.shape, t.dtype) == ("meta", host[key].shape, host[key].dtype), key
+
+
+@pytest.mark.skipif(not torch.cuda.is_available(), reason="needs CUDA")
+@pytest.mark.parametrize("where", ["device", "pinned"])
+def test_batches_are_the_same_in_every_placement_on_cuda(smoke_dataset, monkeypatch, where):
+    from omp_bench.data import replay
+
+    if where == "pinned":
+        monkeypatch.setattr(replay, "DEVICE_SHARE", 0.0)  # no dataset fits: it stays on the host, page-locked
+    ds = replay.SequenceDataset(smoke_dataset, 4, 2, 3)
+    ids = torch.tensor([0, 3, 7])
+    host = _batch_tensors(ds.batch(ids))
+    assert ds.to_device("cuda") == where
+    assert ds.point_cloud.is_cuda == (where == "device") and ds.point_cloud.is_pinned() == (where == "pinned")
+    placed = _batch_tensors(ds.batch(ids))
+    for key, t in placed.items():
+        assert t.is_cuda and torch.equal(t.cpu(), host[key]), key
