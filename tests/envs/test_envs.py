@@ -37,10 +37,22 @@ def test_metaworld_world_frame_cloud_lies_above_the_table_inside_its_crop():
     try:
         pc = env.reset(seed=3)["point_cloud"][:, :3].astype(np.float64)
         assert WORLD_CROP.mask(pc).all() and (pc[:, 2] > 0).all()
-        # the same scene in the references' frame is the same cloud up to a rigid motion: pairwise distances of
-        # matching farthest points agree in scale (the spread of the clouds is the same to a few centimetres)
+        # The same depth image back-projected in the references' frame is the same scene up to a rigid motion:
+        # pixel for pixel, the pairwise distances agree and a proper rotation (not a mirror) maps one onto the
+        # other. Only to millimetres: the references' principal point is half a pixel off the image centre.
+        from scipy.spatial.distance import pdist
+        from scipy.spatial.transform import Rotation
+
+        depth, _ = env.camera.render(env._env.data, rgb=False)
+        world, ref = env.camera.world_points(depth, env._env.data), env.reference_points(depth)
+        pixels = np.flatnonzero(WORLD_CROP.mask(world) & REFERENCE_CROP.mask(ref))
+        pixels = pixels[:: max(1, len(pixels) // 300)]  # ~300 pixels of the scene both crops keep
+        world, ref = world[pixels], ref[pixels]
+        assert len(pixels) > 100 and np.abs(world - ref).max() > 0.1  # other coordinates ...
+        assert np.abs(pdist(world) - pdist(ref)).max() < 0.01  # ... the same distances (scale, no shear)
+        _, rssd = Rotation.align_vectors(world - world.mean(0), ref - ref.mean(0))
+        assert rssd / np.sqrt(len(pixels)) < 0.005  # rms residual of the best rotation: a mirror image has none
         env.frame, env.crop = "reference", REFERENCE_CROP
-        ref = env.observe()["point_cloud"][:, :3]
-        assert not np.allclose(ref, pc)
+        assert not np.allclose(env.observe()["point_cloud"][:, :3], pc)
     finally:
         env.close()
