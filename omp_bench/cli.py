@@ -816,6 +816,8 @@ def run_sweep(suite: Optional[str] = typer.Option(None, help="Task suite (omp-be
               gpus: Optional[int] = typer.Option(None, help="GPUs per run (slurm, ray): 0 or 1 (a run trains on "
                                                  "one)."),
               cpus: Optional[int] = typer.Option(None, help="CPUs per run (slurm: default 2, ray: default 1)."),
+              mem: Optional[int] = typer.Option(None, "--mem", help="Slurm: host memory per run, GB (default: "
+                                                "what a resume of the largest run needs; --dry-run prints it)."),
               slurm_option: Optional[List[str]] = typer.Option(None, "--slurm-option", help="Any other sbatch "
                                                                "option, KEY=VALUE without the dashes (repeatable): "
                                                                "account=mylab, qos=high, constraint=a100."),
@@ -829,13 +831,14 @@ def run_sweep(suite: Optional[str] = typer.Option(None, help="Task suite (omp-be
     """Run a sweep: suite x methods x seeds (x grid). Finished runs are skipped, unfinished ones resume."""
     import time
 
-    from omp_bench.core import config
+    from omp_bench.core import budget, config
     from omp_bench.sweep import executors, launcher, progress
     from omp_bench.sweep import sweeper as sweep
 
     t0 = time.perf_counter()
     # every option at planning, so --dry-run reports a bad one too
-    executors.check(executor, workers, time_min=time_min, cpus=cpus, gpus=gpus, slurm_options=slurm_option)
+    executors.check(executor, workers, time_min=time_min, cpus=cpus, gpus=gpus, slurm_options=slurm_option,
+                    mem_gb=mem)
     if no_wait and executor != "slurm":
         raise UserError(f"--no-wait applies to --executor slurm only, not {executor!r}")
     if tensorboard:
@@ -852,13 +855,18 @@ def run_sweep(suite: Optional[str] = typer.Option(None, help="Task suite (omp-be
     n = {a: sum(1 for x, _ in actions.values() if x == a) for a in ("run", "resume", "skip", "conflict")}
     line = (f"{len(runs)} runs in {results / spec.experiment_name()}: {n['run']} to run, {n['resume']} to resume, "
             f"{n['skip']} done (skipped), {n['conflict']} refused")
+    costs = budget.sweep_budget(r.template for r in runs)
+    mem_gb = mem if mem is not None else budget.slurm_mem_gb(
+        costs.resume_host_bytes if gpus is None or gpus > 0 else costs.resume_host_bytes_cpu)
     if dry_run:
         _print_plan(runs, actions, spec)
         console.print(f"{line}  [dim](planned in {time.perf_counter() - t0:.2f} s)[/]", highlight=False)
+        _print_budget(costs, mem_gb if executor == "slurm" else None, mem is None)
         return
     exe = executors.make(executor, workers=workers, folder=results / spec.experiment_name() / ".submitit",
                          tensorboard=tensorboard, partition=partition, time_min=time_min, gpus=gpus,
-                         cpus=cpus, cluster=cluster, address=ray_address, slurm_options=slurm_option)
+                         cpus=cpus, cluster=cluster, address=ray_address, slurm_options=slurm_option,
+                         mem_gb=mem_gb)
     console.print(f"{line}; executor {executor}", highlight=False)
     summary = launcher.execute(runs, spec, exe, progress.LiveProgress(spec.experiment_name(), console),
                                wait=not no_wait)
@@ -874,6 +882,29 @@ def run_sweep(suite: Optional[str] = typer.Option(None, help="Task suite (omp-be
                   f"(omp-bench status --experiment {spec.experiment_name()})", highlight=False)
     if not summary.ok:
         raise typer.Exit(1)
+
+
+def _print_budget(costs, mem_gb: int | None, mem_default: bool) -> None:
+    """The disk the sweep's run folders take and the host memory a resume needs (omp_bench.core.budget)."""
+    from omp_bench.core.budget import size
+
+    big = costs.largest
+    if not costs.runs:
+        return
+    console.print(
+        f"disk per run (the largest, {big.parameters / 1e6:.1f} M parameters): at the end {size(big.final_bytes)} "
+        f"({size(big.final_worst_bytes)} when its last evaluation is not among its top {big.kept_policies}), "
+        f"up to {size(big.running_bytes)} while it runs (latest.pt {size(big.latest_bytes)}, rewritten through a "
+        f"copy)", highlight=False)
+    console.print(
+        f"disk for the sweep: {size(costs.final_bytes)} at the end ({size(costs.final_worst_bytes)} at most) for "
+        f"{costs.runs} runs, and up to {size(costs.in_progress_bytes)} more for each run in progress",
+        highlight=False)
+    slurm = (f"; Slurm --mem {mem_gb}G per run" + (" (the default from this estimate; --mem to change)"
+                                                  if mem_default else "")) if mem_gb else ""
+    console.print(f"host memory: a resume reads {size(big.latest_bytes)} (latest.pt) into host memory: "
+                  f"{size(costs.resume_host_bytes)} per run on a GPU, {size(costs.resume_host_bytes_cpu)} on the "
+                  f"CPU{slurm}", highlight=False)
 
 
 def _print_plan(runs, actions, spec) -> None:

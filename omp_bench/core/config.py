@@ -124,6 +124,14 @@ class TrainConfig:
     device: Device = "auto"  # auto: cuda when available, else cpu
     log_every: Count = 50  # steps between train.jsonl lines
     keep_top_k: NonNegativeInt = 5  # EMA checkpoints of the k best evaluations kept (checkpoints/top/); 0: none
+    # the precision of the EMA policies a run keeps for later (the top-k, best.pt, the export): float16 halves them
+    # (each weight rounded to 11 significant bits; a tensor float16 cannot hold stays float32); training, its
+    # evaluations and latest.pt are float32 whatever this says (docs/protocol.md, "What a run keeps")
+    kept_precision: Literal["float32", "float16", "bfloat16"] = "float16"
+    # at the end of a run, latest.pt keeps the training state (weights, EMA, AdamW moments: 4x the weights) or
+    # shrinks to the run's bookkeeping, the final EMA policy being the export (false: the run cannot be resumed
+    # past its end, which no sweep does)
+    keep_resume_state: Flag = False
     amp: Flag = False  # bf16 autocast of the forward passes (CUDA or CPU); off: float32 as the references train
     compile: Flag = False  # torch.compile of the UNet; off: eager, as the references run
     # how AdamW's update runs: fused (one kernel), foreach, or loop (one tensor at a time: torch's default on CPU,
@@ -213,13 +221,16 @@ class RunConfig:
 # folder resumes with another value (and folders written before the setting existed keep their identity).
 # eval.workers: parallel episodes equal one worker's (tests/envs/test_gymnasium_envs.py). train.optimizer_impl: the
 # same AdamW and EMA update, equal to float rounding (tests/run/test_step.py).
-NOT_HASHED = {"train": ("keep_top_k", "optimizer_impl"), "eval": ("video_episodes", "workers")}
+NOT_HASHED = {"train": ("keep_top_k", "kept_precision", "keep_resume_state", "optimizer_impl"),
+              "eval": ("video_episodes", "workers")}
 
-# Hashed settings added after run folders were written: (section, key) -> the value every earlier folder ran with.
+# Settings added after run folders were written: (section, key) -> the value every earlier folder ran with.
 # That value is left out of the hash, so an earlier folder keeps its recorded hash, and rundir.read_config_dict
 # fills it into a config.yaml that lacks the key: the folder reads back, and resumes, as what it was.
 # objective.dde_precision: every earlier OMP-DDE ran its difference passes at the step's precision (inherit).
-SINCE_ADDED = {("train", "drop_last"): True, ("objective", "dde_precision"): "inherit"}
+# train.kept_precision, train.keep_resume_state: an earlier folder kept float32 policies and its whole latest.pt.
+SINCE_ADDED = {("train", "drop_last"): True, ("objective", "dde_precision"): "inherit",
+               ("train", "kept_precision"): "float32", ("train", "keep_resume_state"): True}
 # An objective setting exists only in the objectives that declare it: (section, key) -> a key its section then
 # holds too (objective.derivative: MeanFlow's family, OMP and MP1; FlowPolicy's and DP3's settings have neither).
 SINCE_ADDED_BESIDE = {("objective", "dde_precision"): "derivative"}

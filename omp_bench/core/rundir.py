@@ -7,8 +7,10 @@
         environment.json     the software stack and device the run used
         eval.jsonl           one line per evaluation (epoch, success_rate, seeds, per_episode, ...)
         train.jsonl          one line per `train.log_every` steps (loss, lr, seconds_per_step, ...)
-        checkpoints/         latest.pt (everything needed to resume), best.pt (the best EMA policy)
-        checkpoints/top/     epoch<e>.pt: the EMA policies of the train.keep_top_k best evaluations
+        checkpoints/         latest.pt (everything needed to resume; once done, the run's bookkeeping alone),
+                             best.pt (the best EMA policy: a hard link to its top/ entry)
+        checkpoints/top/     epoch<e>.pt: the EMA policies of the train.keep_top_k best evaluations (run/keep.py:
+                             what is kept, at which precision, and the end of a run)
         videos/              epoch<e>-seed<s>.mp4: rollouts of training evaluations (eval.video_episodes)
         export/              model.safetensors + config.yaml: the final EMA policy, loadable without the run
         reeval-<ckpt>.json   a fixed checkpoint re-evaluated on fresh seeds (`omp-bench reeval`); top5: each of the

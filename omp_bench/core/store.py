@@ -75,6 +75,17 @@ def atomic_torch_save(obj: Any, path: Path) -> None:
         torch.save(obj, tmp)
 
 
+def atomic_link(src: Path, dst: Path) -> None:
+    """dst becomes the same file as src: a hard link (no second copy of the bytes), or a copy where the filesystem
+    has no hard links; readers of dst see the old or the new file."""
+    with _replacing(dst) as tmp:
+        os.unlink(tmp)
+        try:
+            os.link(src, tmp)
+        except OSError:
+            shutil.copyfile(src, tmp)
+
+
 def append_jsonl(path: Path, record: dict) -> None:
     """One line per record, flushed and fsynced: a killed process leaves at most a truncated last line."""
     with open(path, "a") as f:

@@ -24,6 +24,9 @@ class MethodSpec:
     defaults: dict[str, Any] = field(default_factory=dict)  # other config sections (network, ...)
     display: str = ""  # the name in tables and figures ("" = the registry name)
     table_order: int | None = None  # the row's place in tables (None: after the ordered ones)
+    # whether its UNet embeds a second time (the objective's `uses_r`), known here so that planning can size the
+    # network without importing the objective (tests/methods/test_registry.py holds the two equal)
+    uses_r: bool = False
 
     @property
     def label(self) -> str:
@@ -51,11 +54,11 @@ SIMPLE_DP3_NETWORK = {"down_dims": [128, 256, 384], "blocks_per_stage": 1, "mid_
 
 REGISTRY: dict[str, MethodSpec] = {m.name: m for m in [
     MethodSpec("omp-jvp", "omp_bench.methods.omp:OMP", "OMP, du/dt by forward-mode JVP (MeanFlow + DA + dispersive)",
-               {"derivative": "jvp"}, display="OMP-JVP", table_order=50),
+               {"derivative": "jvp"}, display="OMP-JVP", table_order=50, uses_r=True),
     MethodSpec("omp-dde", "omp_bench.methods.omp:OMP", "OMP, du/dt by central finite difference (eps 0.005)",
-               {"derivative": "dde"}, display="OMP-DDE", table_order=60),
+               {"derivative": "dde"}, display="OMP-DDE", table_order=60, uses_r=True),
     MethodSpec("mp1", "baselines.mp1:MP1", "MP1: MeanFlow + dispersive loss, one step", display="MP1",
-               table_order=40),
+               table_order=40, uses_r=True),
     MethodSpec("flowpolicy", "baselines.flowpolicy:FlowPolicy", "FlowPolicy: consistency flow matching, one step",
                display="FlowPolicy", table_order=30),
     MethodSpec("dp3", "baselines.dp3:DP3", "DP3: DDIM diffusion, 10 inference steps", display="DP3", table_order=10),

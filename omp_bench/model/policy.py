@@ -87,17 +87,26 @@ class Policy(nn.Module):
         """The policy is stateless between calls; the evaluator keeps the observation window."""
 
     # -- persistence -------------------------------------------------------------------------------------------
-    def export(self, path: Path, config: dict) -> None:
-        """Weights (safetensors, no pickle) + the resolved config, enough to rebuild with `load_policy`."""
+    def export(self, path: Path, config: dict, state: dict | None = None) -> None:
+        """Weights (safetensors, no pickle) + the resolved config, enough to rebuild with `load_policy`; `state`:
+        the weights to write instead of the module's own (run/keep.py's, at train.kept_precision). The folder is
+        written beside its place and swapped in whole: a reader never sees the weights of one export and the
+        config of another, and a kill leaves the previous export."""
+        import shutil
+
         from safetensors.torch import save_file
 
         from omp_bench.core import rundir
-        from omp_bench.core.store import atomic_write_yaml
+        from omp_bench.core.store import atomic_write_yaml, replace_dir
 
         path = Path(path)
-        path.mkdir(parents=True, exist_ok=True)
-        save_file({k: v.contiguous() for k, v in self.state_dict().items()}, str(path / rundir.EXPORT_WEIGHTS))
-        atomic_write_yaml(path / rundir.CONFIG, config)
+        tmp = path.with_name(f".{path.name}.tmp")
+        shutil.rmtree(tmp, ignore_errors=True)
+        tmp.mkdir(parents=True)
+        state = self.state_dict() if state is None else state
+        save_file({k: v.contiguous() for k, v in state.items()}, str(tmp / rundir.EXPORT_WEIGHTS))
+        atomic_write_yaml(tmp / rundir.CONFIG, config)
+        replace_dir(tmp, path)
 
 
 def build_policy(cfg, action_dim: int, state_dim: int, device) -> Policy:

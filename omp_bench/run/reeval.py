@@ -39,24 +39,26 @@ def load_policy_file(run_dir: Path, path: Path, checkpoint: str, device: str):
 
     from omp_bench.model.ema import EMA
     from omp_bench.model.policy import build_policy
+    from omp_bench.run import keep
     from omp_bench.run.train import load_checkpoint
 
     cfg = rundir.read_config(run_dir)
     if not path.exists():
         raise UserError(f"run folder {run_dir} has no {path.relative_to(run_dir)} (has the run evaluated yet?)")
     ck = load_checkpoint(path)
-    state = ck["policy"]
+    state = keep.policy_state(run_dir, ck)  # a finished run's last (and its last top-k entry): the export
     # the normalisers' statistics (buffers of the state dict) carry the dataset's dimensions: no dataset needed
     action_dim, state_dim = state["norm.action.scale"].shape[0], state["norm.agent_pos.scale"].shape[0]
     policy = build_policy(cfg, action_dim, state_dim, device)
     policy.load_state_dict(state)
-    if checkpoint == "last":  # latest.pt holds the training weights and the EMA shadow: evaluate the EMA model
+    if "ema" in ck:  # a running run's latest.pt holds the training weights and the EMA shadow: the EMA model
         ema = EMA(policy, cfg.train.ema_power, cfg.train.ema_max)
         ema.load_state_dict(ck["ema"])
         policy = ema.sync(policy)
     policy.to(torch.device(device)).eval()
     info = {"checkpoint": checkpoint, "checkpoint_file": str(path.relative_to(run_dir)),
-            "checkpoint_epoch": ck.get("epoch"), "checkpoint_success_rate": ck.get("success_rate")}
+            "checkpoint_epoch": ck.get("epoch"), "checkpoint_success_rate": ck.get("success_rate"),
+            "checkpoint_precision": keep.stored_precision(state)}
     return cfg, policy, info
 
 

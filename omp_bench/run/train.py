@@ -23,7 +23,7 @@ from omp_bench.data.demos import dataset_for_run
 from omp_bench.data.replay import SequenceDataset
 from omp_bench.envs import egl_device
 from omp_bench.core.errors import UserError
-from omp_bench.run import stopping, topk
+from omp_bench.run import keep, stopping, topk
 from omp_bench.run.evaluate import Evaluator, evaluation_seeds
 from omp_bench.run.step import NonFiniteStep, optimisation, schedule_steps, train_step, use_optimizer_kernel
 from omp_bench.model.conv import resolve_conv_impl
@@ -115,6 +115,9 @@ def train_run(cfg: RunConfig, run_dir: Path, show_progress: bool = True, on_even
     run_dir = Path(run_dir)
     device = preflight.run_inputs(cfg, run_dir)
     prepare_run_dir(cfg, run_dir)
+    if keep.is_finished(run_dir):  # finished before (its latest.pt holds no training state): nothing to train
+        rundir.write_status(run_dir, state="done", error=None)
+        return rundir.read_status(run_dir)
     try:
         with stopping.recorded(run_dir):
             return _train(cfg, run_dir, device, show_progress, on_event)
@@ -165,7 +168,7 @@ def _train(cfg: RunConfig, run_dir: Path, device: str, show_progress: bool, on_e
     epochs = cfg.epochs
     optimizer, scheduler, ema = optimisation(cfg, policy, schedule_steps(cfg, steps_per_epoch))
 
-    latest, best_file = rundir.checkpoint_file(run_dir, "last"), rundir.checkpoint_file(run_dir, "best")
+    latest = rundir.checkpoint_file(run_dir, "last")
     eval_log, train_log = rundir.eval_log(run_dir), rundir.train_log(run_dir)
     epoch, step, last_eval, best = 0, 0, -1, -1.0
     saved = None  # the epoch of the latest checkpoint
@@ -197,12 +200,12 @@ def _train(cfg: RunConfig, run_dir: Path, device: str, show_progress: bool, on_e
                                             f"{cfg.method} epoch {epoch}")}
                 with stopping.held():  # a stop now waits for the evaluation's line and checkpoints
                     store.append_jsonl(eval_log, rec)
-                    topk.offer(run_dir, cfg.train.keep_top_k, epoch, rec["success_rate"], ema_policy.state_dict())
+                    kept = keep.kept_state(ema_policy, cfg.train.kept_precision)
+                    topk.offer(run_dir, cfg.train.keep_top_k, epoch, rec["success_rate"], kept)
                     last_eval, last_success = epoch, rec["success_rate"]
-                    if rec["success_rate"] > best:
+                    if rec["success_rate"] >= best:  # ties: the later epoch, as the top-k ranks them
                         best = rec["success_rate"]
-                        store.atomic_torch_save({"policy": ema_policy.state_dict(), "epoch": epoch,
-                                                 "success_rate": best}, best_file)
+                        keep.keep_best(run_dir, epoch, best, kept)
                     save_checkpoint(latest, policy, ema, optimizer, scheduler, gen, epoch, step,
                                     last_eval, best)
                     saved = epoch
@@ -238,7 +241,8 @@ def _train(cfg: RunConfig, run_dir: Path, device: str, show_progress: bool, on_e
     finally:
         progress.close()
         evaluator.close()
-    ema.sync(policy).export(rundir.export_dir(run_dir), cfg.to_dict())
+    keep.finish(run_dir, ema.sync(policy), cfg, {"epoch": epoch, "step": step, "last_eval": last_eval,
+                                                 "best_success": best})
     rundir.write_status(run_dir, state="done", epoch=epoch, epochs=epochs, best_success=best)
     return rundir.read_status(run_dir)
 

@@ -359,7 +359,7 @@ BACKEND_PACKAGE = {"slurm": "submitit", "ray": "ray"}
 
 
 def check(name: str, workers: int | None = None, *, time_min: int | None = None, cpus: int | None = None,
-          gpus: int | None = None, slurm_options: list[str] | None = None) -> None:
+          gpus: int | None = None, slurm_options: list[str] | None = None, mem_gb: int | None = None) -> None:
     """The executor name, its package and its options, checked at planning (so --dry-run reports them and nothing
     is written for a sweep that could not start). Finds the package without importing it (Ray is slow)."""
     import importlib.util
@@ -368,7 +368,9 @@ def check(name: str, workers: int | None = None, *, time_min: int | None = None,
         raise unknown("executor", name, NAMES)
     if workers is not None and workers < 1:
         raise UserError(f"--workers must be at least 1, not {workers}")
-    for flag, value in (("--time", time_min), ("--cpus", cpus)):
+    if mem_gb is not None and name != "slurm":
+        raise UserError(f"--mem applies to --executor slurm only, not {name!r}")
+    for flag, value in (("--time", time_min), ("--cpus", cpus), ("--mem", mem_gb)):
         if value is not None and value < 1:
             raise UserError(f"{flag} must be at least 1, not {value}")
     if gpus is not None and not 0 <= gpus <= 1:  # a run trains on one device: N > 1 would leave N - 1 idle
@@ -382,8 +384,9 @@ def check(name: str, workers: int | None = None, *, time_min: int | None = None,
 def make(name: str, *, workers: int | None = None, folder: Path | None = None, tensorboard: bool = False,
          partition: str | None = None, time_min: int | None = None, gpus: int | None = None,
          cpus: int | None = None, cluster: str | None = None, address: str | None = None,
-         temp_dir: str | None = None, slurm_options: list[str] | None = None) -> Executor:
-    """The executor for a `--executor` name, with the options that apply to it."""
+         temp_dir: str | None = None, slurm_options: list[str] | None = None, mem_gb: int | None = None) -> Executor:
+    """The executor for a `--executor` name, with the options that apply to it (mem_gb: Slurm's --mem; the
+    CLI passes core.budget's estimate unless --mem says otherwise)."""
     check(name, workers, time_min=time_min, cpus=cpus, gpus=gpus, slurm_options=slurm_options)
     if name == "local":
         return LocalExecutor(workers, tensorboard=tensorboard)
@@ -391,6 +394,6 @@ def make(name: str, *, workers: int | None = None, folder: Path | None = None, t
         if folder is None:
             raise ValueError("the slurm executor needs a folder for submitit's logs")
         return SubmititExecutor(folder, workers, partition=partition, time_min=time_min or 24 * 60,
-                                gpus=1 if gpus is None else gpus, cpus=cpus or 2, cluster=cluster,
+                                gpus=1 if gpus is None else gpus, cpus=cpus or 2, mem_gb=mem_gb, cluster=cluster,
                                 tensorboard=tensorboard, options=parse_slurm_options(slurm_options))
     return RayExecutor(address, workers, gpus, cpus=cpus or 1, temp_dir=temp_dir, tensorboard=tensorboard)

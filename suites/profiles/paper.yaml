@@ -10,5 +10,6 @@ horizon: {horizon: 4, n_obs_steps: 2, n_action_steps: 3}
 data: {demos: 10, points_stored: null}
 env: {points: 512, episode_length: null}
 train: {epochs: 1000, epochs_adroit: 3000, batch_size: 128, lr: 1.0e-4, warmup_steps: 500, eval_every: 200,
-        grad_clip: null, lr_schedule_epochs: null, tf32: null, drop_last: false}
+        grad_clip: null, lr_schedule_epochs: null, tf32: null, drop_last: false,
+        keep_top_k: 5, kept_precision: float16, keep_resume_state: false}
 eval: {episodes: 20, fresh_seeds: true}
