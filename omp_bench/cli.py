@@ -379,6 +379,46 @@ def profile_derivatives(task: str = typer.Option("adroit-hammer", help="Task who
     print(md)
 
 
+@bench_app.command("dde-precision")
+def bench_dde_precision(down_dims: str = typer.Option("512,1024,2048", help="UNet widths (the paper's: 512,1024,2048)."),
+                        batch: int = typer.Option(8, min=1, help="Samples, all moving (r < t)."),
+                        epsilons: str = typer.Option("0.005,0.001,0.0001", help="DDE steps, comma-separated."),
+                        seed: int = typer.Option(0, min=0, help="Seed of the random weights and the batch."),
+                        device: str = typer.Option("cpu", help="cpu (TF32 emulated) or cuda (its own TF32)."),
+                        out: Path = typer.Option(Path("results/bench/dde_precision.md"), help="Markdown output.")):
+    """How much of OMP-DDE's du/dt is rounding: its relative error (and the target's) against a float64
+    forward-mode reference, by the step's precision (float32, TF32 convolutions, bf16 autocast) and
+    objective.dde_precision (fp32, inherit), on the paper's UNet with random weights."""
+    from omp_bench.core import stack as envinfo
+    from omp_bench.core.config import parse_set
+    from omp_bench.core.store import atomic_write_text
+
+    parsed = parse_set([f"d=[{down_dims}]", f"e=[{epsilons}]"])
+    dims, eps = parsed["d"], parsed["e"]
+    if not all(isinstance(d, int) and d > 0 and d % 8 == 0 for d in dims):
+        raise UserError(f"--down-dims {down_dims!r}: positive multiples of 8 (the UNet's 8 groups), comma-separated")
+    if not all(isinstance(e, (int, float)) and 0 < e <= 0.05 for e in eps):
+        raise UserError(f"--epsilons {epsilons!r}: numbers in (0, 0.05], comma-separated")
+    preflight.file_path(out, "--out")
+    dev = envinfo.resolve_device(device)
+    import torch
+
+    from omp_bench.bench import dde_precision, interleaved, profiling  # torch: after the checks
+
+    torch.set_num_threads(int(os.environ.get("OMP_BENCH_THREADS", "1")))  # what the header says
+    load_before = interleaved.load_average()
+    with console.status(f"du/dt errors on a UNet of widths {dims} ..."):
+        c = dde_precision.case(dims, batch, dev, seed)
+        rows = dde_precision.table(c, eps)
+    head = profiling.header(dev, batch=batch)
+    head.update(down_dims=dims, params_m=round(sum(p.numel() for p in c.net.parameters()) / 1e6, 1), seed=seed,
+                tf32="emulated (operands rounded to 10 mantissa bits)" if dev == "cpu" else "the device's",
+                load=f"{load_before} before, {interleaved.load_average()} after")
+    md = "_" + ", ".join(f"{k}: {v}" for k, v in head.items()) + "_\n\n" + dde_precision.markdown(rows, eps)
+    atomic_write_text(out, md)
+    print(md)
+
+
 @bench_app.command("eval-workers")
 def bench_eval_workers(method: str = typer.Option("omp-dde", help="Method whose (untrained) policy acts."),
                        task: str = typer.Option("metaworld-reach", help="Task whose episodes are rolled out."),

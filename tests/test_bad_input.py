@@ -103,6 +103,8 @@ CASES = [
     (["bench", "train-step", "--profiles", "nope"], "unknown profile 'nope'"),
     (["bench", "dry-run", "--suite", "nope"], "unknown suite 'nope'"),
     (["bench", "dry-run", "--methods", "nope"], "unknown method 'nope'"),
+    (["bench", "dde-precision", "--down-dims", "30"], "--down-dims '30': positive multiples of 8"),
+    (["bench", "dde-precision", "--epsilons", "0.1"], "--epsilons '0.1': numbers in (0, 0.05]"),
     (["bench", "train-step", "--method", "nope"], "unknown method 'nope'"),
     (["bench", "derivatives", "--rounds", "0"], "--rounds must be >= 1, got 0"),
     (["bench", "syncs", "--device", "cpu"], "--device 'cpu': allowed: meta (a stand-in for CUDA), cuda, cuda:N"),

@@ -17,8 +17,9 @@ class SinusoidalPosEmb(nn.Module):
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         half = self.dim // 2
-        freqs = torch.exp(torch.arange(half, device=x.device, dtype=torch.float32) * -(math.log(10000) / (half - 1)))
-        arg = x.float()[:, None] * freqs[None, :]
+        dtype = torch.promote_types(x.dtype, torch.float32)  # DP3's integer steps as float32; a float64 net keeps 64
+        freqs = torch.exp(torch.arange(half, device=x.device, dtype=dtype) * -(math.log(10000) / (half - 1)))
+        arg = x.to(dtype)[:, None] * freqs[None, :]
         return torch.cat([arg.sin(), arg.cos()], dim=-1)
 
 

@@ -6,22 +6,31 @@ from omp_bench.methods.losses import adaptive_l2, directional_alignment, dispers
 from omp_bench.methods.meanflow import MeanFlow, MeanFlowSettings
 
 
-def test_jvp_and_dde_targets_agree(tiny_unet):
-    net = tiny_unet(cond_dim=16, down_dims=(16, 32, 64))
-    torch.manual_seed(1)
+def test_jvp_and_dde_derivatives_agree_with_a_float64_reference(tiny_unet):
+    """du/dt itself, not only the target (where it is a few % of the norm and a one-sided difference or a 2% scaling
+    would pass): OMP-JVP's one forward-mode pass and OMP-DDE's central difference, as training calls them, against
+    forward-mode AD of a float64 copy of the network, along the same tangent v_hat (MP1's guidance w = 2).
+    Measured: JVP 7.9e-7, DDE 1.5e-4 (eps 5e-3: the difference's truncation); a forward difference 9.1e-3 and a
+    du/dt scaled by 0.98 2.0e-2, so the bound 2e-3 tells both from the real one (tests/mutants has both)."""
+    from omp_bench.bench.dde_precision import Case, reference
+
+    net = tiny_unet(cond_dim=16, down_dims=(32, 64, 128), conv_impl="unfold")
+    gen = torch.Generator().manual_seed(1)
     b = 16
-    z, v, cond = torch.randn(b, 4, 4), torch.randn(b, 4, 4), torch.randn(b, 16)
-    t = torch.rand(b) * 0.8 + 0.1
-    r = t * torch.rand(b)
-    targets = {}
+    z, v, cond = (torch.randn(*shape, generator=gen) for shape in ((b, 4, 4), (b, 4, 4), (b, 16)))
+    t = torch.rand(b, generator=gen) * 0.8 + 0.1
+    r = t * torch.rand(b, generator=gen) * 0.99  # every sample moving: du/dt counts everywhere
+    out = {}
     for derivative in ("jvp", "dde"):
-        obj = MeanFlow(MeanFlowSettings(derivative=derivative, epsilon=0.005, guidance_w=1.0))
-        _, u_tgt, _ = obj.target(net, z, r, t, cond, v)
-        targets[derivative] = u_tgt
-    rel = (targets["jvp"] - targets["dde"]).norm() / targets["jvp"].norm()
-    assert rel < 1e-3, rel
-    # and the derivative is not trivially zero: the target differs from v
-    assert (targets["jvp"] - v).norm() / v.norm() > 1e-2
+        obj = MeanFlow(MeanFlowSettings(derivative=derivative, epsilon=0.005))
+        v_hat, dudt_ref, target_ref = reference(Case(net, z, r, t, cond, v), obj)
+        _, dudt, _ = obj.u_with_derivative(net, z, r, t, cond, v, v_hat.float())
+        _, target, _ = obj.target(net, z, r, t, cond, v)
+        out[derivative] = (float((dudt.double() - dudt_ref).norm() / dudt_ref.norm()),
+                           float((target.double() - target_ref).norm() / target_ref.norm()))
+    assert out["jvp"][0] < 1e-5 and out["jvp"][1] < 1e-6, out
+    assert out["dde"][0] < 2e-3 and out["dde"][1] < 5e-5, out  # targets: 3.8e-6; the mutants' 2.3e-4, 6.8e-4
+    assert dudt_ref.norm() > 0.1 * v.norm() and (target_ref - v_hat).norm() > 1e-2 * v_hat.norm()  # not trivial
 
 
 def test_dde_precision_fp32_runs_the_difference_at_ieee_float32_under_bf16_autocast(tiny_unet):
