@@ -1,5 +1,6 @@
 import json
 import os
+import signal
 import sys
 import tempfile
 import time
@@ -10,7 +11,7 @@ import pytest
 from omp_bench.sweep import executors
 from omp_bench.core import rundir, store
 from omp_bench.run import worker
-from omp_bench.sweep import launcher
+from omp_bench.sweep import handles, launcher
 from omp_bench.sweep import sweeper as sweep
 from omp_bench.core.errors import UserError
 
@@ -70,15 +71,17 @@ def wait_until(predicate, timeout):
 
 def test_a_stop_cancels_the_running_workers_at_once_and_submits_nothing_more(tmp_path):
     dirs = folders(tmp_path, 3)
-    exe = executors.LocalExecutor(workers=2, gpus=[], command=lambda d: [sys.executable, "-c",
-                                                                          "import time; time.sleep(60)"])
+    sleeper = "import pathlib, sys, time; pathlib.Path(sys.argv[1], 'ready').touch(); time.sleep(60)"
+    exe = executors.LocalExecutor(workers=2, gpus=[], command=lambda d: [sys.executable, "-c", sleeper, str(d)])
     flight = launcher.InFlight(exe, dirs)
     flight.top_up()
     assert [h.run_dir for h in flight.live] == dirs[:2] and flight.running() == set(dirs[:2])
+    wait_until(lambda: all((d / "ready").exists() for d in dirs[:2]), 60)  # both asleep: SIGINT ends the sleep
     t0 = time.time()
     stopped = flight.stop()
-    assert time.time() - t0 < 10  # SIGINT to both, one shared grace: not 30 s and a kill, nor 2 x 30 s
-    assert set(stopped) == set(dirs[:2]) and not flight
+    # both asked with SIGINT and ended by it (Python exits by the signal: -2), none waited out and killed (-9)
+    assert stopped == {dirs[0]: -signal.SIGINT, dirs[1]: -signal.SIGINT} and not flight
+    assert time.time() - t0 < handles.STOP_GRACE_S  # a wide margin: under one grace, let alone two
     assert not (dirs[2] / "worker.log").exists()  # the waiting run never started
 
 
@@ -181,7 +184,7 @@ def test_slurm_and_ray_clients_missing_or_unreachable_are_one_line_errors(tmp_pa
     t0 = time.time()
     with pytest.raises(UserError, match=rf"--ray-address 127.0.0.1:{port}: no Ray cluster reachable there"):
         executors.make("ray", address=f"127.0.0.1:{port}")
-    assert time.time() - t0 < 10  # not ray.init's minutes of retries
+    assert time.time() - t0 < 60  # a wide margin, under load too: not ray.init's minutes of retries
 
 
 def test_extra_sbatch_options_and_the_signal_before_a_time_limit():

@@ -164,15 +164,17 @@ def test_status_lists_planned_runs_and_refuses_unknown_experiments(cli, tmp_path
     for r in runs[:3]:
         sweep.write_config(r)
     rundir.write_status(runs[0].dir, state="done", epoch=2, epochs=2, best_success=0.5)
+    started = time.time() - 10
     rundir.write_status(runs[1].dir, state="running", epoch=1, epochs=2, pid=os.getpid(), host=socket.gethostname(),
-                       started=time.time() - 10, start_epoch=0, last_success=0.25)
+                       started=started, start_epoch=0, last_success=0.25)
     rundir.write_status(runs[2].dir, state="running", epoch=1, epochs=2, pid=2 ** 22 + 12345,  # no such process
                        host=socket.gethostname())
     states = {s.rel: s for s in progress.collect(tmp_path / "runs")["exp"]}
     assert [states[r.rel].state for r in runs] == ["done", "running", "stopped", "conflict"]
-    assert states[runs[1].rel].rate == pytest.approx(0.1, rel=0.2)
-    # left: 1 epoch of the running run, 1 of the stopped one; the conflict is not waited for
-    assert progress.eta_seconds(list(states.values())) == pytest.approx(20, rel=0.2)
+    # 1 epoch in 10 s, read at a given time (no wall clock in the assert: a loaded machine cannot flake it)
+    assert progress.read_state(runs[1].dir, runs[1].rel, now=started + 10).rate == pytest.approx(0.1)
+    # left: 1 epoch of the running run, 1 of the stopped one, at the running run's rate; the conflict is not waited for
+    assert progress.eta_seconds(list(states.values())) == pytest.approx(2 / states[runs[1].rel].rate)
     res = cli("status", "--results", str(tmp_path / "runs"), "--experiment", "exp")
     assert res.returncode == 0, res.stderr
     assert runs[1].rel in res.stdout and "25%" in res.stdout and "holds a different config" in res.stdout
