@@ -78,7 +78,7 @@ def atomic_torch_save(obj: Any, path: Path) -> None:
 def atomic_link(src: Path, dst: Path) -> None:
     """dst becomes the same file as src: a hard link (no second copy of the bytes), or a copy where the filesystem
     has no hard links; readers of dst see the old or the new file."""
-    with _replacing(dst) as tmp:
+    with replacing(dst) as tmp:
         os.unlink(tmp)
         try:
             os.link(src, tmp)
