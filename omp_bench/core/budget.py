@@ -32,7 +32,7 @@ LOG_BYTES_PER_LINE = 400  # a train.jsonl line
 PROCESS_HOST_BYTES_CPU = 1 * 10 ** 9
 PROCESS_HOST_BYTES_GPU = 2 * 10 ** 9
 ADAM_MOMENTS = 2  # AdamW's exp_avg and exp_avg_sq, each the size of the weights
-EMA_HOST_COPIES = 2  # model/ema.py: the evaluated copy and the shadow weights
+EMA_HOST_COPIES = 1  # model/ema.py: the evaluated model's weights are the shadow
 
 
 # -- the parameter count --------------------------------------------------------------------------------------
