@@ -12,6 +12,8 @@ starts from another row's cache or still-alive optimiser), each printed with its
                                the meta device stands in for CUDA); goal: at most 1
 - egl-device                   the EGL device MuJoCo renders on (envs.egl_device), and a rendered frame; goal: on
                                CUDA, the EGL device that is the run's GPU
+- disk                         latest.pt as a run writes it against core/budget.py's estimate (what run --dry-run
+                               prints), and a paper-size run's end state; goal: within 5%, at most 3 GB
 - latency, dudt-speed          the latency profiler against its floor and the du/dt step comparison (issue 16)
 
 Without CUDA it says "no CUDA", runs the same rows on the CPU at the smoke size (labelled CPU: no GPU number), and
@@ -180,6 +182,38 @@ def host_syncs_row(o: Options) -> tuple:
     return max(r.per_step for r in counts.values()) <= 1, value, how, ""
 
 
+def disk_row(o: Options) -> tuple:
+    import tempfile
+
+    import torch
+
+    from omp_bench.core import budget
+    from omp_bench.core.config import resolve
+    from omp_bench.run.train import save_checkpoint
+
+    cfg, policy, batch, optimizer, scheduler, ema = _setup(RESUMED, o)
+    _step(cfg, policy, batch, optimizer, scheduler, ema)  # AdamW's moments exist from the first step
+    estimate = budget.run_budget(cfg)
+    with tempfile.TemporaryDirectory(prefix="gpu-check-") as tmp:
+        latest = Path(tmp) / "latest.pt"
+        save_checkpoint(latest, policy, ema, optimizer, scheduler, torch.Generator(), epoch=1, step=1, last_eval=0,
+                        best=0.0)
+        written = latest.stat().st_size
+    paper = budget.run_budget(resolve(RESUMED, TASK, 0, "paper"))
+    ratio = written / estimate.latest_bytes
+    size = budget.size
+    host = estimate.resume_host_bytes if o.device.startswith("cuda") else estimate.resume_host_bytes_cpu
+    value = (f"latest.pt {size(written)} written, {size(estimate.latest_bytes)} estimated (x{ratio:.3f}); a "
+             f"{cfg.profile} run: {size(estimate.running_bytes)} at most while it runs, {size(estimate.final_bytes)} "
+             f"at the end, a resume on {o.device} needs {size(host)} of host memory; a paper-size run ends at "
+             f"{size(paper.final_bytes)} (estimate)")
+    how = (f"{RESUMED}, {_sizes(cfg, batch)}: one training step, then latest.pt written by the run's save_checkpoint "
+           f"and measured, against core/budget.py's run_budget of the same config (what `omp-bench run --dry-run` "
+           f"prints); the paper-size end state is budget's estimate (a real paper-size run: "
+           f"OMP_BENCH_PAPER_SIZE_TESTS=1 pytest tests/run/test_paper_size.py)")
+    return abs(ratio - 1) <= 0.05 and paper.final_bytes <= 3 * 10 ** 9, value, how, ""
+
+
 # a red box seen from the front, lit, on black: the middle pixel is red where rendering works
 SCENE = ("<mujoco><worldbody><light pos='0 0 3'/><camera name='front' pos='0 -1 0' xyaxes='1 0 0 0 0 1'/>"
          "<geom type='box' size='.2 .2 .2' rgba='1 0 0 1'/></worldbody></mujoco>")
@@ -244,6 +278,8 @@ ROWS: dict[str, tuple[str, object]] = {
     "resume": ("no crash; every tensor of the next step on the run's device; Adam continues at step 3", resume_row),
     "host-syncs": ("at most 1 host synchronisation per training step (issue 20)", host_syncs_row),
     "egl-device": ("a frame rendered; on CUDA, on the EGL device that is the run's GPU", egl_device_row),
+    "disk": ("latest.pt as core/budget.py estimates it (within 5%); a finished paper-size run at most 3 GB",
+             disk_row),
     "latency": ("measured (no goal)", latency_row),
     "dudt-speed": ("issue 16's paired ratios (set for the paper network on CPU; at another size: measured)",
                    dudt_speed_row),

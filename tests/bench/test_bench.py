@@ -94,6 +94,8 @@ def test_gpu_check_rows_in_this_process_on_the_cpu_at_the_smoke_size():
     assert dudt.met is None and "paired ratio" in dudt.details  # issue 16's goals are the paper network's
     step = gpu_check.run_row_here("train-step:omp-dde:bf16", o)
     assert step.met is True and "bf16 autocast" in step.how and "synthetic batch 4 x 32 points" in step.how
+    disk = gpu_check.run_row_here("disk", o)
+    assert disk.met is True and "latest.pt" in disk.value and "estimated (x" in disk.value
     syncs = gpu_check.run_row_here("host-syncs", o)
     counts = dict(part.rsplit(" ", 1) for part in syncs.value.removesuffix(" per step").split(", "))
     assert set(counts) == set(gpu_check.METHODS) and all(n.isdigit() for n in counts.values())
