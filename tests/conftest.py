@@ -80,3 +80,24 @@ def make_tiny_unet(cond_dim: int = 2, down_dims=(16, 32), uses_r: bool = True, *
 def tiny_unet():
     """make_tiny_unet, for the objective tests that train or differentiate a real (tiny) UNet."""
     return make_tiny_unet
+
+
+@pytest.fixture
+def tmpfs():
+    """mount(folder, size_mib) -> folder, a real tmpfs of that size, for the tests of a full disk (mounted again:
+    resized, its files kept); every one is unmounted at the end. Needs root: skipped where mounting is refused."""
+    mounted = []
+
+    def mount(where, size_mib: int):
+        where.mkdir(parents=True, exist_ok=True)
+        option = f"remount,size={size_mib}m" if where in mounted else f"size={size_mib}m"
+        result = subprocess.run(["mount", "-t", "tmpfs", "-o", option, "tmpfs", str(where)], capture_output=True,
+                                text=True)
+        if result.returncode != 0:
+            pytest.skip(f"cannot mount a tmpfs here (needs root): {result.stderr.strip()}")
+        mounted.append(where)
+        return where
+
+    yield mount
+    for where in dict.fromkeys(mounted):
+        subprocess.run(["umount", str(where)], check=True)

@@ -271,6 +271,17 @@ def write_status(run_dir: Path, **fields: Any) -> None:
     store.atomic_write_json(status_file(run_dir), status)
 
 
+def record_outcome(run_dir: Path, **fields: Any) -> bool:
+    """write_status for how a run ended (failed, stopped), on its way out: on a full disk status.json stays as it
+    was (and the latest checkpoint is what the same command resumes from), so that the error which ended the run,
+    not this write's, is the one reported. Returns whether it was written."""
+    try:
+        write_status(run_dir, **fields)
+    except store.DiskFull:
+        return False
+    return True
+
+
 def evaluations(run_dir: Path) -> list[dict]:
     """eval.jsonl's records (a truncated last line, from a killed writer, is skipped)."""
     return store.read_jsonl(eval_log(run_dir))

@@ -3,15 +3,18 @@ names are in omp_bench.core.rundir)."""
 from __future__ import annotations
 
 import contextlib
+import errno
 import fcntl
 import json
 import os
 import shutil
 import tempfile
 from pathlib import Path
-from typing import Any, Iterator
+from typing import Any, Callable, Iterator
 
 import yaml
+
+from omp_bench.core.errors import UserError
 
 
 def cache_dir(kind: str) -> Path:
@@ -29,28 +32,72 @@ def _umask_mode() -> int:
     return 0o666 & ~mask
 
 
+class DiskFull(UserError):
+    """A write the filesystem had no room for (or a quota refused): one line naming the file and the space it
+    needed. Whatever was half-written is gone again, so the folder holds only whole files."""
+
+
+NO_SPACE = (errno.ENOSPC, errno.EDQUOT)
+
+
+def _no_space(exc: BaseException | None) -> bool:
+    """`exc`, or an error it was raised from: torch.save reports a full disk as a RuntimeError whose context is
+    the OSError."""
+    seen = set()
+    while exc is not None and id(exc) not in seen:
+        if isinstance(exc, OSError) and exc.errno in NO_SPACE:
+            return True
+        seen.add(id(exc))
+        exc = exc.__cause__ or exc.__context__
+    return False
+
+
+def megabytes(n: int) -> str:
+    return f"{n / 1e6:.1f} MB" if n >= 1e5 else f"{n} bytes"
+
+
+def disk_full(path: Path, needed: int | None) -> DiskFull:
+    free = megabytes(shutil.disk_usage(Path(path).parent).free)
+    return DiskFull(f"no space left on device to write {path}: "
+                    + (f"it needs {megabytes(needed)}, {free} free there" if needed is not None else f"{free} free"))
+
+
 @contextlib.contextmanager
-def replacing(path: Path, suffix: str = ".tmp") -> Iterator[Path]:
+def _no_space_is_disk_full(path: Path, needed: Callable[[], int] | None) -> Iterator[None]:
+    """A full disk inside the block is DiskFull for `path`; `needed()` gives the bytes the write needed."""
+    try:
+        yield
+    except Exception as exc:
+        if not _no_space(exc):
+            raise
+        raise disk_full(path, needed() if needed else None) from None
+
+
+@contextlib.contextmanager
+def replacing(path: Path, suffix: str = ".tmp", needed: Callable[[], int] | None = None) -> Iterator[Path]:
     """A temporary file beside `path` (ordinary permissions) to write; renamed onto `path` when the block ends
     without an error, removed otherwise: readers see the old or the new file, never half of one. `suffix`: for a
-    writer that picks its format by the file's extension (ffmpeg)."""
+    writer that picks its format by the file's extension (ffmpeg). A full disk is DiskFull (with the bytes
+    `needed()` counts), raised once the temporary file is gone (the block must have closed it: space held by an
+    open file is not freed by its removal)."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=suffix)
-    os.close(fd)
-    os.chmod(tmp, _umask_mode())  # mkstemp's 0600 is for temporaries; the result is an ordinary file
-    try:
-        yield Path(tmp)
-        os.replace(tmp, path)
-    except BaseException:
-        with contextlib.suppress(FileNotFoundError):
-            os.unlink(tmp)
-        raise
+    with _no_space_is_disk_full(path, needed):
+        fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=suffix)
+        os.close(fd)
+        try:
+            os.chmod(tmp, _umask_mode())  # mkstemp's 0600 is for temporaries; the result is an ordinary file
+            yield Path(tmp)
+            os.replace(tmp, path)
+        except BaseException:
+            with contextlib.suppress(FileNotFoundError):
+                os.unlink(tmp)
+            raise
 
 
 def atomic_write_bytes(path: Path, data: bytes) -> None:
     """Write to a temporary file in the same folder, fsync, then rename: readers see the old or the new file."""
-    with replacing(path) as tmp, open(tmp, "wb") as f:
+    with replacing(path, needed=lambda: len(data)) as tmp, open(tmp, "wb") as f:
         f.write(data)
         f.flush()
         os.fsync(f.fileno())
@@ -68,17 +115,43 @@ def atomic_write_yaml(path: Path, data: Any) -> None:
     atomic_write_text(path, yaml.safe_dump(data, sort_keys=False))
 
 
-def atomic_torch_save(obj: Any, path: Path) -> None:
+class _ByteCounter:
+    """A file-like sink that only counts what torch.save writes: the size a checkpoint needs on disk."""
+
+    def __init__(self):
+        self.size = 0
+
+    def write(self, data) -> int:
+        self.size += len(data)
+        return len(data)
+
+    def flush(self) -> None:
+        pass
+
+
+def _torch_size(obj: Any) -> int:
     import torch
 
-    with replacing(path) as tmp:
-        torch.save(obj, tmp)
+    counter = _ByteCounter()
+    torch.save(obj, counter)
+    return counter.size
+
+
+def atomic_torch_save(obj: Any, path: Path) -> None:
+    """torch.save through a file object of ours, so that a failed write's file is closed (and its space freed)
+    before the temporary is removed; torch's own writer for a path keeps it open in the exception's frames."""
+    import torch
+
+    with replacing(path, needed=lambda: _torch_size(obj)) as tmp, open(tmp, "wb") as f:
+        torch.save(obj, f)
+        f.flush()
+        os.fsync(f.fileno())
 
 
 def atomic_link(src: Path, dst: Path) -> None:
     """dst becomes the same file as src: a hard link (no second copy of the bytes), or a copy where the filesystem
     has no hard links; readers of dst see the old or the new file."""
-    with replacing(dst) as tmp:
+    with replacing(dst, needed=lambda: Path(src).stat().st_size) as tmp:  # the size a copy needs
         os.unlink(tmp)
         try:
             os.link(src, tmp)
@@ -87,11 +160,20 @@ def atomic_link(src: Path, dst: Path) -> None:
 
 
 def append_jsonl(path: Path, record: dict) -> None:
-    """One line per record, flushed and fsynced: a killed process leaves at most a truncated last line."""
-    with open(path, "a") as f:
-        f.write(json.dumps(record, sort_keys=True) + "\n")
-        f.flush()
-        os.fsync(f.fileno())
+    """One line per record, fsynced. Never a torn line: a write cut short (a full disk: DiskFull; a stop signal)
+    is cut back off the file, which ends at its last whole line (a kill -9 may still leave a truncated one,
+    which read_jsonl skips)."""
+    data = (json.dumps(record, sort_keys=True) + "\n").encode()
+    with _no_space_is_disk_full(path, lambda: len(data)), open(path, "ab", buffering=0) as f:
+        end = f.seek(0, os.SEEK_END)
+        try:
+            view = memoryview(data)
+            while view:
+                view = view[f.write(view):]
+            os.fsync(f.fileno())
+        except BaseException:
+            os.ftruncate(f.fileno(), end)
+            raise
 
 
 def read_jsonl(path: Path) -> list[dict]:

@@ -94,18 +94,22 @@ class Policy(nn.Module):
         config of another, and a kill leaves the previous export."""
         import shutil
 
-        from safetensors.torch import save_file
+        from safetensors.torch import save
 
         from omp_bench.core import rundir
-        from omp_bench.core.store import atomic_write_yaml, replace_dir
+        from omp_bench.core.store import atomic_write_bytes, atomic_write_yaml, replace_dir
 
         path = Path(path)
         tmp = path.with_name(f".{path.name}.tmp")
         shutil.rmtree(tmp, ignore_errors=True)
         tmp.mkdir(parents=True)
         state = self.state_dict() if state is None else state
-        save_file({k: v.contiguous() for k, v in state.items()}, str(tmp / rundir.EXPORT_WEIGHTS))
-        atomic_write_yaml(tmp / rundir.CONFIG, config)
+        try:  # serialised in memory and written by core/store: a full disk is one line, and no side folder is left
+            atomic_write_bytes(tmp / rundir.EXPORT_WEIGHTS, save({k: v.contiguous() for k, v in state.items()}))
+            atomic_write_yaml(tmp / rundir.CONFIG, config)
+        except BaseException:
+            shutil.rmtree(tmp, ignore_errors=True)
+            raise
         replace_dir(tmp, path)
 
 

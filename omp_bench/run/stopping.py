@@ -83,7 +83,7 @@ def recorded(run_dir: Path) -> Iterator[None]:
             raise
         from omp_bench.core import rundir
 
-        rundir.write_status(run_dir, state="stopped", error=f"stopped by {reason}", finished=time.time())
+        rundir.record_outcome(run_dir, state="stopped", error=f"stopped by {reason}", finished=time.time())
         if isinstance(exc, Stopped):
             raise
         raise Stopped(reason) from exc

@@ -123,9 +123,9 @@ def train_run(cfg: RunConfig, run_dir: Path, show_progress: bool = True, on_even
             return _train(cfg, run_dir, device, show_progress, on_event)
     except Exception as exc:
         error = failure_message(exc, run_dir)
-        rundir.write_status(run_dir, state="failed", error=error, finished=time.time())
-        if isinstance(exc, NonFiniteStep):  # the command's one-line error names the kept checkpoint too
-            raise NonFiniteStep(error.removeprefix("NonFiniteStep: ")) from exc
+        rundir.record_outcome(run_dir, state="failed", error=error, finished=time.time())
+        if isinstance(exc, (NonFiniteStep, store.DiskFull)):  # the command's one line says what is kept too
+            raise type(exc)(error.removeprefix(f"{type(exc).__name__}: ")) from exc
         raise
 
 
@@ -136,6 +136,9 @@ def failure_message(exc: BaseException, run_dir: Path) -> str:
     if isinstance(exc, NonFiniteStep):
         message += (f"; the last good checkpoint (epoch {saved}) is kept in {rundir.CHECKPOINTS}/"
                     f"{rundir.CHECKPOINT_FILES['last']}" if saved is not None else "; no checkpoint had been saved")
+    if isinstance(exc, store.DiskFull):
+        message += (f"; once there is space the same command resumes from epoch {saved}" if saved is not None
+                    else "; once there is space the same command starts the run afresh")
     return message
 
 

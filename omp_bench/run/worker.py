@@ -11,6 +11,7 @@ that reads them (and a worker's death without one) back into the run's state.
 """
 from __future__ import annotations
 
+import contextlib
 import os
 import signal
 import socket
@@ -19,7 +20,7 @@ import time
 import traceback
 from pathlib import Path
 
-from omp_bench.core import rundir
+from omp_bench.core import rundir, store
 from omp_bench.run import stopping, video
 
 EXIT_DONE, EXIT_FAILED, EXIT_BUSY, EXIT_STOPPED = 0, 1, 75, stopping.EXIT_STOPPED
@@ -45,7 +46,7 @@ def outcome(run_dir: Path, code: int | None, stopping: bool = False) -> str:
     if status.get("state") in FINAL_STATES:
         return status["state"]
     state = "stopped" if stopping else "failed"
-    rundir.write_status(run_dir, state=state, error=describe_exit(code), finished=time.time())
+    rundir.record_outcome(run_dir, state=state, error=describe_exit(code), finished=time.time())
     return state
 
 
@@ -127,14 +128,16 @@ def run_job(run_dir: str | Path, tensorboard: bool = False) -> int:
     except stopping.Stopped:
         return EXIT_STOPPED
     except Exception as exc:  # a failed run is recorded, never fatal to the sweep
-        rundir.error_log(run_dir).write_text(traceback.format_exc())
         status = rundir.read_status(run_dir)
         if status.get("state") == "failed" and status.get("error"):  # train_run recorded it (a NaN step, say)
             error = status["error"]
         else:
             error = f"{type(exc).__name__}: {str(exc).splitlines()[0][:300] if str(exc) else ''}"
-        rundir.write_status(run_dir, state="failed", error=error, finished=time.time())
-        print(f"{traceback.format_exc()}run failed: {error}", flush=True)  # the job's log
+        rundir.record_outcome(run_dir, state="failed", error=error, finished=time.time())
+        with contextlib.suppress(OSError):  # on a full disk (the error itself, say) these stay unwritten
+            store.atomic_write_text(rundir.error_log(run_dir), traceback.format_exc())
+        with contextlib.suppress(OSError):
+            print(f"{traceback.format_exc()}run failed: {error}", flush=True)  # the job's log
         return EXIT_FAILED
     finally:
         if events is not None:

@@ -1,0 +1,53 @@
+"""The atomic writes of core/store on a real, full tmpfs: DiskFull names the file and the bytes it needed, the old
+file stays whole, no temporary is left, and the space a failed write took is free again."""
+import os
+import shutil
+
+import pytest
+import torch
+
+from omp_bench.core import store
+
+
+@pytest.fixture
+def full_disk(tmpfs, tmp_path):
+    """A 1 MiB tmpfs holding state.json and log.jsonl, then filled to its last byte by a file `filler`."""
+    disk = tmpfs(tmp_path / "disk", 1)
+    store.atomic_write_json(disk / "state.json", {"epoch": 1})
+    store.append_jsonl(disk / "log.jsonl", {"epoch": 1})
+    fd = os.open(disk / "filler", os.O_WRONLY | os.O_CREAT)
+    try:
+        while True:
+            os.write(fd, b"x" * 4096)
+    except OSError:
+        pass
+    finally:
+        os.close(fd)
+    return disk
+
+
+def test_an_atomic_write_on_a_full_disk_is_one_line_and_leaves_the_old_file(full_disk):
+    with pytest.raises(store.DiskFull) as exc:
+        store.atomic_write_json(full_disk / "state.json", {"epoch": 2, "pad": "x" * 20_000})
+    assert str(exc.value).startswith(f"no space left on device to write {full_disk / 'state.json'}: it needs ")
+    assert "free there" in str(exc.value) and len(str(exc.value).splitlines()) == 1
+    assert store.read_json_or_empty(full_disk / "state.json") == {"epoch": 1}
+    assert sorted(p.name for p in full_disk.iterdir()) == ["filler", "log.jsonl", "state.json"]
+
+
+def test_an_append_on_a_full_disk_leaves_no_torn_line(full_disk):
+    with pytest.raises(store.DiskFull, match="log.jsonl: it needs 20024 bytes"):
+        store.append_jsonl(full_disk / "log.jsonl", {"epoch": 2, "pad": "x" * 20_000})
+    assert (full_disk / "log.jsonl").read_text() == '{"epoch": 1}\n'  # cut back to its last whole line
+
+
+def test_a_checkpoint_on_a_full_disk_names_its_size_and_gives_its_space_back(full_disk):
+    """torch.save given a path keeps the half-written file open in its exception's frames, so removing it would not
+    free its space (and the status written next fails too): store writes through a file it closes first."""
+    (full_disk / "filler").unlink()
+    free = shutil.disk_usage(full_disk).free
+    state = {"weights": torch.zeros(2**20)}  # 4 MiB, four times the disk
+    with pytest.raises(store.DiskFull, match=r"latest.pt: it needs 4\.2 MB, "):
+        store.atomic_torch_save(state, full_disk / "latest.pt")
+    assert shutil.disk_usage(full_disk).free == free
+    assert sorted(p.name for p in full_disk.iterdir()) == ["log.jsonl", "state.json"]
