@@ -14,7 +14,7 @@ import pytest
 from omp_bench.data.zarr_io import write_dataset
 
 ROOT = Path(__file__).resolve().parents[1]
-MAX_LINES = 8  # our own errors are one line per bad value; click's usage errors take a few lines with their box
+MAX_LINES = 8  # click's usage errors take a few lines with their box; our own errors are one line
 
 TRAIN = ["train", "--method", "omp-dde", "--task", "metaworld-reach", "--profile", "smoke"]
 RUN = ["run", "--tasks", "metaworld-reach", "--methods", "mp1", "--profile", "smoke", "--dry-run"]
@@ -31,6 +31,8 @@ CASES = [
     (TRAIN + ["--set", "objective.epsilon=-0.5"], "objective.epsilon=-0.5: must be > 0"),
     (TRAIN + ["--set", "network.use_pc_color=maybe"], "network.use_pc_color='maybe': must be true or false"),
     (TRAIN + ["--set", "train.nope=1"], "unknown config key 'train.nope'"),
+    (TRAIN + ["--set", "objective.lambda_daa=1"], "unknown objective setting 'objective.lambda_daa'"),
+    (TRAIN + ["--set", "objective.adaptive_gamma=0.5"], "objective.adaptive_gamma was renamed objective.adaptive_p"),
     (TRAIN + ["--set", "train.epochs"], "malformed --set"),
     (TRAIN + ["--device", "gpu"], "train.device='gpu': allowed: auto, cpu, mps, cuda, cuda:N"),
     (TRAIN + ["--device", "cuda:99"], "'cuda:99'"),  # no machine has it: CUDA missing, or too few devices
@@ -187,7 +189,8 @@ def assert_refused(result: subprocess.CompletedProcess, needle: str, before: dic
     assert result.returncode == 2, out
     assert "Traceback" not in out, out
     assert needle in " ".join(out.split()), out  # rich may wrap a long line
-    assert len(result.stderr.strip().splitlines()) <= MAX_LINES, out
+    lines = result.stderr.strip().splitlines()
+    assert len(lines) <= MAX_LINES if "Usage:" in result.stderr else len(lines) == 1, out  # ours: one line
     assert after == before, f"written: {sorted(set(after) - set(before))}"
 
 

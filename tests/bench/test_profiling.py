@@ -2,25 +2,6 @@ import pytest
 import torch
 
 from omp_bench.bench import profiling
-from omp_bench.model.conv import UnfoldConv1d
-
-
-def test_unfold_conv_equals_conv1d_in_values_and_gradients():
-    torch.manual_seed(0)
-    for k, pad in ((5, 2), (3, 1), (1, 0)):
-        ref = torch.nn.Conv1d(16, 24, k, padding=pad)
-        fast = UnfoldConv1d(16, 24, k, padding=pad)
-        fast.load_state_dict(ref.state_dict())
-        x1 = torch.randn(4, 16, 7, requires_grad=True)
-        x2 = x1.detach().clone().requires_grad_(True)
-        y1, y2 = ref(x1), fast(x2)
-        torch.testing.assert_close(y1, y2, rtol=1e-5, atol=1e-5)
-        g = torch.randn_like(y1)
-        y1.backward(g)
-        y2.backward(g)
-        torch.testing.assert_close(x1.grad, x2.grad, rtol=1e-5, atol=1e-5)
-        torch.testing.assert_close(ref.weight.grad, fast.weight.grad, rtol=1e-4, atol=1e-5)
-        torch.testing.assert_close(ref.bias.grad, fast.bias.grad, rtol=1e-4, atol=1e-5)
 
 
 def test_saved_tensor_counter_sees_a_known_allocation():

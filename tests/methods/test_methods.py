@@ -272,26 +272,13 @@ def test_omp_jvp_without_directional_alignment_is_mp1():
     assert ablated.objective == resolve("mp1", "metaworld-reach", 0, "paper").objective
 
 
-# -- MP1: forward-mode JVP and the reference's double-backward JVP give the same target -------------------------
-def test_mp1_forward_and_double_backward_jvp_give_the_same_target(tiny_unet):
+# -- MP1's registered objective: MeanFlow's target with guidance (v_hat), any JVP form ---------------------------
+def test_mp1_registers_the_guided_target_in_every_jvp_form():
+    """Its JVP forms give the same target (tests/methods/test_objectives.py checks them against each other)."""
     spec = methods.get("mp1")
-    net = tiny_unet(uses_r=True, conv_impl="unfold")
-    gen = torch.Generator().manual_seed(3)
-    b = 8
-    z, v = torch.randn(b, T, A, generator=gen), torch.randn(b, T, A, generator=gen)
-    cond = torch.randn(b, 2, generator=gen)
-    t = torch.rand(b, generator=gen) * 0.8 + 0.2
-    r = t * torch.rand(b, generator=gen)
-    out = {}
     for mode in ("forward", "mp1"):
-        obj = spec.build(spec.objective_settings({"jvp_mode": mode}))
-        assert obj.settings.guidance_w == 2.0  # the registered MP1 target (v_hat), not pure MeanFlow
-        u, target, feats = obj.target(net, z, r, t, cond, v)
-        assert u.requires_grad and not target.requires_grad and feats
-        out[mode] = (u, target)
-    torch.testing.assert_close(out["forward"][1], out["mp1"][1], rtol=1e-4, atol=1e-5)
-    torch.testing.assert_close(out["forward"][0], out["mp1"][0])
-    assert (out["forward"][1] - v).norm() > 1e-2 * v.norm()  # the du/dt term is not trivially zero
+        settings = spec.build(spec.objective_settings({"jvp_mode": mode})).settings
+        assert (settings.guidance_w, settings.jvp_mode, settings.derivative) == (2.0, mode, "jvp")
 
 
 # -- a method describes itself ----------------------------------------------------------------------------------

@@ -59,23 +59,6 @@ def test_dde_precision_fp32_runs_the_difference_at_ieee_float32_under_bf16_autoc
     assert out.device.type == "meta" and out.shape == z.shape
 
 
-def test_forward_and_mp1_double_backward_jvp_give_the_same_target(tiny_unet):
-    net = tiny_unet(cond_dim=16, down_dims=(16, 32, 64))
-    torch.manual_seed(2)
-    b = 8
-    z, v, cond = torch.randn(b, 4, 4), torch.randn(b, 4, 4), torch.randn(b, 16)
-    t, r = torch.full((b,), 0.7), torch.full((b,), 0.2)
-    out = {}
-    for mode in ("forward", "mp1"):
-        torch.manual_seed(3)
-        obj = MeanFlow(MeanFlowSettings(jvp_mode=mode, guidance_w=2.0))
-        u, tgt, feats = obj.target(net, z, r, t, cond, v)
-        out[mode] = (u, tgt)
-        assert u.requires_grad and not tgt.requires_grad and len(feats) == 2
-    torch.testing.assert_close(out["forward"][1], out["mp1"][1], rtol=1e-4, atol=1e-5)
-    torch.testing.assert_close(out["forward"][0], out["mp1"][0])
-
-
 def test_directional_alignment_gradient_does_not_starve_for_slow_targets():
     """As ||v|| -> 0 the MSE gradient on a misaligned u vanishes with it; DA's does not."""
     angle = torch.tensor(1.0)
@@ -167,8 +150,10 @@ def test_a_compiled_unet_takes_the_two_pass_jvp(tiny_unet):
     assert not MeanFlow(MeanFlowSettings(jvp_mode="forward-nograd")).one_pass_jvp(tiny_unet(cond_dim=16))
 
 
-def test_every_jvp_mode_gives_the_same_target_and_u(tiny_unet):
-    """forward (one pass), forward-nograd (TiM's two passes) and mp1 (double backward): one quantity, three costs."""
+@pytest.mark.parametrize("guidance_w", [1.0, 2.0])  # MeanFlow's v, and MP1's registered v_hat target
+def test_every_jvp_mode_gives_the_same_target_and_u(tiny_unet, guidance_w):
+    """forward (one pass), forward-nograd (TiM's two passes) and mp1 (MP1's double backward): one quantity, three
+    costs. The one check of the forward against the double-backward JVP (test_methods and this file had three)."""
     from omp_bench.methods.meanflow import JVP_MODES
 
     net = tiny_unet(cond_dim=16, down_dims=(16, 32, 64), conv_impl="unfold")
@@ -176,12 +161,15 @@ def test_every_jvp_mode_gives_the_same_target_and_u(tiny_unet):
     b = 8
     z, v, cond = torch.randn(b, 4, 4), torch.randn(b, 4, 4), torch.randn(b, 16)
     t = torch.rand(b) * 0.8 + 0.1
-    r = torch.where(torch.arange(b) < 3, t, t * 0.5)
+    r = torch.where(torch.arange(b) < 3, t, t * 0.5)  # r = t too, where the du/dt term vanishes
     out = {}
     for mode in JVP_MODES:
-        u, tgt, feats = MeanFlow(MeanFlowSettings(jvp_mode=mode, guidance_w=1.0)).target(net, z, r, t, cond, v)
+        obj = MeanFlow(MeanFlowSettings(jvp_mode=mode, guidance_w=guidance_w))
+        u, tgt, feats = obj.target(net, z, r, t, cond, v)
+        assert u.requires_grad and not tgt.requires_grad and len(feats) == 2
         out[mode] = (u.detach(), tgt, [f.detach() for f in feats])
     assert set(out) == {"forward", "forward-nograd", "mp1"}
+    assert (out["forward"][1] - v)[3:].norm() > 1e-2 * v[3:].norm()  # the du/dt term is not trivially zero
     for mode in ("forward-nograd", "mp1"):
         torch.testing.assert_close(out[mode][0], out["forward"][0], rtol=1e-5, atol=1e-6)
         torch.testing.assert_close(out[mode][1], out["forward"][1], rtol=1e-4, atol=1e-5)

@@ -40,6 +40,26 @@ def test_unfold_conv_jvp_equals_torch_conv1d_jvp(k, pad):
 
 
 @pytest.mark.parametrize("k,pad", SHAPES)
+def test_unfold_conv_module_loads_a_conv1d_state_and_equals_it_in_values_and_gradients(k, pad):
+    """The module the UNet uses: nn.Conv1d's state dict (so either conv_impl reads the other's checkpoints), and
+    the same output and gradients of input, weight and bias (the tests moved here from test_profiling.py)."""
+    from omp_bench.model.conv import UnfoldConv1d
+
+    ref = torch.nn.Conv1d(6, 4, k, padding=pad).double()
+    ours = UnfoldConv1d(6, 4, k, padding=pad).double()
+    ours.load_state_dict(ref.state_dict())
+    x1 = _inputs(k)[0].requires_grad_()
+    x2 = x1.detach().clone().requires_grad_()
+    y1, y2 = ref(x1), ours(x2)
+    torch.testing.assert_close(y2, y1)
+    g = torch.randn_like(y1)
+    y1.backward(g)
+    y2.backward(g)
+    for a, b in ((x2.grad, x1.grad), (ours.weight.grad, ref.weight.grad), (ours.bias.grad, ref.bias.grad)):
+        torch.testing.assert_close(a, b)
+
+
+@pytest.mark.parametrize("k,pad", SHAPES)
 def test_unfold_conv_backward_and_double_backward_are_exact(k, pad):
     x, w, b = (t.requires_grad_() for t in _inputs(k))
     fn = lambda x_, w_, b_: UnfoldConvFunction.apply(x_, w_, b_, pad)  # noqa: E731

@@ -168,31 +168,3 @@ def test_corrupt_checkpoint_is_a_clear_error(tmp_path):
     bad.write_bytes(b"not a checkpoint")
     with pytest.raises(UserError, match="corrupt checkpoint"):
         train.load_checkpoint(bad)
-
-
-@pytest.fixture(scope="module")
-def refused(request, run_ahead, cli):
-    """Each case's command with an --out folder of its own, run ahead two at a time."""
-    return run_ahead(request, "test_bad_input_is_one_line_exit_2", "args",
-                     lambda args, folder: cli(*args, "--out", str(folder / "run")))
-
-
-@pytest.mark.parametrize("args, needle", [
-    (["train", "--method", "omp-xyz", "--task", "metaworld-reach"], "unknown method 'omp-xyz'"),
-    (["train", "--method", "omp-dde", "--task", "metaworld-nope"], "unknown task 'metaworld-nope'"),
-    (["train", "--method", "omp-dde", "--task", "metaworld-reach", "--set", "train.epochz=3"], "epochz"),
-    (["train", "--method", "omp-dde", "--task", "metaworld-reach", "--set", "train.epochs"], "malformed --set"),
-    (["train", "--method", "omp-dde", "--task", "metaworld-reach", "--set", "objective.lambda_daa=1"],
-     "lambda_daa"),
-    (["train", "--method", "omp-dde", "--task", "metaworld-reach", "--profile", "fast"], "unknown profile 'fast'"),
-    (["train", "--method", "mp1", "--task", "metaworld-reach", "--set", "objective.adaptive_gamma=0.5"],
-     "objective.adaptive_gamma was renamed objective.adaptive_p"),
-    (["train", "--method", "omp-dde", "--task", "metaworld-reach", "--dataset", "/nonexistent.zarr"],
-     "missing dataset"),
-])
-def test_bad_input_is_one_line_exit_2(refused, args, needle):
-    res = refused[tuple(args)].result()
-    assert res.returncode == 2, res.stderr
-    err = res.stderr.strip()
-    assert needle in err and "Traceback" not in err
-    assert len(err.splitlines()) == 1, err

@@ -118,11 +118,7 @@ def test_missing_optional_backend_is_a_clear_error(tmp_path, monkeypatch, name, 
         executors.make(name, folder=tmp_path)
 
 
-def test_unknown_executor_and_bad_workers_are_user_errors(tmp_path):
-    with pytest.raises(UserError, match="unknown executor 'kubernetes'; allowed: local, ray, slurm"):
-        executors.make("kubernetes")
-    with pytest.raises(UserError, match="--workers must be at least 1, not 0"):
-        executors.make("local", workers=0)
+# an unknown executor and --workers 0: refused at planning, tests/test_bad_input.py (`run --dry-run`)
 
 
 # -- the same smoke sweep through submitit and Ray ------------------------------------------------------------
