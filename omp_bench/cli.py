@@ -328,6 +328,11 @@ def profile_syncs(methods_: str = typer.Option("all", "--methods", help="Methods
         if not device.startswith("cuda"):
             raise UserError(f"--device {device!r}: allowed: meta (a stand-in for CUDA), cuda, cuda:N (nothing waits "
                             f"for a CPU)")
+        import torch
+
+        if not torch.cuda.is_available():
+            raise UserError(f"--device {device!r}: CUDA is not available here (torch {torch.__version__}); "
+                            f"use --device meta, the stand-in for CUDA")
         device = preflight.device(device, "--device")
     from omp_bench.bench import host_syncs, profiling  # torch: after the checks
 

@@ -110,6 +110,7 @@ CASES = [
     (["bench", "train-step", "--method", "nope"], "unknown method 'nope'"),
     (["bench", "derivatives", "--rounds", "0"], "--rounds must be >= 1, got 0"),
     (["bench", "syncs", "--device", "cpu"], "--device 'cpu': allowed: meta (a stand-in for CUDA), cuda, cuda:N"),
+    (["bench", "syncs", "--device", "cuda:99"], "'cuda:99'"),  # no machine has it: CUDA missing, or too few
     (["profile-latency", "--device", "gpu"], "unknown device 'gpu'"),
     (["profile-memory", "--out", "afile/memory.json"], "afile is a file"),
     # experts
