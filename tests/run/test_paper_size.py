@@ -69,13 +69,15 @@ def test_float16_kept_weights_move_the_paper_networks_actions_little(smoke_datas
     torch.manual_seed(0)
     policy = build_policy(cfg, ds.action_dim, ds.state_dim, "cpu").eval()
     policy.fit_normalizers(ds.action, ds.state, ds.point_cloud)
-    batch = ds.epoch(8, torch.Generator().manual_seed(0))
+    batch = ds.epoch(8, torch.Generator().manual_seed(0), drop_last=False)
     obs = next(iter(batch))["obs"]
     noise = torch.randn(8, h.horizon, ds.action_dim, generator=torch.Generator().manual_seed(1))
     full = policy.predict_action(obs, noise=noise)["action_pred"]
     policy.load_state_dict(keep.kept_state(policy, "float16"))
     rounded = policy.predict_action(obs, noise=noise)["action_pred"]
-    span = ds.action.reshape(-1, ds.action_dim).amax(0) - ds.action.reshape(-1, ds.action_dim).amin(0)
-    moved = ((rounded - full).abs() / span.clamp_min(1e-6)).amax().item()
-    print(f"\nfloat16 weights: the largest action change is {moved:.2e} of the demos' range of that dimension")
+    normalise = policy.norm["action"].normalize  # the demos' range of each dimension -> [-1, 1]
+    moved = (normalise(rounded) - normalise(full)).abs().amax().item() / 2
+    size = normalise(full).abs().amax().item()
+    print(f"\nfloat16 weights: the largest action change is {moved:.2e} of the demos' range (the float32 "
+          f"actions reach {size:.2f} in [-1, 1] units)")
     assert moved < 1e-2

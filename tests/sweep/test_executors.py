@@ -201,3 +201,14 @@ def test_more_than_one_gpu_per_run_is_refused_on_every_executor():
         with pytest.raises(UserError, match=r"^--gpus 2: a run trains on one GPU; allowed: 0 or 1"):
             executors.check(name, gpus=2)
     executors.check("local", gpus=1)
+
+
+def test_slurm_mem_from_the_budget_reaches_submitit_and_is_refused_elsewhere(tmp_path):
+    """--mem (default: core.budget's estimate of a resume's host memory, which the CLI passes) becomes submitit's
+    mem_gb, i.e. sbatch's --mem; on another executor it is a one-line error."""
+    pytest.importorskip("submitit")
+    exe = executors.make("slurm", folder=tmp_path, cluster="local", gpus=0, mem_gb=7)
+    assert exe.executor._executor.parameters["mem_gb"] == 7  # sbatch --mem=7GB on Slurm
+    for name, bad in (("local", 4), ("slurm", 0)):
+        with pytest.raises(UserError, match="--mem"):
+            executors.check(name, mem_gb=bad)
