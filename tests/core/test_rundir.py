@@ -59,11 +59,14 @@ def test_a_folder_written_before_drop_last_reads_back_as_what_it_was(tmp_path):
     old = resolve("omp-dde", "metaworld-reach", 0, "paper").to_dict()
     del old["train"]["drop_last"]
     del old["objective"]["dde_precision"]  # older than that setting too
+    del old["train"]["kept_precision"], old["train"]["keep_resume_state"]  # and than what a run keeps
     run_dir = tmp_path / "old"
     run_dir.mkdir()
     rundir.config_file(run_dir).write_text(yaml.safe_dump({"config_hash": "ecf33a93b5f47f48", "config": old}))
     cfg = rundir.read_config(run_dir)
     assert cfg.train.drop_last is True
+    # it kept float32 policies and its whole latest.pt, and goes on so when resumed (run/keep.py)
+    assert cfg.train.kept_precision == "float32" and cfg.train.keep_resume_state is True
     assert cfg.config_hash() == rundir.config_hash_of(run_dir) == "ecf33a93b5f47f48"  # paper's pinned hash before
     rundir.claim(run_dir, cfg.config_hash(), cfg.to_dict())  # what the worker does before it resumes: no conflict
     assert "drop_last" not in rundir.config_file(run_dir).read_text()  # the stored file is not rewritten

@@ -129,3 +129,29 @@ def test_a_kill_between_any_two_writes_of_the_end_leaves_a_run_that_finishes(bef
         killed
     finish_without_training(cfg, run_dir)
     assert_finished(cfg, run_dir, logs)
+
+
+def test_a_folder_from_before_these_settings_ends_as_it_did(before_the_end, smoke_dataset):
+    """A config.yaml without train.kept_precision and train.keep_resume_state (written before them) reads back as
+    float32 and the whole latest.pt kept: its end keeps the training state and a float32 export, and the last
+    checkpoint re-evaluated is latest.pt's EMA shadow, the export's weights."""
+    import yaml
+
+    from omp_bench.model.policy import load_policy
+    from omp_bench.run import reeval
+
+    run_dir = before_the_end
+    stored = yaml.safe_load(rundir.config_file(run_dir).read_text())
+    for key in ("kept_precision", "keep_resume_state"):
+        del stored["config"]["train"][key]
+    rundir.config_file(run_dir).write_text(yaml.safe_dump(stored, sort_keys=False))
+    cfg = rundir.read_config(run_dir)
+    assert (cfg.train.kept_precision, cfg.train.keep_resume_state) == ("float32", True)
+    assert cfg.config_hash() == stored["config_hash"]  # neither is in the hash: the folder keeps its identity
+    assert train.train_run(cfg, run_dir, show_progress=False)["state"] == "done"
+    assert not keep.is_finished(run_dir) and "optimizer" in train.load_checkpoint(rundir.checkpoint_file(run_dir,
+                                                                                                          "last"))
+    export = load_policy(rundir.export_dir(run_dir)).state_dict()
+    _, policy, info = reeval.load_checkpoint_policy(run_dir, "last", "cpu")
+    assert info["checkpoint_precision"] == "float32"
+    assert all(torch.equal(policy.state_dict()[k], v) for k, v in export.items())
