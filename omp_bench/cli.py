@@ -632,7 +632,11 @@ def report(experiment: str = typer.Option(..., help="The experiment folder under
            reps: int = typer.Option(2000, help="Bootstrap resamples of the statistics."),
            stats_seed: int = typer.Option(0, "--stats-seed", help="Seed of the bootstrap."),
            watch: float = typer.Option(0.0, "--watch", help="Rebuild whenever the experiment's files change, "
-                                       "checking every this many seconds, until Ctrl-C (0: build once).")):
+                                       "checking every this many seconds, until Ctrl-C (0: build once)."),
+           stats_every: Optional[float] = typer.Option(None, "--stats-every", help="Recompute the statistics "
+                                                       "(minutes of bootstrap for 100 runs) at most every this "
+                                                       "many seconds (default: 0, on any score change; with "
+                                                       "--watch 600); between, the page says they are older.")):
     """A static results site of one experiment (no server, no network): the paper table, per-task table,
     statistics, learning and loss curves, and a page per run with its config, evaluations and videos."""
     import shlex
@@ -643,8 +647,11 @@ def report(experiment: str = typer.Option(..., help="The experiment folder under
         raise UserError(f"--reps must be at least 100 for a 95% interval, got {reps}")
     if watch < 0:
         raise UserError(f"--watch must be 0 (build once) or a positive number of seconds, got {watch:g}")
+    if stats_every is not None and stats_every < 0:
+        raise UserError(f"--stats-every must be 0 or a positive number of seconds, got {stats_every:g}")
     command = shlex.join(["omp-bench", *sys.argv[1:]])
-    kw = dict(score=score, reps=reps, seed=stats_seed, command=command)
+    every = stats_every if stats_every is not None else (600.0 if watch else 0.0)
+    kw = dict(score=score, reps=reps, seed=stats_seed, command=command, stats_every=every)
     if watch:
         site.watch(results, experiment, out, watch, report=lambda m: console.print(m, highlight=False), **kw)
     with console.status(f"writing the site of {experiment} ..."):

@@ -1,9 +1,10 @@
 """What the results site costs on a sweep-sized experiment: `omp-bench report` of a synthetic folder of N runs
-(default 100: 5 methods x 10 tasks x 2 seeds), in a fresh interpreter as a user types it, three ways: cold (an
+(default 100: 5 methods x 10 tasks x 2 seeds), in a fresh interpreter as a user types it, four ways: cold (an
 empty --out: every page, asset, video and statistics figure written), warm (nothing changed: the statistics are
-read back from figures/stats-key.json), and after one new evaluation (a score changed: the statistics and their
-figures are recomputed), each timed over rounds. Wall and CPU time of the child process (its CPU from the kernel's
-accounting of children, so other processes' load does not count).
+read back from site/.cache/stats.json), after one new evaluation with --stats-every 3600 (the pages rebuilt, the
+statistics kept: what a --watch rebuild costs) and after one new evaluation (a score changed: the statistics and
+their figures are recomputed), each timed over rounds. Wall and CPU time of the child process (its CPU from the
+kernel's accounting of children, so other processes' load does not count).
 
 The run folders are real in form, not in content: config.yaml resolved from the smoke profile, status.json,
 environment.json of this machine, eval.jsonl with 13 evaluations of 20 episodes, train.jsonl of 300 steps, top-5
@@ -27,6 +28,7 @@ from omp_bench.core.errors import UserError
 METHODS = ("omp-dde", "omp-jvp", "mp1", "flowpolicy", "dp3")
 EVALUATIONS, EPISODES, TRAIN_LINES, VIDEOS = 13, 20, 300, 2
 GOAL_WARM_S = 10.0  # "seconds": a re-run while the sweep goes on
+KEPT = "one new evaluation, --stats-every 3600"  # what a --watch rebuild costs between statistics
 
 
 def synthetic_experiment(experiment_dir: Path, runs: int, seed: int = 0) -> int:
@@ -81,12 +83,12 @@ def _mkdir(path: Path) -> Path:
     return path
 
 
-def report_once(results: Path, out: Path, reps: int) -> tuple[float, float]:
+def report_once(results: Path, out: Path, reps: int, *extra: str) -> tuple[float, float]:
     """(wall s, CPU s) of one `omp-bench report` in a fresh interpreter."""
     c0, t0 = child_cpu(), time.perf_counter()
     res = subprocess.run([sys.executable, "-m", "omp_bench.cli", "report", "--experiment", "bench", "--results",
-                          str(results), "--out", str(out), "--reps", str(reps)], capture_output=True, text=True,
-                         timeout=1200)
+                          str(results), "--out", str(out), "--reps", str(reps), *extra], capture_output=True,
+                         text=True, timeout=3600)
     if res.returncode != 0:
         raise UserError(f"omp-bench report failed: {(res.stderr.strip().splitlines() or ['?'])[-1]}")
     return time.perf_counter() - t0, child_cpu() - c0
@@ -105,19 +107,20 @@ def time_report(runs: int, rounds: int, reps: int) -> tuple[list[dict], int]:
     with tempfile.TemporaryDirectory() as tmp:
         results = Path(tmp) / "runs"
         made = synthetic_experiment(results / "bench", runs)
-        cases: dict[str, list[tuple[float, float]]] = {"cold": [], "warm": [], "one new evaluation": []}
+        cases: dict[str, list[tuple[float, float]]] = {"cold": [], "warm": [], KEPT: [], "one new evaluation": []}
         for i in range(rounds):
             out = Path(tmp) / f"site{i}"
             cases["cold"].append(report_once(results, out, reps))
             cases["warm"].append(report_once(results, out, reps))
             _add_evaluation(results)
+            cases[KEPT].append(report_once(results, out, reps, "--stats-every", "3600"))
             cases["one new evaluation"].append(report_once(results, out, reps))
     rows = []
     for case, times in cases.items():
         for k, clock in enumerate(("wall", "cpu")):
             med, low, high = interleaved.median_interval([t[k] for t in times])
             goal = (f"< {GOAL_WARM_S:.0f} s: {'met' if med < GOAL_WARM_S else 'NOT met'}"
-                    if case == "warm" and clock == "cpu" else "-")
+                    if case in ("warm", KEPT) and clock == "cpu" else "-")
             rows.append({"case": case, "clock": clock, "median_s": med, "low_s": low, "high_s": high,
                          "rounds": rounds, "goal": goal})
     return rows, made

@@ -65,8 +65,9 @@ class RunView:
 
 # -- building -------------------------------------------------------------------------------------------------
 def build(results: Path, experiment: str, out: Path, score: str = "top5", reps: int = stats.DEFAULT_REPS,
-          seed: int = 0, command: str = "") -> Path:
-    """Write the site of results/experiment into out; returns out/index.html."""
+          seed: int = 0, command: str = "", stats_every: float = 0.0) -> Path:
+    """Write the site of results/experiment into out; returns out/index.html. `stats_every`: keep the statistics
+    of an earlier build, marked as such, until they are this many seconds old (0: recompute on any change)."""
     from omp_bench.report.scoring import scorer
 
     scorer(score)
@@ -77,39 +78,38 @@ def build(results: Path, experiment: str, out: Path, score: str = "top5", reps: 
                         f"(omp-bench run ... --experiment {experiment})")
     out.mkdir(parents=True, exist_ok=True)
     _copy_assets(out)
-    views = [RunView(rundir.RunKey(r.method, r.variant, r.task, r.seed), r, rundir.read_status(r.path),
-                     f"runs/{'__'.join(rundir.RunKey(r.method, r.variant, r.task, r.seed).parts)}.html")
-             for r in runs]
-    for v in views:
-        v.videos = _videos(v, out)
+    views = []
+    for r in runs:
+        key = rundir.RunKey(r.method, r.variant, r.task, r.seed)
+        views.append(RunView(key, r, rundir.read_status(r.path), f"runs/{'__'.join(key.parts)}.html"))
+        views[-1].videos = _videos(views[-1], out)
     env = _jinja()
-    generated = time.strftime("%Y-%m-%d %H:%M:%S %Z")
-    common = {"experiment": experiment, "generated": generated, "command": command, "score": score}
+    common = {"experiment": experiment, "generated": time.strftime("%Y-%m-%d %H:%M:%S %Z"), "command": command,
+              "score": score}
+    index = _index_context(results, experiment, out, runs, views, score, reps, seed, stats_every)
     profiles = ProfileConfigs(out / PROFILE_CACHE)
     for v in views:
-        _write(out / v.page, env.get_template("run.html").render(**common, root="../", run=v,
-                                                                 **_run_context(v, profiles)))
+        _write(out / v.page, env.get_template("run.html").render(
+            **common, root="../", run=v, **_run_context(v, profiles, index["stats"]["colors"].get(v.label))))
     profiles.save()
-    _write(out / "index.html", env.get_template("index.html").render(
-        **common, root="", **_index_context(results, experiment, out, runs, views, score, reps, seed)))
+    _write(out / "index.html", env.get_template("index.html").render(**common, root="", **index))
     return out / "index.html"
 
 
-def _index_context(results, experiment, out, runs, views, score, reps, seed) -> dict:
+def _index_context(results, experiment, out, runs, views, score, reps, seed, stats_every) -> dict:
     rows, columns = tables.build_rows("main", runs, with_paper=True)
     caption = tables.caption_for("main", runs, score, rows, True)  # marks the cells' seed protocols: before cells
     head, body = tables.method_table_cells(rows, columns, True)
     task_head, task_rows, task_caption = tables.per_task_cells(runs, score)
     labels = sorted({v.label for v in views})
-    section = _statistics(results, experiment, out, runs, score, reps, seed)
+    section = _statistics(results, experiment, out, runs, score, reps, seed, stats_every)
     colors = section["colors"]
     states: dict[str, int] = {}
     for v in views:
         states[v.status.get("state", "queued")] = states.get(v.status.get("state", "queued"), 0) + 1
     return {"provenance": tables.provenance_line(runs), "states": states, "runs": views,
             "main_table": (head, body, caption), "task_table": (task_head, task_rows, task_caption),
-            "stats": section,
-            "methods": labels, "tasks": sorted({r.task for r in runs}),
+            "stats": section, "methods": labels, "tasks": sorted({r.task for r in runs}),
             "curves": _success_figures(runs, colors), "losses": _loss_figures(views, colors)}
 
 
@@ -129,6 +129,7 @@ def _jinja():
                              autoescape=jinja2.select_autoescape(["html"]), undefined=jinja2.StrictUndefined,
                              trim_blocks=True, lstrip_blocks=True)
     env.filters["cell"] = cell_html
+    env.filters["text"] = text_html
     env.filters["tojson_script"] = lambda obj: _markup(json.dumps(obj).replace("</", "<\\/"))
     return env
 
@@ -139,13 +140,18 @@ def _markup(text: str):
     return Markup(text)
 
 
-def cell_html(text: str):
-    """A table cell's Markdown-flavoured text (**bold**, `code`) as HTML, everything else escaped; the published
-    value of a `--paper` cell ([paper x, d]) goes on a line of its own."""
+def text_html(text: str):
+    """Markdown-flavoured text (**bold**, `code`: the tables' cells and captions) as HTML, the rest escaped."""
     s = html.escape(str(text), quote=False)
     s = re.sub(r"\*\*(.+?)\*\*", r"<strong>\1</strong>", s)
-    s = re.sub(r" ?\[paper ([^\]]*)\]", r'<span class="paper">paper \1</span>', s)  # under the measured value
     return _markup(re.sub(r"`([^`]*)`", r"<code>\1</code>", s))
+
+
+def cell_html(text: str):
+    """A table cell as HTML (text_html); the published value of a `--paper` cell ([paper x, d]) goes on a line of
+    its own, under the measured one."""
+    safe = str(text_html(text))  # a plain str: re.sub joins with its input's type, and Markup.join escapes
+    return _markup(re.sub(r" ?\[paper ([^\]]*)\]", r'<span class="paper">paper \1</span>', safe))
 
 
 def _copy_assets(out: Path) -> None:
@@ -172,32 +178,45 @@ def _copy_if_changed(src: Path, dst: Path) -> None:
 
 
 # -- statistics -----------------------------------------------------------------------------------------------
-def _statistics(results, experiment, out, runs, score, reps, seed) -> dict:
+def _statistics(results, experiment, out, runs, score, reps, seed, stats_every: float = 0.0) -> dict:
     """The --stats tables, the three rliable figures and the methods' colours (seaborn's, as in the figures),
-    recomputed only when the scores behind them changed: a re-run imports neither rliable nor seaborn."""
-    key = hashlib.sha256(json.dumps([score, reps, seed, sorted(
+    recomputed only when the scores behind them changed (a re-run imports neither rliable nor seaborn), and then
+    only when the last computation is older than `stats_every` seconds: the bootstrap of a 100-run experiment
+    takes minutes of CPU (docs/results.md), and a sweep changes some score at almost every rebuild."""
+    settings = [score, reps, seed]
+    key = hashlib.sha256(json.dumps([settings, sorted(
         (r.method, r.variant, r.task, r.seed, r.score, r.successes, r.episodes, r.seed_protocol) for r in runs),
         tables.provenance_line(runs)]).encode()).hexdigest()
     folder = out / "figures"
     cached = store.read_json_or_empty(out / FIGURE_KEY)
+    labels = sorted({stats.method_label(r.method, r.variant) for r in runs})
     if cached.get("key") == key:
         return cached["stats"]
-    colors = stats_plots.method_colors(sorted({stats.method_label(r.method, r.variant) for r in runs}))
+    if (cached.get("settings") == settings and time.time() - cached.get("time", 0) < stats_every
+            and set(labels) <= set(cached["stats"]["colors"])):
+        when = time.strftime("%H:%M:%S", time.localtime(cached["time"]))
+        return {**cached["stats"], "note": cached["stats"]["note"] + (
+            f"These statistics are from {when}, when {cached.get('scored', '?')} runs had a score; scores have "
+            f"changed since, and the statistics are recomputed at most every {stats_every:g} s (--stats-every).")}
+    colors = stats_plots.method_colors(labels)
+    record = {"key": key, "settings": settings, "time": time.time(),
+              "scored": sum(r.score is not None for r in runs)}
     if not any(r.score is not None for r in runs):
         section = {"tables": [], "figures": [], "note": f"No run has a {score!r} score yet.", "colors": colors}
-        store.atomic_write_json(_mkdir(out / FIGURE_KEY), {"key": key, "stats": section})
+        store.atomic_write_json(_mkdir(out / FIGURE_KEY), {**record, "stats": section})
         return section
     aggs, imps = stats.aggregates(runs, reps, seed), stats.improvements(runs, reps, seed)
     section = {"tables": stats.stats_tables(aggs, imps, score, reps, seed, tables.provenance_line(runs)),
                "figures": [], "note": "", "colors": colors}
+    given = {"intervals": {"aggs": aggs}, "profiles": {}, "improvement": {"imps": imps}}  # no second bootstrap
     for kind, draw in stats_plots.KINDS.items():
         try:
-            paths = draw(results, folder, experiment, score, reps, seed)
+            paths = draw(results, folder, experiment, score, reps, seed, runs=runs, **given[kind])
         except UserError as exc:  # e.g. the probability of improvement with one method
             section["note"] += f"{kind}: {exc}. "
             continue
         section["figures"] += [f"figures/{p.name}" for p in paths if p.suffix == ".png"]
-    store.atomic_write_json(_mkdir(out / FIGURE_KEY), {"key": key, "stats": section})
+    store.atomic_write_json(_mkdir(out / FIGURE_KEY), {**record, "stats": section})
     return section
 
 
@@ -208,7 +227,8 @@ def _rgba(hex_color: str, alpha: float) -> str:
 
 
 def _layout(title: str, x: str, y: str, y_range=None) -> dict:
-    return {"title": {"text": title, "font": {"size": 13}}, "xaxis": {"title": {"text": x}},
+    return {"title": {"text": title, "font": {"size": 13}, "x": 0.01, "xanchor": "left"},  # clear of the modebar
+            "xaxis": {"title": {"text": x}},
             "yaxis": {"title": {"text": y}, **({"range": y_range} if y_range else {})},
             "margin": {"l": 50, "r": 10, "t": 40, "b": 40}, "height": 300, "hovermode": "x unified",
             "legend": {"orientation": "h", "y": -0.25, "font": {"size": 10}}}
@@ -244,17 +264,40 @@ def _loss_figures(views: list[RunView], colors: dict[str, str]) -> list[dict]:
     """Per task: every run's training loss (train.jsonl) against step, thinned to LOSS_POINTS points."""
     by_task: dict[str, list] = {}
     for v in views:
-        log = [r for r in store.read_jsonl(rundir.train_log(v.score.path)) if "loss" in r and "step" in r]
-        if not log:
-            continue
-        log = log[::max(1, len(log) // LOSS_POINTS)]
-        by_task.setdefault(v.key.task, []).append({
-            "x": [r["step"] for r in log], "y": [round(float(r["loss"]), 5) for r in log], "mode": "lines",
-            "name": f"{v.label} seed {v.key.seed}", "line": {"color": colors.get(v.label), "width": 1.5},
-            "hovertemplate": "step %{x}: %{y:.4g}"})
-    return [{"id": f"loss-{task}", "data": data, "layout": {**_layout(task, "step", "training loss"),
-                                                             "hovermode": "closest"}}
-            for task, data in sorted(by_task.items())]
+        trace = _loss_trace(v, colors.get(v.label))
+        if trace:
+            by_task.setdefault(v.key.task, []).append(trace)
+    return [_loss_figure(f"loss-{task}", task, data) for task, data in sorted(by_task.items())]
+
+
+def _loss_figure(ident: str, title: str, data: list) -> dict:
+    return {"id": ident, "data": data, "layout": {**_layout(title, "step", "training loss"), "hovermode": "closest"}}
+
+
+def _loss_trace(view: RunView, color: str | None) -> dict | None:
+    """A run's training loss (train.jsonl) against step, thinned to LOSS_POINTS points; None before its first."""
+    log = [r for r in store.read_jsonl(rundir.train_log(view.score.path)) if "loss" in r and "step" in r]
+    if not log:
+        return None
+    log = log[::max(1, len(log) // LOSS_POINTS)]
+    return {"x": [r["step"] for r in log], "y": [round(float(r["loss"]), 5) for r in log], "mode": "lines",
+            "name": f"{view.label} seed {view.key.seed}", "line": {"color": color, "width": 1.5},
+            "hovertemplate": "step %{x}: %{y:.4g}"}
+
+
+def _run_figures(view: RunView, evaluations: list[dict], color: str | None) -> list[dict]:
+    """One run's success at each evaluation and its training loss."""
+    out = []
+    if evaluations:
+        out.append({"id": "run-success", "data": [{
+            "x": [e["epoch"] for e in evaluations], "y": [round(100 * e["success_rate"], 2) for e in evaluations],
+            "mode": "lines+markers", "name": "success", "line": {"color": color},
+            "hovertemplate": "epoch %{x}: %{y:.1f}%"}],
+            "layout": _layout("success at each evaluation", "epoch", "success (%)", [-5, 105])})
+    loss = _loss_trace(view, color)
+    if loss:
+        out.append(_loss_figure("run-loss", "training loss", [loss]))
+    return out
 
 
 # -- one run --------------------------------------------------------------------------------------------------
@@ -309,7 +352,7 @@ def _reeval_outcome(run_dir: Path, m: re.Match) -> bool | None:
     return None
 
 
-def _run_context(view: RunView, profiles: ProfileConfigs) -> dict:
+def _run_context(view: RunView, profiles: ProfileConfigs, color: str | None) -> dict:
     import yaml
 
     from omp_bench.core.precision import describe
@@ -317,6 +360,7 @@ def _run_context(view: RunView, profiles: ProfileConfigs) -> dict:
 
     run_dir = view.score.path
     cfg = rundir.read_config_dict(run_dir)
+    evaluations = rundir.evaluations(run_dir)
     environment = store.read_json_or_empty(rundir.environment_file(run_dir))
     reeval = store.read_json_or_empty(rundir.reeval_file(run_dir, "top5"))
     fresh = {int(c["checkpoint_epoch"]): c["success_rate"] for c in reeval.get("checkpoints", [])}
@@ -326,7 +370,8 @@ def _run_context(view: RunView, profiles: ProfileConfigs) -> dict:
     return {"config_yaml": yaml.safe_dump(cfg, sort_keys=False), "config_diff": config_difference(cfg, profiles),
             "profile": cfg.get("profile", "?"),
             "environment": environment, "precision": describe(environment.get("precision")),
-            "evaluations": rundir.evaluations(run_dir), "top": top, "reeval": reeval,
+            "evaluations": evaluations, "figures": _run_figures(view, evaluations, color), "top": top,
+            "reeval": reeval,
             "run_path": str(run_dir), "provenance": tables.provenance_line([view.score]),
             "error": rundir.error_log(run_dir).read_text()[-4000:] if rundir.error_log(run_dir).exists() else ""}
 

@@ -38,13 +38,14 @@ def _coverage(blocks: dict[str, stats.Block]) -> str:
 
 
 def intervals(results: Path, out: Path, experiment: str | None = None, score: str = "top5",
-              reps: int = stats.DEFAULT_REPS, seed: int = 0) -> list[Path]:
-    """IQM, mean, median and optimality gap over all tasks, one row per method, with 95% bootstrap intervals."""
+              reps: int = stats.DEFAULT_REPS, seed: int = 0, runs=None, aggs=None) -> list[Path]:
+    """IQM, mean, median and optimality gap over all tasks, one row per method, with 95% bootstrap intervals.
+    `runs`, `aggs`: the runs and their stats.aggregates when the caller has them already (the results site)."""
     pyplot()
     from rliable import plot_utils
 
-    runs = _scored_runs(results, experiment, score)
-    aggs = [a for a in stats.aggregates(runs, reps, seed) if a.group == stats.SUITE]
+    runs = runs if runs is not None else _scored_runs(results, experiment, score)
+    aggs = [a for a in (aggs if aggs is not None else stats.aggregates(runs, reps, seed)) if a.group == stats.SUITE]
     point = {a.method: np.array([100 * a.point[m] for m in stats.METRICS]) for a in aggs}
     interval = {a.method: np.array([[100 * a.low[m] for m in stats.METRICS],
                                     [100 * a.high[m] for m in stats.METRICS]]) for a in aggs}
@@ -65,13 +66,13 @@ def intervals(results: Path, out: Path, experiment: str | None = None, score: st
 
 
 def profiles(results: Path, out: Path, experiment: str | None = None, score: str = "top5",
-             reps: int = stats.DEFAULT_REPS, seed: int = 0) -> list[Path]:
+             reps: int = stats.DEFAULT_REPS, seed: int = 0, runs=None) -> list[Path]:
     """Fraction of runs whose score exceeds tau, for tau from 0 to 100%, with 95% bands (score distributions)."""
     plt = pyplot()
     from rliable import plot_utils
 
     taus = np.linspace(0.0, 1.0, 101)
-    runs = _scored_runs(results, experiment, score)
+    runs = runs if runs is not None else _scored_runs(results, experiment, score)
     prof, bands, blocks = stats.performance_profiles(runs, taus, reps, seed)
     fig, ax = plt.subplots(figsize=(5.5, 3.6))
     plot_utils.plot_performance_profiles(prof, taus * 100, performance_profile_cis=bands, ax=ax,
@@ -85,14 +86,16 @@ def profiles(results: Path, out: Path, experiment: str | None = None, score: str
 
 
 def improvement(results: Path, out: Path, experiment: str | None = None, score: str = "top5",
-                reps: int = stats.DEFAULT_REPS, seed: int = 0) -> list[Path]:
-    """P(X > Y) with its 95% interval for each pair, X the later method in the paper's row order."""
+                reps: int = stats.DEFAULT_REPS, seed: int = 0, runs=None, imps=None) -> list[Path]:
+    """P(X > Y) with its 95% interval for each pair, X the later method in the paper's row order. `runs`, `imps`:
+    the runs and their stats.improvements when the caller has them already (the results site)."""
     plt = pyplot()
     from rliable import plot_utils
 
-    runs = _scored_runs(results, experiment, score)
+    runs = runs if runs is not None else _scored_runs(results, experiment, score)
     order = list(stats.by_method(runs))
-    imps = [i for i in stats.improvements(runs, reps, seed) if order.index(i.x) > order.index(i.y)]
+    imps = [i for i in (imps if imps is not None else stats.improvements(runs, reps, seed))
+            if order.index(i.x) > order.index(i.y)]
     if not imps:
         raise UserError("the probability of improvement needs two methods with runs on a common task")
     imps.sort(key=lambda i: (-order.index(i.x), order.index(i.y)))

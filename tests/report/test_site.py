@@ -59,7 +59,9 @@ def test_the_site_is_self_contained_and_says_how_its_numbers_were_obtained(built
     runs = tables.collect(experiment, "exp")
     assert tables.provenance_line(runs).split(" Stack:")[0] in index  # the tables' own provenance sentences
     assert "omp-bench report --experiment exp" in index  # the command that made the page
-    assert "paper 89" in index and "per-task" in index and "IQM" in index
+    # the published value on its own line under the measured one (HTML, not escaped text), the statistics
+    assert re.search(r'<td>\d+\.\d \(n=1\)<span class="paper">paper 89±1\.3</span></td>', index), index
+    assert "&lt;" not in index and "IQM" in index
     assert {"intervals.png", "profiles.png", "improvement.png"} <= {p.name for p in (built / "figures").iterdir()}
     run_page = (built / "runs" / f"omp-dde__{TASK}__seed0.html").read_text()
     # the settings the run changed from its profile, each with the profile's own value
@@ -84,8 +86,10 @@ def test_a_rerun_recomputes_no_statistics_until_a_score_changes(built, experimen
     store.rewrite_jsonl(rundir.eval_log(run), evals + [{**evals[-1], "epoch": 3, "success_rate": 1.0,
                                                         "successes": 2.0, "per_episode": [1.0, 1.0]}])
     try:
+        site.build(experiment, "exp", out, reps=200, stats_every=3600)  # --watch: kept, and said to be older
+        assert figure.stat().st_mtime_ns == before and "scores have changed since" in (out / "index.html").read_text()
         site.build(experiment, "exp", out, reps=200)
-        assert figure.stat().st_mtime_ns != before
+        assert figure.stat().st_mtime_ns != before and "scores have changed" not in (out / "index.html").read_text()
         assert "MP1" in json.loads((out / site.FIGURE_KEY).read_text())["stats"]["tables"][0][1][0][0]
     finally:
         store.rewrite_jsonl(rundir.eval_log(run), evals)
