@@ -12,6 +12,9 @@ starts from another row's cache or still-alive optimiser), each printed with its
                                the meta device stands in for CUDA); goal: at most 1
 - egl-device                   the EGL device MuJoCo renders on (envs.egl_device), and a rendered frame; goal: on
                                CUDA, the EGL device that is the run's GPU
+- dde-precision                OMP-DDE's du/dt against a float64 reference under the step's fp32, TF32 and bf16
+                               (the GPU's own; emulated TF32 on a CPU), both objective.dde_precision values; goal:
+                               fp32's error at eps 5e-3 below 1e-2
 - disk                         latest.pt as a run writes it against core/budget.py's estimate (what run --dry-run
                                prints), and a paper-size run's end state; goal: within 5%, at most 3 GB
 - latency, dudt-speed          the latency profiler against its floor and the du/dt step comparison (issue 16)
@@ -182,6 +185,30 @@ def host_syncs_row(o: Options) -> tuple:
     return max(r.per_step for r in counts.values()) <= 1, value, how, ""
 
 
+DDE_EPSILONS = (5e-3, 1e-3, 1e-4)
+SMALL_UNET = (32, 64, 128)  # off the paper profile: the paper UNet's architecture at the smoke profile's widths
+
+
+def dde_precision_row(o: Options) -> tuple:
+    from omp_bench.bench import dde_precision
+
+    widths = dde_precision.PAPER_UNET["down_dims"] if o.profile == "paper" else SMALL_UNET
+    c = dde_precision.case(widths, batch=8, device=o.device)
+    rows = dde_precision.table(c, DDE_EPSILONS)
+    at = DDE_EPSILONS[0]
+    fp32 = {r["step"]: r[at].dudt for r in rows if r["dde_precision"] == "fp32"}
+    inherit = {r["step"]: r[at].dudt for r in rows if r["dde_precision"] == "inherit"}
+    value = (f"du/dt relative error at eps {at:g}, dde_precision fp32: "
+             + ", ".join(f"{k} {v:.2g}" for k, v in fp32.items()) + "; inherit: "
+             + ", ".join(f"{k} {v:.2g}" for k, v in inherit.items()))
+    tf32 = "the GPU's own TF32 and bf16" if o.device.startswith("cuda") else \
+        "TF32 emulated (operands rounded to 10 mantissa bits), real CPU bf16 autocast"
+    how = (f"bench dde-precision (bench/dde_precision.py): OMP-DDE's du/dt against forward-mode AD of a float64 copy "
+           f"of the UNet {tuple(widths)} (cuDNN form, random weights, batch 8 moving samples), step precision "
+           f"fp32 / tf32 (train.tf32 null) / bf16 (train.amp) x objective.dde_precision; {tf32}")
+    return all(v < 1e-2 for v in fp32.values()), value, how, dde_precision.markdown(rows, DDE_EPSILONS)
+
+
 def disk_row(o: Options) -> tuple:
     import tempfile
 
@@ -278,6 +305,8 @@ ROWS: dict[str, tuple[str, object]] = {
     "resume": ("no crash; every tensor of the next step on the run's device; Adam continues at step 3", resume_row),
     "host-syncs": ("at most 1 host synchronisation per training step (issue 20)", host_syncs_row),
     "egl-device": ("a frame rendered; on CUDA, on the EGL device that is the run's GPU", egl_device_row),
+    "dde-precision": ("with objective.dde_precision fp32, du/dt error at eps 5e-3 below 1e-2 under fp32, TF32 and "
+                      "bf16 steps (issue 20)", dde_precision_row),
     "disk": ("latest.pt as core/budget.py estimates it (within 5%); a finished paper-size run at most 3 GB",
              disk_row),
     "latency": ("measured (no goal)", latency_row),
@@ -294,6 +323,9 @@ def _option_args(o: Options) -> list[str]:
 
 
 def run_row_here(name: str, o: Options) -> Row:
+    import torch
+
+    torch.set_num_threads(1)  # as a run's process trains (train.threads 1), and what the timings are read as
     goal, fn = ROWS[name]
     t0 = time.perf_counter()
     met, value, how, details = fn(o)
