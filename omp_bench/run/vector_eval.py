@@ -9,6 +9,8 @@ seeded with its seed, exactly as one worker does, and its success is the task's 
 from __future__ import annotations
 
 import functools
+import multiprocessing
+import signal
 import sys
 
 import numpy as np
@@ -26,7 +28,12 @@ def env_settings(cfg) -> dict:
 
 
 def _worker_env(task: str, settings: dict):
-    """Runs in a worker process, which builds its own renderer and never runs torch."""
+    """Runs in a worker process, which builds its own renderer and never runs torch. A worker ignores SIGINT: a
+    terminal's Ctrl-C reaches the whole process group, and the main process alone stops the run (run.stopping)
+    and closes the workers, rather than each printing its KeyboardInterrupt's traceback. (AsyncVectorEnv calls
+    this once in the main process too, for the spaces: there SIGINT stays as it is.)"""
+    if multiprocessing.parent_process() is not None:
+        signal.signal(signal.SIGINT, signal.SIG_IGN)
     if "torch" in sys.modules:
         sys.modules["torch"].set_num_threads(1)
     from omp_bench.envs import gymnasium_env

@@ -1,10 +1,12 @@
 """SIGTERM and SIGINT stop a direct `omp-bench train` as they stop a sweep's worker (run.stopping): `stopped` in
 status.json, exit code 130, no traceback, and the same command resumes to the end with every evaluation once."""
 import os
+import re
 import signal
 import subprocess
 import sys
 import time
+from pathlib import Path
 
 import pytest
 
@@ -105,3 +107,22 @@ def test_an_error_raised_while_a_stop_unwinds_the_run_is_recorded_as_stopped(sto
                 raise ImportError("partially initialised module")
     assert rundir.read_status(tmp_path)["state"] == "stopped"
     assert rundir.read_status(tmp_path)["error"] == "stopped by SIGINT"
+
+
+@pytest.mark.slow
+def test_evaluation_workers_leave_ctrl_c_to_the_main_process():
+    """A terminal's Ctrl-C reaches every process of its group: eval.workers' processes ignore SIGINT (the main
+    process stops the run and closes them; each printed a KeyboardInterrupt traceback before), and the one
+    environment AsyncVectorEnv builds in the main process, for its spaces, leaves the main process's handler."""
+    from omp_bench.core.config import resolve
+    from omp_bench.run import vector_eval
+
+    before = signal.getsignal(signal.SIGINT)
+    envs = vector_eval.make_vector_env(resolve("omp-dde", "metaworld-reach", 0, "smoke"), 1)
+    try:
+        assert signal.getsignal(signal.SIGINT) is before
+        status = Path(f"/proc/{envs.processes[0].pid}/status").read_text()
+        ignored = int(re.search(r"SigIgn:\s*([0-9a-f]+)", status).group(1), 16)
+        assert ignored & (1 << (signal.SIGINT - 1)), status
+    finally:
+        envs.close()
