@@ -31,7 +31,7 @@ CASES = [
     (TRAIN + ["--set", "objective.epsilon=-0.5"], "objective.epsilon=-0.5: must be > 0"),
     (TRAIN + ["--set", "network.use_pc_color=maybe"], "network.use_pc_color='maybe': must be true or false"),
     (TRAIN + ["--set", "train.nope=1"], "unknown config key 'train.nope'"),
-    (TRAIN + ["--set", "objective.lambda_daa=1"], "unknown objective setting 'objective.lambda_daa'"),
+    (TRAIN + ["--set", "objective.lambda_daa=1"], "unknown OMP objective setting 'objective.lambda_daa'; allowed: "),
     (TRAIN + ["--set", "objective.adaptive_gamma=0.5"], "objective.adaptive_gamma was renamed objective.adaptive_p"),
     (TRAIN + ["--set", "train.epochs"], "malformed --set"),
     (TRAIN + ["--device", "gpu"], "train.device='gpu': allowed: auto, cpu, mps, cuda, cuda:N"),

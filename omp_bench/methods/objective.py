@@ -46,7 +46,7 @@ class Objective(abc.ABC):
                 raise UserError(f"objective.{key} was renamed objective.{cls.renamed[key]}; "
                                 f"use objective.{cls.renamed[key]}={overrides[key]}")
             if key not in names:
-                raise unknown(f"objective setting 'objective.{key}' for {cls.__name__}", key, names)
+                raise unknown(f"{cls.__name__} objective setting", f"objective.{key}", names)
         return build(cls.Settings, overrides or {}, prefix="objective.")
 
     @property
