@@ -44,6 +44,8 @@ CASES = [
                                            "No Zarr data type found that matches"),
     (TRAIN + ["--dataset", "robot.zarr"], "dataset robot.zarr has 7-D data/action, but task metaworld-reach takes "
                                           "4-D actions"),
+    (TRAIN + ["--dataset", "xyz.zarr", "--set", "network.use_pc_color=true"],
+     "dataset xyz.zarr has xyz clouds (3 channels), but network.use_pc_color=true needs xyz+rgb (6)"),
     (["train", "--method", "nope", "--task", "metaworld-reach"], "unknown method 'nope'"),
     (["train", "--method", "mp1", "--task", "metaworld-nope"], "unknown task 'metaworld-nope'"),
     (["train", "--method", "mp1", "--task", "metaworld-reach", "--profile", "nope"], "unknown profile 'nope'"),
@@ -162,6 +164,7 @@ def make_workdir(tmp_path: Path) -> Path:
     fine = {k: np.nan_to_num(v).astype(np.float32) for k, v in arrays.items()}
     write_dataset(tmp_path / "robot.zarr", {**fine, "action": np.zeros((30, 7), np.float32)}, np.array([30]))
     write_pickled_actions(tmp_path / "pickle.zarr", fine)
+    write_dataset(tmp_path / "xyz.zarr", {**fine, "point_cloud": fine["point_cloud"][..., :3]}, np.array([30]))
     return tmp_path
 
 

@@ -57,6 +57,11 @@ class NetworkConfig:
     state_mlp_dims: Annotated[list[Count], Field(min_length=1)] = field(default_factory=lambda: [64, 64])
     use_pc_color: Flag = False
 
+    @property
+    def pc_channels(self) -> int:
+        """The point-cloud channels the encoder reads: xyz, or xyz+rgb with use_pc_color."""
+        return 6 if self.use_pc_color else 3
+
     @model_validator(mode="after")
     def _unet_builds(self):
         if self.kernel_size % 2 == 0:  # 'same' padding of k // 2 keeps the chunk length only for odd kernels

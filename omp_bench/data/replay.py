@@ -62,7 +62,8 @@ class SequenceDataset:
     """All training windows of a dataset, sampled in shuffled batches from a seeded torch.Generator."""
 
     def __init__(self, path: Path, horizon: int, n_obs_steps: int, n_action_steps: int, points: int | None = None,
-                 holdout_validation: bool = False):
+                 holdout_validation: bool = False, channels: int = 3):
+        """`channels`: the point-cloud channels kept (xyz, or 6: xyz+rgb for network.use_pc_color)."""
         arrays, ends = read_dataset(path)
         if holdout_validation:
             keep = holdout_mask(len(ends))
@@ -76,7 +77,7 @@ class SequenceDataset:
                 raise UserError(f"train.train_points={points} must be <= the {pc.shape[1]} points per cloud of "
                                 f"dataset {path}")
             pc = pc[:, :points]  # the stored clouds are in FPS order: a prefix is an FPS subsample
-        self.point_cloud = torch.from_numpy(np.ascontiguousarray(pc[..., :3]))
+        self.point_cloud = torch.from_numpy(np.ascontiguousarray(pc[..., :channels]))
         self.state = torch.from_numpy(arrays["state"].astype(np.float32))
         self.action = torch.from_numpy(arrays["action"].astype(np.float32))
         self.episode_ends = ends

@@ -34,7 +34,7 @@ class Policy(nn.Module):
                                       net_cfg.blocks_per_stage, net_cfg.mid_blocks,
                                       use_r_embedding=objective.uses_r,
                                       conv_impl=resolve_conv_impl(net_cfg.conv_impl, device))
-        pc_dim = 6 if net_cfg.use_pc_color else 3
+        pc_dim = net_cfg.pc_channels
         self.norm = nn.ModuleDict({"action": LimitsNormalizer(action_dim), "agent_pos": LimitsNormalizer(state_dim),
                                    "point_cloud": LimitsNormalizer(pc_dim)})
         self.pc_dim = pc_dim

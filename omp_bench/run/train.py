@@ -158,7 +158,8 @@ def _train(cfg: RunConfig, run_dir: Path, device: str, show_progress: bool, on_e
 
     data_path = dataset_for_run(cfg)
     ds = SequenceDataset(data_path, cfg.horizon.horizon, cfg.horizon.n_obs_steps, cfg.horizon.n_action_steps,
-                         points=cfg.train.train_points, holdout_validation=cfg.data.holdout_validation)
+                         points=cfg.train.train_points, holdout_validation=cfg.data.holdout_validation,
+                         channels=cfg.network.pc_channels)
     gen = seed_everything(cfg.seed)
     policy = build_policy(cfg, ds.action_dim, ds.state_dim, device)
     policy.fit_normalizers(ds.action, ds.state, ds.point_cloud)

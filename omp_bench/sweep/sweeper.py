@@ -183,9 +183,10 @@ def check_inputs(runs: list[PlannedRun], local: bool) -> None:
     """At planning: every dataset the runs are given (data.dataset) is valid, and, when they run here (`local`),
     the device each asks for exists on this machine (a CUDA device where there is none is refused). Torch is
     imported only when a run asks for a device other than cpu or auto."""
-    for path, points, task in sorted({(r.template.data.dataset, r.template.train.train_points, r.task)
-                                      for r in runs if r.template.data.dataset}, key=str):
-        preflight.dataset(Path(path).expanduser(), points, task)
+    for path, points, task, channels in sorted({(r.template.data.dataset, r.template.train.train_points, r.task,
+                                                 r.template.network.pc_channels)
+                                                for r in runs if r.template.data.dataset}, key=str):
+        preflight.dataset(Path(path).expanduser(), points, task, channels)
     for device in sorted({r.template.train.device for r in runs} - {"cpu", "auto"}) if local else []:
         preflight.device(device, "train.device")
 

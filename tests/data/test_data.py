@@ -162,3 +162,22 @@ def test_train_points_beyond_a_given_datasets_clouds_are_refused_before_a_run_fo
     with pytest.raises(UserError, match="train.train_points=128 must be <= the 16 points per cloud"):
         preflight.run_inputs(cfg, tmp_path / "run")
     assert not (tmp_path / "run").exists()
+
+
+def test_use_pc_color_trains_on_the_clouds_colours(smoke_dataset):
+    """network.use_pc_color: the encoder reads xyz+rgb, so the training buffer keeps the colours (it kept xyz
+    alone, and every such run died fitting its normalisers: 'size of tensor a (6) must match ... (3)')."""
+    from omp_bench.core.config import resolve
+    from omp_bench.model.policy import build_policy
+
+    cfg = resolve("omp-dde", "metaworld-drawer-close", 0, "smoke", {"network": {"use_pc_color": True}})
+    h = cfg.horizon
+    ds = SequenceDataset(smoke_dataset, h.horizon, h.n_obs_steps, h.n_action_steps, points=cfg.train.train_points,
+                         channels=cfg.network.pc_channels)
+    assert ds.point_cloud.shape[-1] == 6 and ds.point_cloud[..., 3:].std() > 0  # the demos' real colours
+    policy = build_policy(cfg, ds.action_dim, ds.state_dim, "cpu")
+    policy.fit_normalizers(ds.action, ds.state, ds.point_cloud)
+    loss, _ = policy.compute_loss(ds.batch(torch.arange(4)))
+    loss.backward()
+    first = policy.encoder.pointnet.mlp[0].weight  # the layer that reads the points: 6 input channels
+    assert torch.isfinite(loss) and first.grad[:, 3:].abs().sum() > 0  # the colours reach the gradient
