@@ -18,6 +18,7 @@ import json
 import re
 import shutil
 import time
+from collections import Counter
 from dataclasses import dataclass, field
 from functools import lru_cache
 from importlib import resources as importlib_resources
@@ -51,7 +52,6 @@ class RunView:
     key: rundir.RunKey
     score: tables.RunScore
     status: dict
-    page: str  # runs/<id>.html
     videos: list[Video] = field(default_factory=list)
 
     @property
@@ -61,6 +61,10 @@ class RunView:
     @property
     def ident(self) -> str:
         return "__".join(self.key.parts)
+
+    @property
+    def page(self) -> str:
+        return f"runs/{self.ident}.html"
 
 
 # -- building -------------------------------------------------------------------------------------------------
@@ -81,7 +85,7 @@ def build(results: Path, experiment: str, out: Path, score: str = "top5", reps: 
     views = []
     for r in runs:
         key = rundir.RunKey(r.method, r.variant, r.task, r.seed)
-        views.append(RunView(key, r, rundir.read_status(r.path), f"runs/{'__'.join(key.parts)}.html"))
+        views.append(RunView(key, r, rundir.read_status(r.path)))
         views[-1].videos = _videos(views[-1], out)
     env = _jinja()
     common = {"experiment": experiment, "generated": time.strftime("%Y-%m-%d %H:%M:%S %Z"), "command": command,
@@ -104,9 +108,7 @@ def _index_context(results, experiment, out, runs, views, score, reps, seed, sta
     labels = sorted({v.label for v in views})
     section = _statistics(results, experiment, out, runs, score, reps, seed, stats_every)
     colors = section["colors"]
-    states: dict[str, int] = {}
-    for v in views:
-        states[v.status.get("state", "queued")] = states.get(v.status.get("state", "queued"), 0) + 1
+    states = Counter(v.status.get("state", "queued") for v in views)
     return {"provenance": tables.provenance_line(runs), "states": states, "runs": views,
             "main_table": (head, body, caption), "task_table": (task_head, task_rows, task_caption),
             "stats": section, "methods": labels, "tasks": sorted({r.task for r in runs}),

@@ -103,7 +103,7 @@ def test_a_success_and_a_failure_come_first_among_the_videos(experiment, tmp_pat
     evals[2]["per_episode"] = [1.0, 0.0]  # say the last evaluation's filmed episode succeeded
     store.rewrite_jsonl(rundir.eval_log(run), evals)
     (r,) = tables.collect(tmp_path, "exp")
-    view = site.RunView(rundir.RunKey("omp-dde", "", TASK, 0), r, {}, "runs/x.html")
+    view = site.RunView(rundir.RunKey("omp-dde", "", TASK, 0), r, {})
     videos = site._videos(view, tmp_path / "site")
     assert [v.success for v in videos] == [True, False, False]
     assert "epoch 2," in videos[0].title and "epoch 0," in videos[1].title and "epoch 1," in videos[2].title
