@@ -72,10 +72,39 @@ def write_mp4(frames: list[np.ndarray], path: Path, fps: int = FPS) -> Path:
         writer = imageio.get_writer(tmp, format="FFMPEG", fps=fps, codec="libx264", quality=7, pixelformat="yuv420p",
                                     macro_block_size=16, ffmpeg_log_level="error")
         try:
-            for f in frames:
-                writer.append_data(f)
-        finally:
-            # closed on an error too, which waits for ffmpeg: imageio's `with` leaves it running then, and it wrote
-            # the temp file after it had been removed
-            writer.close()
+            try:
+                for f in frames:
+                    writer.append_data(f)
+            finally:
+                # closed on an error too, which waits for ffmpeg: imageio's `with` leaves it running then, and it
+                # wrote the temp file after it had been removed
+                writer.close()
+        except OSError as exc:  # ffmpeg died: imageio's broken pipe
+            _full_disk_is_no_space(tmp, f"ffmpeg stopped ({exc.strerror or exc})")
+            raise
+        written = _frames_in(tmp)
+        if written != len(frames):
+            _full_disk_is_no_space(tmp, f"ffmpeg wrote {written} of {len(frames)} frames")
+            raise RuntimeError(f"ffmpeg wrote {written} of {len(frames)} frames of {path}")
     return Path(path)
+
+
+def _frames_in(path: Path) -> int:
+    """The frames an MP4 holds. imageio never reads ffmpeg's exit code: on a full disk ffmpeg stops, and the cut-off
+    file (no index: unplayable) would be renamed into place unless it is counted."""
+    import imageio_ffmpeg
+
+    try:
+        return imageio_ffmpeg.count_frames_and_secs(str(path))[0]
+    except RuntimeError:  # no readable video at all
+        return 0
+
+
+def _full_disk_is_no_space(path: Path, what: str) -> None:
+    """A failed write to a filesystem with no room left is the full disk's ENOSPC (store.replacing turns it into
+    DiskFull); ffmpeg's own error only reaches its stderr."""
+    import errno
+    import shutil
+
+    if shutil.disk_usage(Path(path).parent).free < 2**20:
+        raise OSError(errno.ENOSPC, what, str(path))

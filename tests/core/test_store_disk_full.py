@@ -51,3 +51,19 @@ def test_a_checkpoint_on_a_full_disk_names_its_size_and_gives_its_space_back(ful
         store.atomic_torch_save(state, full_disk / "latest.pt")
     assert shutil.disk_usage(full_disk).free == free
     assert sorted(p.name for p in full_disk.iterdir()) == ["log.jsonl", "state.json"]
+
+
+@pytest.mark.parametrize("room", [0, 96 * 1024], ids=["full", "nearly-full"])
+def test_a_video_on_a_full_disk_is_disk_full_not_a_truncated_file_renamed_into_place(full_disk, room):
+    """imageio ignores ffmpeg's exit code: on a nearly full disk the cut-off MP4 (no index: unplayable) was renamed
+    into place; on a full one the broken pipe to ffmpeg came out as a traceback."""
+    import numpy as np
+
+    from omp_bench.run import video
+
+    os.truncate(full_disk / "filler", os.path.getsize(full_disk / "filler") - room)
+    rng = np.random.default_rng(0)
+    frames = [rng.integers(0, 255, (64, 64, 3), dtype=np.uint8) for _ in range(40)]  # noise: about 0.5 MB
+    with pytest.raises(store.DiskFull, match="no space left on device to write .*v.mp4"):
+        video.write_mp4(frames, full_disk / "v.mp4")
+    assert sorted(p.name for p in full_disk.iterdir()) == ["filler", "log.jsonl", "state.json"]
