@@ -63,8 +63,9 @@ def disk_full(path: Path, needed: int | None) -> DiskFull:
 
 
 @contextlib.contextmanager
-def _no_space_is_disk_full(path: Path, needed: Callable[[], int] | None) -> Iterator[None]:
-    """A full disk inside the block is DiskFull for `path`; `needed()` gives the bytes the write needed."""
+def no_space_is_disk_full(path: Path, needed: Callable[[], int] | None = None) -> Iterator[None]:
+    """A full disk inside the block is DiskFull for `path`; `needed()` gives the bytes the write needed (None: not
+    known, as for a compressed zarr dataset)."""
     try:
         yield
     except Exception as exc:
@@ -82,7 +83,7 @@ def replacing(path: Path, suffix: str = ".tmp", needed: Callable[[], int] | None
     open file is not freed by its removal)."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    with _no_space_is_disk_full(path, needed):
+    with no_space_is_disk_full(path, needed):
         fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=suffix)
         os.close(fd)
         try:
@@ -164,7 +165,7 @@ def append_jsonl(path: Path, record: dict) -> None:
     is cut back off the file, which ends at its last whole line (a kill -9 may still leave a truncated one,
     which read_jsonl skips)."""
     data = (json.dumps(record, sort_keys=True) + "\n").encode()
-    with _no_space_is_disk_full(path, lambda: len(data)), open(path, "ab", buffering=0) as f:
+    with no_space_is_disk_full(path, lambda: len(data)), open(path, "ab", buffering=0) as f:
         end = f.seek(0, os.SEEK_END)
         try:
             view = memoryview(data)

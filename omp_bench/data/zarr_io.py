@@ -14,6 +14,7 @@ import numpy as np
 import zarr
 from numcodecs import Blosc
 
+from omp_bench.core import store
 from omp_bench.core.errors import UserError
 
 CHUNK_ROWS = 100
@@ -22,18 +23,21 @@ COMPRESSOR = Blosc(cname="zstd", clevel=3, shuffle=Blosc.SHUFFLE)
 
 
 def write_dataset(path: Path, arrays: dict[str, np.ndarray], episode_ends: np.ndarray) -> None:
-    root = zarr.open_group(str(path), mode="w", zarr_format=2)
-    data = root.require_group("data")
-    meta = root.require_group("meta")
-    for key, value in arrays.items():
-        value = np.ascontiguousarray(value)
-        arr = data.create_array(key, shape=value.shape, chunks=(CHUNK_ROWS, *value.shape[1:]), dtype=value.dtype,
+    """A full disk is store.DiskFull naming the dataset (the demos cache writes it into a temporary folder, which
+    its caller removes)."""
+    with store.no_space_is_disk_full(path):
+        root = zarr.open_group(str(path), mode="w", zarr_format=2)
+        data = root.require_group("data")
+        meta = root.require_group("meta")
+        for key, value in arrays.items():
+            value = np.ascontiguousarray(value)
+            arr = data.create_array(key, shape=value.shape, chunks=(CHUNK_ROWS, *value.shape[1:]),
+                                    dtype=value.dtype, compressors=COMPRESSOR)
+            arr[...] = value
+        ends = np.asarray(episode_ends, dtype=np.int64)
+        arr = meta.create_array("episode_ends", shape=ends.shape, chunks=ends.shape, dtype=np.int64,
                                 compressors=COMPRESSOR)
-        arr[...] = value
-    ends = np.asarray(episode_ends, dtype=np.int64)
-    arr = meta.create_array("episode_ends", shape=ends.shape, chunks=ends.shape, dtype=np.int64,
-                            compressors=COMPRESSOR)
-    arr[...] = ends
+        arr[...] = ends
 
 
 def read_dataset(path: Path, keys=REQUIRED_KEYS) -> tuple[dict[str, np.ndarray], np.ndarray]:

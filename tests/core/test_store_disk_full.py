@@ -67,3 +67,14 @@ def test_a_video_on_a_full_disk_is_disk_full_not_a_truncated_file_renamed_into_p
     with pytest.raises(store.DiskFull, match="no space left on device to write .*v.mp4"):
         video.write_mp4(frames, full_disk / "v.mp4")
     assert sorted(p.name for p in full_disk.iterdir()) == ["filler", "log.jsonl", "state.json"]
+
+
+def test_a_dataset_on_a_full_disk_is_disk_full_naming_it(full_disk):
+    import numpy as np
+
+    from omp_bench.data.zarr_io import write_dataset
+
+    arrays = {"point_cloud": np.random.default_rng(0).normal(size=(300, 256, 6)).astype(np.float32),
+              "state": np.zeros((300, 9), np.float32), "action": np.zeros((300, 4), np.float32)}
+    with pytest.raises(store.DiskFull, match=f"no space left on device to write {full_disk / 'd.zarr'}: "):
+        write_dataset(full_disk / "d.zarr", arrays, np.array([300]))
