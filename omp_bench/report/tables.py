@@ -438,7 +438,9 @@ def provenance_line(runs: list[RunScore], protocol: str | None = None) -> str:
     the stack each run recorded in its environment.json (device, versions, float32 precision, bf16 autocast). `protocol`: the
     seed sentence of a table that marks its cells' own protocols (mark_protocols) instead of runs_protocol_line."""
     seeds = runs_protocol_line(runs) if protocol is None else protocol
-    return " ".join(p for p in (seeds, _episodes_line(runs), _environment_line(runs)) if p)
+    environments = _environments(runs)
+    return " ".join(p for p in (seeds, _episodes_line(runs), simulator_line(environments),
+                                _environment_line(environments)) if p)
 
 
 def _span(values: set[int]) -> str:
@@ -454,23 +456,49 @@ def _episodes_line(runs: list[RunScore]) -> str:
     return f"Episodes: {', '.join(parts)}." if parts else ""
 
 
-def _environment_line(runs: list[RunScore]) -> str:
+def _environments(runs: list[RunScore]) -> list[dict]:
+    """The environment.json records of the runs that have a readable one."""
     import json
 
-    from omp_bench.core.precision import describe
-
-    stacks = set()
+    records = []
     for r in runs:
         p = rundir.environment_file(r.path)
         if p.exists():
             try:
-                e = json.loads(p.read_text())
+                records.append(json.loads(p.read_text()))
             except json.JSONDecodeError:
                 continue
-            v = e.get("versions", {})
-            stacks.add(f"{e.get('device_name', e.get('device'))}; torch {v.get('torch')}, mujoco {v.get('mujoco')}, "
-                       f"metaworld {v.get('metaworld')}, gymnasium-robotics {v.get('gymnasium-robotics')}; "
-                       f"{describe(e.get('precision'))}")
+    return records
+
+
+def simulator_line(environments: list[dict]) -> str:
+    """Which Meta-World and MuJoCo our numbers come from, against the references' v2 on mujoco-py (docs/protocol.md,
+    "Meta-World v3, not v2"): from the runs' environment.json records, else from the installed packages (a table
+    of the paper's numbers alone, or runs from before environment.json existed)."""
+    from omp_bench.core.stack import versions
+
+    recorded = [e.get("versions", {}) for e in environments]
+    stacks = {_simulator(v) for v in recorded if v.get("metaworld") and v.get("mujoco")} or {_simulator(versions())}
+    return f"{' | '.join(sorted(stacks))}; the published numbers: v2 on mujoco-py."
+
+
+def _simulator(v: dict) -> str:
+    """"Meta-World v3 on MuJoCo 3.3" from package versions: Meta-World's environments carry its major version
+    (metaworld 3.x registers the -v3 tasks), MuJoCo is named by major.minor (the full versions are in the Stack)."""
+    metaworld, mujoco = str(v.get("metaworld")), str(v.get("mujoco"))
+    env = f"v{metaworld.split('.')[0]}" if metaworld[:1].isdigit() else f"metaworld {metaworld}"
+    return f"Meta-World {env} on MuJoCo {'.'.join(mujoco.split('.')[:2])}"
+
+
+def _environment_line(environments: list[dict]) -> str:
+    from omp_bench.core.precision import describe
+
+    stacks = set()
+    for e in environments:
+        v = e.get("versions", {})
+        stacks.add(f"{e.get('device_name', e.get('device'))}; torch {v.get('torch')}, mujoco {v.get('mujoco')}, "
+                   f"metaworld {v.get('metaworld')}, gymnasium-robotics {v.get('gymnasium-robotics')}; "
+                   f"{describe(e.get('precision'))}")
     return ("Stack: " + " | ".join(sorted(stacks)) + ".") if stacks else ""
 
 

@@ -202,6 +202,7 @@ def test_stats_section_says_how_the_numbers_were_obtained_as_the_tables_do(resul
     line = tables.provenance_line(runs)
     assert line.startswith("Evaluation seeds: the same seeds at every evaluation (eval.fresh_seeds false).")
     assert "Episodes: 10 per evaluation, 10 behind each run's score." in line
+    assert "Meta-World v3 on MuJoCo 3.3; the published numbers: v2 on mujoco-py." in line
     assert "Stack: NVIDIA H100; torch 2.13.0, mujoco 3.3.0" in line and "float32 matmul ieee, conv tf32" in line
     assert line in tables.make_table(results, "main", "markdown", False, "last", "exp")
     assert line in tables.per_task_table(results, "last", "exp")

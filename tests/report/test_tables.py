@@ -118,6 +118,19 @@ def test_per_task_table_names_the_seed_protocol_of_its_runs(tmp_path):
     assert "Evaluation seeds: fresh seeds at every evaluation" in tables.per_task_table(tmp_path, experiment="exp")
 
 
+def test_every_caption_says_ours_is_meta_world_v3_and_the_published_numbers_v2(tmp_path):
+    """The references ran Meta-World v2 on mujoco-py: the versions the runs recorded, else the installed ones."""
+    import re
+
+    alone = tables.make_table(tmp_path / "no-results", "main", "markdown", with_paper=True)
+    assert re.search(r"Meta-World v3 on MuJoCo 3\.\d+; the published numbers: v2 on mujoco-py\.", alone), alone
+    run = make_run(tmp_path, "mp1", "metaworld-reach", 0, [1.0])
+    (run / "environment.json").write_text(json.dumps({"versions": {"metaworld": "3.0.0", "mujoco": "3.2.7"}}))
+    said = "Meta-World v3 on MuJoCo 3.2; the published numbers: v2 on mujoco-py."
+    assert said in tables.per_task_table(tmp_path, experiment="exp")
+    assert said in tables.make_table(tmp_path, "main", "latex", experiment="exp").replace("\\", "")
+
+
 def test_a_table_of_runs_that_recorded_their_nfe_imports_no_torch(tmp_path):
     """Reading results is plain files: with the NFE in status.json (train_run writes it), `table` needs no objective."""
     import subprocess
