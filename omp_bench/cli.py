@@ -758,7 +758,8 @@ def experts_report(episodes: int = typer.Option(5, min=1, help="Seeded episodes 
                       f"{r.seconds_per_episode:.1f} s/episode")
     note = (f"Measured by `omp-bench experts report --episodes {episodes}` on {time.strftime('%Y-%m-%d')}, "
             f"{platform.machine()} CPU ({os.cpu_count()} cores), one thread; 200-step episodes (Adroit: 100 "
-            "decisions of 2 simulator steps), seeds 0..N-1.")
+            "decisions of 2 simulator steps), seeds 0..N-1; Meta-World stepped without rendering (its experts read the "
+            "state); v2 CI floor: the success Meta-World's v2-era CI required of each expert (a floor, on mujoco-py).")
     if write:
         expert_report.write_report(rows, doc, note)
         console.print(f"wrote the table into {doc}")

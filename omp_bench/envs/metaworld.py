@@ -69,7 +69,7 @@ class MetaWorldEnv:
 
     def __init__(self, task: str, n_points: int = 512, image_size: int | None = None, episode_length: int = 200,
                  success_rule: str | None = None, record: bool = False, color: bool = True,
-                 frame: str | None = None, n_obs_steps: int = 2, n_action_steps: int = 3):
+                 frame: str | None = None, n_obs_steps: int = 2, n_action_steps: int = 3, render: bool = True):
         from metaworld import ALL_V3_ENVIRONMENTS_GOAL_OBSERVABLE
         from metaworld.policies import ENV_POLICY_MAP
 
@@ -93,8 +93,11 @@ class MetaWorldEnv:
         self._expert = ENV_POLICY_MAP[v3_name(task)]()
         model = self._env.model
         model.vis.map.znear, model.vis.map.zfar = ZNEAR, ZFAR
-        self.camera = DepthCamera(model, CAMERA, image_size or DEFAULT_IMAGE_SIZE)
-        model.cam_pos[self.camera.cam_id] = CAMERA_POS
+        # render=False: observations are agent_pos alone, no camera (the experts act on the state, and a rendered
+        # cloud costs most of a step: `experts report` rolls out every task this way)
+        self.camera = DepthCamera(model, CAMERA, image_size or DEFAULT_IMAGE_SIZE) if render else None
+        if render:
+            model.cam_pos[self.camera.cam_id] = CAMERA_POS
         self._state: np.ndarray | None = None
         self._t = 0
 
@@ -105,6 +108,8 @@ class MetaWorldEnv:
                                e._get_site_pos("leftEndEffector")]).astype(np.float32)
 
     def observe(self) -> dict[str, np.ndarray]:
+        if self.camera is None:
+            return {"agent_pos": self._agent_pos()}
         depth, rgb = self.camera.render(self._env.data, rgb=self.color)
         points = (self.camera.world_points(depth, self._env.data) if self.frame == "world"
                   else self.reference_points(depth))
@@ -153,5 +158,6 @@ class MetaWorldEnv:
         return np.asarray(self._expert.get_action(self._state), dtype=np.float32)
 
     def close(self) -> None:
-        self.camera.close()
+        if self.camera is not None:
+            self.camera.close()
         self._env.close()

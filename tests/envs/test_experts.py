@@ -156,3 +156,28 @@ def test_report_measures_and_writes_between_markers(tmp_path):
     text = doc.read_text()
     assert "old table" not in text and "before" in text and "after" in text and "a note" in text
     assert "| adroit-door | 1 | 100% | 100% |" in text
+
+
+def test_metaworld_experts_roll_out_unrendered_as_rendered_and_the_table_has_the_v2_floor():
+    """`experts report` steps Meta-World's experts without a camera: the same hand path and success flags, seed for
+    seed, as the rendering env the demos use; its table puts Meta-World's v2 CI floor beside each v3 rate."""
+    from omp_bench.envs.metaworld import MetaWorldEnv
+    from omp_bench.tools import expert_report
+
+    paths = []
+    for render in (True, False):
+        env = MetaWorldEnv("reach", n_points=64, episode_length=60, render=render)
+        try:
+            obs = [env.reset(3)]
+            obs += [env.step(env.expert_action()) for _ in range(60)]
+        finally:
+            env.close()
+        assert ("point_cloud" in obs[0]) == render
+        paths.append((np.stack([obs[0]["agent_pos"]] + [s.obs["agent_pos"] for s in obs[1:]]),
+                      [s.success for s in obs[1:]]))
+    (hand, flags), (hand_unrendered, flags_unrendered) = paths
+    assert np.array_equal(hand, hand_unrendered) and flags == flags_unrendered and any(flags)
+    assert np.abs(hand[-1] - hand[0]).max() > 0.01  # the expert moved the hand
+    row = expert_report.measure("metaworld-reach", episodes=1, seed=3, episode_length=60)
+    assert row.success_rate == 1.0 and row.mean_success_steps == sum(flags)
+    assert expert_report.markdown_table([row]).splitlines()[-1].endswith("| 99% |")  # reach-v2's floor
