@@ -868,7 +868,8 @@ def run_sweep(suite: Optional[str] = typer.Option(None, help="Task suite (omp-be
                                                      "(a run past it is requeued and resumes)."),
               gpus: Optional[int] = typer.Option(None, help="GPUs per run (slurm, ray): 0 or 1 (a run trains on "
                                                  "one)."),
-              cpus: Optional[int] = typer.Option(None, help="CPUs per run (slurm: default 2, ray: default 1)."),
+              cpus: Optional[int] = typer.Option(None, help="CPUs per run, the torch threads it trains with "
+                                                 "(slurm: default 2, ray: default 1)."),
               mem: Optional[int] = typer.Option(None, "--mem", help="Slurm: host memory per run, GB (default: "
                                                 "what a resume of the largest run needs; --dry-run prints it)."),
               slurm_option: Optional[List[str]] = typer.Option(None, "--slurm-option", help="Any other sbatch "

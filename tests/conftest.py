@@ -7,6 +7,9 @@ from concurrent.futures import ThreadPoolExecutor
 import pytest
 
 os.environ.setdefault("MUJOCO_GL", "egl")
+# one thread per process: the tests' processes (pytest, its CLIs, their runs) share this machine's cores, and a run
+# otherwise takes all of them (omp_bench.core.cores); tests that give a run more cores set it themselves
+os.environ["OMP_BENCH_CORES"] = "1"
 warnings.filterwarnings("ignore", message="Constant\\(s\\) may be too high")
 
 

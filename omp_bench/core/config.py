@@ -125,7 +125,7 @@ class TrainConfig:
     eval_every: Count = 200  # epochs; also at epoch 0
     checkpoint_every: Count | None = None  # epochs; None: at every evaluation
     train_points: Count | None = None  # points per training cloud (a prefix of the stored FPS order); None: all
-    threads: Count = 1  # torch threads in the training process
+    threads: Count | None = None  # torch threads in the training process; None: the cores it is given (core/cores)
     device: Device = "auto"  # auto: cuda when available, else cpu
     log_every: Count = 50  # steps between train.jsonl lines
     keep_top_k: NonNegativeInt = 5  # EMA checkpoints of the k best evaluations kept (checkpoints/top/); 0: none
@@ -265,8 +265,24 @@ def _unmeasured(config_dict: dict) -> dict[str, set]:
     return out
 
 
+# Settings whose value changes how fast a run goes, not what it measures, but that were hashed from the start:
+# (section, key) -> (the new default, the value it hashes as). train.threads None (the cores the run is given,
+# core/cores.py) hashes as 1, what every run had before, so a sweep still finds the runs it already did.
+HASHED_AS = {("train", "threads"): (None, 1)}
+
+
+def _hashed_values(config_dict: dict) -> dict:
+    out = dict(config_dict)
+    for (section, key), (value, hashed) in HASHED_AS.items():
+        values = out.get(section)
+        if isinstance(values, dict) and key in values and values[key] == value:
+            out[section] = {**values, key: hashed}
+    return out
+
+
 def hash_of(config_dict: dict) -> str:
     """RunConfig.config_hash of a config's to_dict() (a sweep hashes hundreds of dicts without rebuilding them)."""
+    config_dict = _hashed_values(config_dict)
     left_out = _unmeasured(config_dict)
     config_dict = {k: ({kk: vv for kk, vv in v.items() if kk not in left_out[k]} if k in left_out
                        and isinstance(v, dict) else v) for k, v in config_dict.items()}

@@ -15,7 +15,7 @@ import time
 from pathlib import Path
 
 from omp_bench.core import stack as envinfo
-from omp_bench.core import rundir, store
+from omp_bench.core import cores, rundir, store
 from omp_bench.core.errors import UserError, unknown
 
 TOP = "top5"  # the top-k checkpoints re-evaluated together (train.keep_top_k must be at least 5)
@@ -134,7 +134,7 @@ def reevaluate(run_dir: Path, episodes: int = 100, checkpoint: str = "best", dev
     from omp_bench.report import scoring
     from omp_bench.run.evaluate import Evaluator
 
-    torch.set_num_threads(cfg.train.threads)
+    cores.use(cfg.train.threads)  # as the run trained: the cores given (core/cores.py)
     device = envinfo.resolve_device(device or cfg.train.device)
     targets = top_files(run_dir) if checkpoint == TOP else [(None, rundir.checkpoint_file(run_dir, checkpoint))]
     seeds = fresh_seeds(cfg, run_dir, episodes)

@@ -15,7 +15,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from omp_bench.core import precision, preflight
+from omp_bench.core import cores, precision, preflight
 from omp_bench.core import stack as envinfo
 from omp_bench.core import rundir, store
 from omp_bench.core.config import RunConfig
@@ -143,7 +143,7 @@ def failure_message(exc: BaseException, run_dir: Path) -> str:
 
 
 def _train(cfg: RunConfig, run_dir: Path, device: str, show_progress: bool, on_event) -> dict:
-    torch.set_num_threads(cfg.train.threads)
+    cores.use(cfg.train.threads)  # the cores this run is given (core/cores.py); environment.json records it
     precision.apply_tf32(cfg.train.tf32)  # before anything runs on the device; recorded in environment.json
     rendering = egl_device.choose(device)  # before MuJoCo opens its first EGL display (demos, evaluation)
     environment = envinfo.stack(device, autocast="bf16" if cfg.train.amp else None, requested=cfg.train.device,

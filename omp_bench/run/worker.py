@@ -118,7 +118,7 @@ def run_job(run_dir: str | Path, tensorboard: bool = False) -> int:
                                 **scheduler_fields())
             import torch
 
-            torch.set_num_threads(1)  # train_run then applies train.threads (1 unless a config asks for more)
+            torch.set_num_threads(1)  # until train_run applies the cores given (core/cores.py) or train.threads
             from omp_bench.run import train
 
             cfg = rundir.read_config(run_dir)

@@ -21,7 +21,7 @@ import sys
 import time
 from pathlib import Path
 
-from omp_bench.core import preflight, rundir
+from omp_bench.core import cores, preflight, rundir
 from omp_bench.core.errors import UserError, unknown
 from omp_bench.sweep.handles import STOP_GRACE_S, ProcessHandle, RayHandle, RunHandle, SubmititHandle
 
@@ -54,10 +54,13 @@ def default_stop_signals() -> None:
     signal.signal(signal.SIGINT, signal.SIG_DFL)
 
 
-def worker_env(gpu: str | None) -> dict[str, str]:
-    """A worker's environment: one CPU thread for torch/OpenMP, and (on a GPU machine) its own GPU. The worker
-    finds the EGL device that is that GPU itself (envs.egl_device): an EGL index is no CUDA index."""
+def worker_env(gpu: str | None, cores_given: int) -> dict[str, str]:
+    """A worker's environment: the cores its run is given ($OMP_BENCH_CORES, which its training threads follow,
+    core/cores.py), one OpenMP/MKL thread for everything else it starts (its evaluation environment workers share
+    those cores), and (on a GPU machine) its own GPU. The worker finds the EGL device that is that GPU itself
+    (envs.egl_device): an EGL index is no CUDA index."""
     env = dict(os.environ, OMP_NUM_THREADS="1", MKL_NUM_THREADS="1")
+    env[cores.CORES_ENV] = str(cores_given)
     env.setdefault("MUJOCO_GL", "egl")
     if gpu is not None:
         env["CUDA_VISIBLE_DEVICES"] = gpu
@@ -100,8 +103,9 @@ class LocalExecutor(Executor):
         gpu = self._least_used_gpu()
         with open(run_dir / "worker.log", "ab") as log:
             # a session of its own: a terminal's Ctrl-C reaches the sweep, which stops each worker exactly once
-            proc = subprocess.Popen(self.command(run_dir), env=worker_env(gpu), stdout=log,
-                                    stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL, start_new_session=True,
+            env = worker_env(gpu, cores.share(self.workers))  # this machine's cores among the runs in flight
+            proc = subprocess.Popen(self.command(run_dir), env=env, stdout=log, stderr=subprocess.STDOUT,
+                                    stdin=subprocess.DEVNULL, start_new_session=True,
                                     preexec_fn=default_stop_signals)
         handle = ProcessHandle(run_dir, proc, gpu)
         self.live.append(handle)
@@ -259,13 +263,13 @@ def slurm_queue(job_ids: list[str]) -> dict[str, tuple[str, str]]:
 
 
 # -- Ray ------------------------------------------------------------------------------------------------------
-def _ray_task(run_dir: str, tensorboard: bool) -> int:
+def _ray_task(run_dir: str, tensorboard: bool, cores_given: int) -> int:
     """Inside a Ray worker: run omp_bench.worker as a child process (Ray's workers are long-lived and shared, a
     run wants a fresh process), on the GPU Ray assigned; a cancelled task stops its child."""
     import ray
 
     gpu_ids = [str(g) for g in ray.get_gpu_ids()]
-    env = worker_env(",".join(gpu_ids) if gpu_ids else None)
+    env = worker_env(",".join(gpu_ids) if gpu_ids else None, cores_given)
     env["OMP_BENCH_DEMOS_READ_ONLY"] = "1"  # the sweep made the demos before it submitted (data.demos)
     with open(Path(run_dir) / "worker.log", "ab") as log:
         proc = subprocess.Popen(worker_command(Path(run_dir), tensorboard), env=env, stdout=log,
@@ -337,7 +341,8 @@ class RayExecutor(Executor):
         self.tensorboard = tensorboard
 
     def submit(self, run_dirs: list[Path]) -> list[RayHandle]:
-        return [RayHandle(Path(d), self.remote.remote(str(d), self.tensorboard), self.ray) for d in run_dirs]
+        given = max(1, int(self.resources["num_cpus"]))  # --cpus: the cores each task asked the cluster for
+        return [RayHandle(Path(d), self.remote.remote(str(d), self.tensorboard, given), self.ray) for d in run_dirs]
 
     def close(self) -> None:
         if self.started_here and self.ray.is_initialized():

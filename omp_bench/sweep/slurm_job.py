@@ -12,7 +12,7 @@ import time
 
 import submitit
 
-from omp_bench.core import rundir
+from omp_bench.core import cores, rundir
 from omp_bench.data.demos import READ_ONLY_ENV
 from omp_bench.run import worker
 
@@ -20,7 +20,8 @@ from omp_bench.run import worker
 class RunJob(submitit.helpers.Checkpointable):
     def __call__(self, run_dir: str, tensorboard: bool = False) -> int:
         os.environ[READ_ONLY_ENV] = "1"  # the sweep made the demos before it submitted
-        os.environ.setdefault("OMP_NUM_THREADS", "1")
+        os.environ.setdefault("OMP_NUM_THREADS", "1")  # for what the run starts; its own threads follow:
+        os.environ.setdefault(cores.CORES_ENV, os.environ.get("SLURM_CPUS_PER_TASK") or str(cores.machine()))  # --cpus
         return worker.run_job(run_dir, tensorboard)
 
     def checkpoint(self, run_dir: str, tensorboard: bool = False):

@@ -110,3 +110,13 @@ def test_an_exponent_without_a_dot_is_a_number_not_a_string():
 def test_an_adroit_rule_is_fine_on_adroit_and_grad_clip_may_be_off():
     cfg = resolve("omp-dde", "adroit-door", 0, "smoke", parse_set(["env.success_rule=end", "train.grad_clip=null"]))
     assert cfg.env.success_rule == "end" and cfg.train.grad_clip is None
+
+
+def test_train_threads_left_to_the_cores_hashes_as_the_one_thread_every_earlier_run_had():
+    """train.threads None (the cores the run is given) keeps the pinned hashes above: a sweep still finds its runs;
+    an explicit count is still part of a run's identity, as it always was."""
+    default = resolve("omp-dde", "metaworld-drawer-close", 0, "smoke")
+    assert default.train.threads is None
+    one = resolve("omp-dde", "metaworld-drawer-close", 0, "smoke", {"train": {"threads": 1}})
+    two = resolve("omp-dde", "metaworld-drawer-close", 0, "smoke", {"train": {"threads": 2}})
+    assert default.config_hash() == one.config_hash() != two.config_hash()

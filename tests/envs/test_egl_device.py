@@ -45,7 +45,7 @@ def test_choose_sets_the_mapped_index_or_leaves_it_to_mujoco():
 def test_a_worker_env_no_longer_passes_the_cuda_index_as_an_egl_index():
     """Fails on the code before envs.egl_device: worker_env("3") set MUJOCO_EGL_DEVICE_ID=3, which MuJoCo refuses
     on a node whose EGL lists fewer devices ("must be between 0 and 0") and misreads on one that lists more."""
-    env = executors.worker_env("3")
+    env = executors.worker_env("3", 1)
     assert env["CUDA_VISIBLE_DEVICES"] == "3"
     assert env.get(egl_device.ENV) == __import__("os").environ.get(egl_device.ENV)  # inherited or unset, never "3"
 

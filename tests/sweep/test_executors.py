@@ -9,7 +9,7 @@ from pathlib import Path
 import pytest
 
 from omp_bench.sweep import executors
-from omp_bench.core import rundir, store
+from omp_bench.core import cores, rundir, store
 from omp_bench.run import worker
 from omp_bench.sweep import handles, launcher
 from omp_bench.sweep import sweeper as sweep
@@ -32,6 +32,36 @@ def write_env(run_dir: Path) -> list[str]:
             "os.environ.get(k) for k in ('CUDA_VISIBLE_DEVICES', 'MUJOCO_EGL_DEVICE_ID', 'OMP_NUM_THREADS')}, "
             "open(sys.argv[1] + '/env.json', 'w')); rundir.write_status(sys.argv[1], state='done')")
     return [sys.executable, "-c", code, str(run_dir)]
+
+
+def write_threads(run_dir: Path) -> list[str]:
+    """A tiny real worker: records the cores it was given, which a run's torch threads follow (core/cores.py)."""
+    code = ("import json, sys; from omp_bench.core import cores, rundir; "
+            "json.dump(cores.given(), open(sys.argv[1] + '/threads.json', 'w')); "
+            "rundir.write_status(sys.argv[1], state='done')")
+    return [sys.executable, "-c", code, str(run_dir)]
+
+
+def test_a_runs_threads_follow_the_cores_it_is_given(tmp_path, monkeypatch):
+    """Fails on the code before core/cores.py: every run trained on one thread while the other cores idled."""
+    monkeypatch.delenv("OMP_BENCH_CORES")  # conftest's one thread per test process: here the machine gives
+    monkeypatch.setattr(os, "sched_getaffinity", lambda pid: {0, 1}, raising=False)  # a 2-core machine
+    dirs = folders(tmp_path, 3)
+    alone, shared = dirs[:1], dirs[1:]
+    launcher.drive(launcher.InFlight(executors.LocalExecutor(workers=1, gpus=[], command=write_threads), alone),
+                   Recorder(), {})
+    launcher.drive(launcher.InFlight(executors.LocalExecutor(workers=2, gpus=[], command=write_threads), shared),
+                   Recorder(), {})
+    assert json.loads((alone[0] / "threads.json").read_text()) == 2  # one run: both cores
+    assert [json.loads((d / "threads.json").read_text()) for d in shared] == [1, 1]  # two at once: one each
+    import torch
+
+    monkeypatch.setenv("OMP_BENCH_CORES", "2")
+    try:
+        assert cores.use(None) == torch.get_num_threads() == 2  # as train_run and reeval set them
+        assert cores.use(3) == torch.get_num_threads() == 3  # a config's train.threads wins
+    finally:
+        torch.set_num_threads(1)  # the rest of the suite: one thread
 
 
 def folders(tmp_path, n):
