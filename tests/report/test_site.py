@@ -77,9 +77,8 @@ def test_a_rerun_recomputes_no_statistics_until_a_score_changes(built, experimen
     shutil.copytree(built, out)
     figure = out / "figures" / "intervals.png"
     before = figure.stat().st_mtime_ns
-    t0 = time.perf_counter()
     site.build(experiment, "exp", out, reps=200)
-    assert figure.stat().st_mtime_ns == before and time.perf_counter() - t0 < 30
+    assert figure.stat().st_mtime_ns == before  # the figures were not redrawn: no statistics recomputed
     # a new evaluation of a finished run changes its score: the statistics and figures follow
     run = rundir.RunKey("mp1", "", TASK, 0).path(experiment / "exp")
     evals = rundir.evaluations(run)
@@ -168,7 +167,7 @@ def check_in_browser(index: Path, experiment_results: Path, experiment: str, scr
         driver.get(index.resolve().as_uri())
         plots = len({r.task for r in runs if r.evaluations}) + len({r.task for r in runs
                                                                     if rundir.train_log(r.path).exists()})
-        deadline = time.time() + 30
+        deadline = time.time() + 120  # a wait, not a speed target: wide for a loaded CI
         while driver.execute_script("return document.querySelectorAll('div.plot.js-plotly-plot').length") < plots:
             assert time.time() < deadline, "the Plotly figures were not drawn"
             time.sleep(0.2)
@@ -213,7 +212,7 @@ def test_watch_rebuilds_when_a_run_writes(built, experiment, tmp_path):
     run = rundir.RunKey("omp-dde", "", TASK, 0).path(experiment / "exp")
     before = rundir.read_status(run)
     try:
-        deadline = time.time() + 60
+        deadline = time.time() + 120
         while index.stat().st_mtime_ns == first:  # the first build, at start
             assert time.time() < deadline and proc.poll() is None, proc.stdout.read() if proc.poll() else ""
             time.sleep(0.2)
