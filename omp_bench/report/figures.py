@@ -46,6 +46,13 @@ def success_curves(runs: list[tables.RunScore]) -> dict[str, list[Curve]]:
     return out
 
 
+def footnote(fig, text: str, runs, y: float = -0.02) -> None:
+    """How the figure was made, under it (bbox_inches="tight" keeps it in the file): the figure's own sentence, then
+    the sentences every results table's caption carries about its runs (tables.provenance_line)."""
+    text = text if not text or text.endswith(".") else text + "."
+    fig.text(0.0, y, f"{text} {tables.provenance_line(runs)}".strip(), fontsize=7, ha="left", va="top", wrap=True)
+
+
 def training_curves(results: Path, out: Path, experiment: str | None = None) -> list[Path]:
     """Success against epoch, mean and std band over seeds, one panel per task, one line per method/variant."""
     runs = tables.collect(results, experiment)
@@ -69,6 +76,7 @@ def training_curves(results: Path, out: Path, experiment: str | None = None) -> 
     for ax in list(axes.flat)[len(task_names):]:
         ax.axis("off")
     fig.tight_layout()
+    footnote(fig, "Success (%) of each logged evaluation: mean and std band over seeds", runs)
     return save_figure(fig, Path(out) / "curves")
 
 
@@ -104,6 +112,7 @@ def speed_success(results: Path, latency_json: Path, out: Path, experiment: str 
         ax.set_title(f"{len(short)} of {len(runs)} runs have fewer than {top.group(1)} evaluations: their {score} "
                      "includes the epoch-0 evaluation", fontsize=7)
     fig.tight_layout()
+    footnote(fig, f"Average success: the `{score}` score, task-weighted; control frequency: {latency_json}", runs)
     return save_figure(fig, Path(out) / "speed_success")
 
 

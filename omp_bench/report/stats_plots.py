@@ -9,6 +9,7 @@ import numpy as np
 
 from omp_bench.core.errors import UserError
 from omp_bench.report import stats, tables
+from omp_bench.report.figures import footnote as _footnote
 from omp_bench.report.plots import pyplot, save_figure
 
 
@@ -23,13 +24,6 @@ def method_colors(labels) -> dict[str, str]:
     import seaborn as sns
 
     return dict(zip(labels, sns.color_palette("colorblind", len(labels)).as_hex()))
-
-
-def _footnote(fig, text: str, runs, y: float = -0.02) -> None:
-    """How the figure was made, under it (bbox_inches="tight" keeps it in the file): the statistics' own sentence,
-    then the sentences every results table's caption carries about its runs (tables.provenance_line)."""
-    text = text if text.endswith(".") else text + "."
-    fig.text(0.0, y, f"{text} {tables.provenance_line(runs)}".strip(), fontsize=7, ha="left", va="top", wrap=True)
 
 
 def _coverage(blocks: dict[str, stats.Block]) -> str:

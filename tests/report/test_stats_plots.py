@@ -4,7 +4,7 @@ import json
 import imageio.v3 as iio
 import pytest
 
-from omp_bench.report import figures, stats_plots
+from omp_bench.report import figures, stats_plots, tables
 from test_stats import results  # noqa: F401 (the fixture: OMP-DDE and MP1 on two tasks x 3 seeds, one DP3 run)
 
 
@@ -43,6 +43,8 @@ def test_speed_success_has_one_legend_entry_per_method_and_notes_short_top5(resu
     assert len(labels) == 2 and labels[0].startswith("MP1 (NFE 1") and labels[1].startswith("OMP-DDE (NFE 1")
     assert "n=3" in labels[0]
     assert "fewer than 5 evaluations" in ax.get_title()  # two evaluations each: top5 averages epoch 0 in
+    line = tables.provenance_line(tables.collect(results, "exp", "top5"))
+    assert [t.get_text() for t in seen["fig"].texts if t.get_text().endswith(line)]  # the tables' own sentences
 
 
 def test_training_curves_name_each_method_with_its_seeds(results, tmp_path, monkeypatch):
@@ -51,3 +53,5 @@ def test_training_curves_name_each_method_with_its_seeds(results, tmp_path, monk
     figures.training_curves(results, tmp_path, "exp")
     labels = {t.get_text() for ax in seen["fig"].axes if ax.get_legend() for t in ax.get_legend().get_texts()}
     assert {"MP1 (3 seeds)", "OMP-DDE (3 seeds)", "DP3 (1 seeds)"} <= labels
+    (note,) = [t.get_text() for t in seen["fig"].texts]
+    assert note.endswith(tables.provenance_line(tables.collect(results, "exp"))) and "on MuJoCo 3." in note
