@@ -158,6 +158,7 @@ def test_report_measures_and_writes_between_markers(tmp_path):
     assert "| adroit-door | 1 | 100% | 100% |" in text
 
 
+@pytest.mark.slow
 def test_metaworld_experts_roll_out_unrendered_as_rendered_and_the_table_has_the_v2_floor():
     """`experts report` steps Meta-World's experts without a camera: the same hand path and success flags, seed for
     seed, as the rendering env the demos use; its table puts Meta-World's v2 CI floor beside each v3 rate."""
