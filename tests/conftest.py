@@ -104,3 +104,60 @@ def tmpfs():
     yield mount
     for where in dict.fromkeys(mounted):
         subprocess.run(["umount", str(where)], check=True)
+
+
+# what differs between two runs of the same training: wall-clock times
+WALL_CLOCK = {"time", "eval_seconds", "seconds_per_step"}
+
+
+def _differences(a, b, where: str, atol: float) -> list[str]:
+    """Where two checkpoint values (nested dicts, lists, tensors, numbers) differ: tensors bit for bit when atol is
+    0, else to `atol`; everything else equal."""
+    import torch
+
+    if isinstance(a, torch.Tensor) and isinstance(b, torch.Tensor):
+        same = a.shape == b.shape and a.dtype == b.dtype and (
+            torch.equal(a, b) if atol == 0 or not a.is_floating_point() else torch.allclose(a, b, rtol=0, atol=atol))
+        return [] if same else [where]
+    if isinstance(a, dict) and isinstance(b, dict):
+        if a.keys() != b.keys():
+            return [f"{where} keys {sorted(map(str, a))} != {sorted(map(str, b))}"]
+        return [d for k in a for d in _differences(a[k], b[k], f"{where}.{k}", atol)]
+    if isinstance(a, (list, tuple)) and isinstance(b, (list, tuple)):
+        if len(a) != len(b):
+            return [f"{where} length {len(a)} != {len(b)}"]
+        return [d for i, (x, y) in enumerate(zip(a, b)) for d in _differences(x, y, f"{where}[{i}]", atol)]
+    if isinstance(a, float) and isinstance(b, float) and atol:
+        return [] if abs(a - b) <= atol else [f"{where}: {a!r} != {b!r}"]
+    return [] if a == b else [f"{where}: {a!r} != {b!r}"]
+
+
+def assert_same_training(run: "Path", reference: "Path", atol: float = 0.0) -> None:
+    """`run` (interrupted and resumed) ended where `reference` (the same config, never interrupted) did: the same
+    latest.pt (weights, EMA, optimiser and scheduler state, RNG streams, counters: both runs need
+    train.keep_resume_state=true, or a finished run keeps only its bookkeeping there), the same exported weights, and
+    the same eval.jsonl and train.jsonl lines but for their wall-clock times. atol 0: bit for bit (a deterministic
+    CPU step); otherwise float tensors to atol."""
+    from pathlib import Path
+
+    import torch
+    from safetensors.torch import load_file
+
+    from omp_bench.core import rundir, store
+
+    run, reference = Path(run), Path(reference)
+    latest = [torch.load(rundir.checkpoint_file(d, "last"), weights_only=True) for d in (run, reference)]
+    assert all("optimizer" in ck for ck in latest), "train.keep_resume_state=true keeps the state to compare"
+    exports = [load_file(str(rundir.export_dir(d) / rundir.EXPORT_WEIGHTS)) for d in (run, reference)]
+    logs = [[[{k: v for k, v in r.items() if k not in WALL_CLOCK} for r in store.read_jsonl(log(d))]
+             for d in (run, reference)] for log in (rundir.eval_log, rundir.train_log)]
+    wrong = _differences(*latest, "latest.pt", atol) + _differences(*exports, "export", atol)
+    wrong += [d for name, pair in zip(("eval.jsonl", "train.jsonl"), logs) for d in _differences(*pair, name, atol)]
+    assert not wrong, wrong[:10]
+    assert logs[0][0] and logs[1][0], "no evaluation or training line to compare"
+
+
+@pytest.fixture(scope="session")
+def same_training():
+    """assert_same_training, for the tests that interrupt and resume a run."""
+    return assert_same_training

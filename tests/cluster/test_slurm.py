@@ -84,11 +84,12 @@ def start_sweep(args, log_path: Path) -> subprocess.Popen:
 
 
 @pytest.mark.timeout(1800)  # about 4 minutes on an idle 2-core machine; each attempt gets less done under load
-def test_time_limit_and_scontrol_requeue_resume_with_every_evaluation_once(tmp_path, slurm):
+def test_time_limit_and_scontrol_requeue_resume_with_every_evaluation_once(tmp_path, slurm, same_training):
     """Two sweeps at once. "limit": one run with a 2-minute limit and more work than fits in one attempt; submitit
     signals it before the limit, it checkpoints and requeues itself (maybe more than once). "requeue": one run
     requeued from outside (`scontrol requeue`, as a preemption does), which kills it. Both resume from their
-    checkpoints and end with each evaluation exactly once."""
+    checkpoints and end with each evaluation exactly once; the killed one ends as its config trained without a
+    stop does (the time-limited one's 240 epochs are not trained twice here)."""
     import time
 
     results = tmp_path / "runs"
@@ -99,7 +100,8 @@ def test_time_limit_and_scontrol_requeue_resume_with_every_evaluation_once(tmp_p
     try:
         for exp, (epochs, every, limit) in plans.items():
             args = sweep_args(results, exp, "0", "--set", f"train.epochs={epochs}", "--set",
-                              f"train.eval_every={every}", "--set", "train.checkpoint_every=2", "--time", limit)
+                              f"train.eval_every={every}", "--set", "train.checkpoint_every=2",
+                              "--set", "train.keep_resume_state=true", "--time", limit)  # latest.pt kept whole
             sweeps[exp] = start_sweep(args, tmp_path / f"{exp}.log")
         timed, requeued = run_dir(results, "limit", 0), run_dir(results, "requeue", 0)
         wait_until(lambda: status_of(requeued).get("state") == "running" and
@@ -122,6 +124,11 @@ def test_time_limit_and_scontrol_requeue_resume_with_every_evaluation_once(tmp_p
         assert eval_epochs(d) == list(range(0, epochs + 1, every)), d  # each evaluation exactly once
         assert "resuming at epoch" in Path(job_log(d)).read_text()
     assert "Caught signal SIGUSR2" in Path(job_log(timed)).read_text()  # the time limit's warning, not a kill
+    from omp_bench.core import rundir
+    from omp_bench.run.train import train_run
+
+    train_run(rundir.read_config(requeued), tmp_path / "uninterrupted", show_progress=False)
+    same_training(requeued, tmp_path / "uninterrupted")  # bit for bit: a CPU step is deterministic
     print(f"requeued run running again after {back_after:.0f} s; restarts: {status_of(timed)['restarts']} "
           f"(time limit), {status_of(requeued)['restarts']} (scontrol requeue)")
 

@@ -25,7 +25,9 @@ def train_until_killed(cfg, run_dir, at_epoch: int = 1) -> None:
 
 
 def three_epochs():
-    return resolve("omp-dde", "metaworld-drawer-close", 0, "smoke", {"train": {"epochs": 3}})
+    """3 smoke epochs; the finished run keeps its whole latest.pt, to compare a resumed run's training state with."""
+    return resolve("omp-dde", "metaworld-drawer-close", 0, "smoke",
+                   {"train": {"epochs": 3, "keep_resume_state": True}})
 
 
 @pytest.fixture(scope="module")
@@ -36,13 +38,22 @@ def _killed_at_epoch_1(tmp_path_factory, smoke_dataset):
     return run_dir
 
 
+@pytest.fixture(scope="module")
+def uninterrupted(tmp_path_factory, smoke_dataset):
+    """The same 3-epoch smoke run, never interrupted: what a resumed one must end as; read-only."""
+    run_dir = tmp_path_factory.mktemp("uninterrupted") / "run"
+    assert train.train_run(three_epochs(), run_dir, show_progress=False)["state"] == "done"
+    return run_dir
+
+
 @pytest.fixture
 def killed_run(_killed_at_epoch_1, tmp_path):
     """The killed run copied into this test's own folder, to resume (or damage) there."""
     return Path(shutil.copytree(_killed_at_epoch_1, tmp_path / "run"))
 
 
-def test_run_stopped_after_first_evaluation_resumes_without_repeating_or_losing(killed_run):
+def test_run_stopped_after_first_evaluation_resumes_without_repeating_or_losing(killed_run, uninterrupted,
+                                                                                 same_training):
     cfg, run_dir = three_epochs(), killed_run
     evals = store.read_jsonl(run_dir / "eval.jsonl")
     assert [r["epoch"] for r in evals] == [0, 1]
@@ -68,9 +79,11 @@ def test_run_stopped_after_first_evaluation_resumes_without_repeating_or_losing(
     assert environment["device_choice"].startswith("auto -> cpu: no CUDA here")  # what auto chose, and why
     assert precision["dde_precision"] == "fp32"  # OMP-DDE's difference passes, for the captions
     assert (run_dir / "checkpoints" / "best.pt").exists() and (run_dir / "export" / "model.safetensors").exists()
+    # and it trained on as if never stopped: weights, EMA, optimiser, RNG streams and logs bit for bit (CPU)
+    same_training(run_dir, uninterrupted)
 
 
-def test_a_line_written_after_the_last_checkpoint_is_dropped_on_resume(killed_run):
+def test_a_line_written_after_the_last_checkpoint_is_dropped_on_resume(killed_run, uninterrupted, same_training):
     """A kill between the evaluation line and its checkpoint must not leave a duplicate."""
     run_dir = killed_run
     store.append_jsonl(run_dir / "eval.jsonl", {"epoch": 2, "step": 10, "success_rate": 0.0})  # orphan line
@@ -78,6 +91,7 @@ def test_a_line_written_after_the_last_checkpoint_is_dropped_on_resume(killed_ru
     evals = store.read_jsonl(run_dir / "eval.jsonl")
     assert [r["epoch"] for r in evals] == [0, 1, 2, 3]
     assert "seeds" in evals[2]  # epoch 2 evaluated again, not the orphan kept
+    same_training(run_dir, uninterrupted)
 
 
 @pytest.mark.filterwarnings("ignore:for .*copying from a non-meta parameter")

@@ -236,9 +236,12 @@ def test_tensorboard_without_the_package_is_a_clear_error(tmp_path):
 
 
 # -- real sweeps ----------------------------------------------------------------------------------------------
+# two epochs, evaluated at 0 and 2, with a checkpoint after epoch 1 too: a run killed after it resumes trained state;
+# finished runs keep their whole latest.pt, to compare the resumed run's with an uninterrupted one's
 SMOKE = ["--tasks", "metaworld-drawer-close,metaworld-door-close", "--methods", "omp-dde,mp1", "--seeds", "0,1",
-         "--profile", "smoke", "--set", "train.epochs=1", "--set", "eval.episodes=1", "--workers", "2",
-         "--experiment", "smoke"]
+         "--profile", "smoke", "--set", "train.epochs=2", "--set", "train.eval_every=2",
+         "--set", "train.checkpoint_every=1", "--set", "train.keep_resume_state=true", "--set", "eval.episodes=1",
+         "--workers", "2", "--experiment", "smoke"]
 
 
 def start(*args):
@@ -269,7 +272,8 @@ def epochs_of(run_dir: Path) -> list[int]:
 
 
 @pytest.mark.slow
-def test_smoke_sweep_stopped_and_killed_then_rerun_does_only_the_missing_work(cli, tmp_path, smoke_dataset):
+def test_smoke_sweep_stopped_and_killed_then_rerun_does_only_the_missing_work(cli, tmp_path, smoke_dataset,
+                                                                            same_training):
     results = tmp_path / "runs"
     exp = results / "smoke"
     args = ["run", *SMOKE, "--results", str(results)]
@@ -287,13 +291,15 @@ def test_smoke_sweep_stopped_and_killed_then_rerun_does_only_the_missing_work(cl
     done_first = {rel for rel, s in after_stop.items() if s["state"] == "done"}
     logs_first = {rel: (exp / rel / "eval.jsonl").read_bytes() for rel in done_first}
 
-    # 2. rerun, and kill -9 one worker after its first checkpoint: the sweep records it and carries on
+    # 2. rerun, and kill -9 one worker after its epoch-1 checkpoint (trained weights, EMA, AdamW and sampler state
+    # to restore: the epoch-0 one holds the initial state, which a resume that restored nothing rebuilds): the sweep
+    # records it and carries on
     proc = start(*args)
 
     def a_checkpointed_running_run():
         for rel, s in statuses(exp).items():
             if rel not in done_first and s.get("state") == "running" and s.get("pid") and \
-                    (exp / rel / "checkpoints" / "latest.pt").exists():
+                    (s.get("checkpoint_epoch") or 0) >= 1:
                 return rel, s["pid"]
 
     killed, pid = wait_for(a_checkpointed_running_run, proc, 150)
@@ -313,11 +319,16 @@ def test_smoke_sweep_stopped_and_killed_then_rerun_does_only_the_missing_work(cl
     assert f"[1/1] done {killed}" in said
     for rel, s in statuses(exp).items():
         assert s["state"] == "done", (rel, s)
-        assert epochs_of(exp / rel) == [0, 1], rel  # no evaluation repeated or lost
+        assert epochs_of(exp / rel) == [0, 2], rel  # no evaluation repeated or lost
         assert json.loads((exp / rel / "environment.json").read_text())["torch_threads"] == 1
     assert len(statuses(exp)) == 8
     for rel, log in logs_first.items():  # finished runs were not touched again
         assert (exp / rel / "eval.jsonl").read_bytes() == log
+    # the run killed with SIGKILL and resumed ended as its config trained without a stop ends, bit for bit (CPU)
+    from omp_bench.run.train import train_run
+
+    train_run(rundir.read_config(exp / killed), tmp_path / "uninterrupted", show_progress=False)
+    same_training(exp / killed, tmp_path / "uninterrupted")
 
     # 4. the same folders under another config are refused, with the reason, and left alone
     before = (exp / "mp1/metaworld-door-close/seed0/config.yaml").read_text()
