@@ -57,8 +57,9 @@ bench: install
 gpu-check: install
 	$(BIN)/python -m omp_bench.bench.gpu_check --out results/bench/gpu_check.md
 
+# -rs: every skipped test says why (on a CPU machine only the CUDA-only ones should; the cluster tests run in test-cluster)
 test: install
-	$(BIN)/python -m pytest -q
+	$(BIN)/python -m pytest -q -rs
 
 test-fast: install
 	$(BIN)/python -m pytest -q -m "not slow"
