@@ -68,6 +68,10 @@ def test_sigterm_on_train_records_stopped_exits_130_and_the_same_command_resumes
 def stop_handlers():
     """run.stopping's handlers in this process for one test; pytest's own afterwards."""
     previous = {s: signal.getsignal(s) for s in stopping.SIGNALS}
+    # Python's own SIGINT handler even when the test runner was started in the background, where SIGINT comes
+    # ignored and stop_on_signals rightly leaves it so (the Popen tests use executors.default_stop_signals alike)
+    signal.signal(signal.SIGINT, signal.default_int_handler)
+    stopping._received.clear()  # a stop an earlier in-process test received is not this test's
     stopping.stop_on_signals()
     yield
     for s, handler in previous.items():
