@@ -909,7 +909,7 @@ def run_sweep(suite: Optional[str] = typer.Option(None, help="Task suite (omp-be
     n = {a: sum(1 for x, _ in actions.values() if x == a) for a in ("run", "resume", "skip", "conflict")}
     line = (f"{len(runs)} runs in {results / spec.experiment_name()}: {n['run']} to run, {n['resume']} to resume, "
             f"{n['skip']} done (skipped), {n['conflict']} refused")
-    costs = budget.sweep_budget(r.template for r in runs)
+    costs = budget.sweep_budget((r.template, r.task) for r in runs)
     mem_gb = mem if mem is not None else budget.slurm_mem_gb(
         costs.resume_host_bytes if gpus is None or gpus > 0 else costs.resume_host_bytes_cpu)
     if dry_run:

@@ -150,12 +150,13 @@ def steps(cfg, demo_steps: int | None = None) -> int:
     return per_epoch * cfg.epochs
 
 
-def run_budget(cfg) -> RunBudget:
-    """The budget of a resolved RunConfig (its method and task give the UNet's inputs)."""
+def run_budget(cfg, task: str | None = None) -> RunBudget:
+    """The budget of a resolved RunConfig (its method and task give the UNet's inputs); `task` stands for the
+    config's own where a config is a template shared by the tasks of a family (a sweep's plan)."""
     from omp_bench.envs import tasks
     from omp_bench.methods import registry
 
-    action_dim, state_dim = tasks.dims(cfg.task)
+    action_dim, state_dim = tasks.dims(task or cfg.task)
     params, n_tensors = policy_parameters(cfg, action_dim, state_dim, registry.get(cfg.method).uses_r)
     buffers = normaliser_values(action_dim, state_dim, cfg.network) * 4 + NORMALISER_TENSORS * TENSOR_OVERHEAD_BYTES
     fp32_copy = params * 4 + n_tensors * TENSOR_OVERHEAD_BYTES
@@ -191,12 +192,14 @@ class SweepBudget:
     resume_host_bytes_cpu: int
 
 
-def sweep_budget(cfgs) -> SweepBudget:
-    """The budget of many runs (configs that share a template are counted once, then multiplied)."""
-    by_template: dict[int, tuple[RunBudget, int]] = {}
-    for cfg in cfgs:
-        b, n = by_template.get(id(cfg), (None, 0))
-        by_template[id(cfg)] = (b or run_budget(cfg), n + 1)
+def sweep_budget(runs) -> SweepBudget:
+    """The budget of many runs, each a (config, task) pair: runs that share a template and a task are counted once,
+    then multiplied. The task is each run's own: a family's template carries whichever task resolved it first, and
+    the tasks' action and state sizes change the network."""
+    by_template: dict[tuple[int, str], tuple[RunBudget, int]] = {}
+    for cfg, task in runs:
+        b, n = by_template.get((id(cfg), task), (None, 0))
+        by_template[(id(cfg), task)] = (b or run_budget(cfg, task), n + 1)
     budgets = [(b, n) for b, n in by_template.values()]
     if not budgets:
         empty = run_budget_empty()

@@ -55,8 +55,17 @@ def test_the_paper_runs_budget():
 def test_a_sweep_multiplies_shared_templates():
     cfg = config.resolve("omp-dde", "metaworld-reach", 0, "smoke")
     other = config.resolve("dp3", "adroit-door", 0, "smoke")
-    sweep = budget.sweep_budget([cfg] * 3 + [other])
+    sweep = budget.sweep_budget([(cfg, cfg.task)] * 3 + [(other, other.task)])
     one, two = budget.run_budget(cfg), budget.run_budget(other)
     assert sweep.runs == 4 and sweep.final_bytes == 3 * one.final_bytes + two.final_bytes
     assert sweep.largest == max(one, two, key=lambda b: b.final_bytes)
     assert budget.size(3_064_000_000) == "3.06 GB" and budget.size(1_430_000_000_000) == "1.43 TB"
+
+
+def test_a_family_template_is_budgeted_for_each_runs_own_task():
+    """A sweep's plan shares one template among a family's tasks; their action and state sizes change the network
+    (the dry run named 255.3 or 255.4 M by which Adroit task had resolved the template first)."""
+    hammer = config.resolve("omp-dde", "adroit-hammer", 0, "smoke")
+    door = budget.run_budget(config.resolve("omp-dde", "adroit-door", 0, "smoke"))
+    assert door.parameters != budget.run_budget(hammer).parameters
+    assert budget.sweep_budget([(hammer, "adroit-door")]).largest == door

@@ -119,7 +119,7 @@ def test_dry_run_of_the_full_paper_sweep_is_cheap(cli, tmp_path):
     assert "666 runs" in said and "666 to run" in said, said[-500:]
     assert "metaworld-plate-slide-back-side" in res.stdout and "adroit-hammer" in res.stdout
     # the disk and memory budget (core/budget.py): the paper network's numbers
-    assert "disk per run (the largest, 255.3 M parameters): at the end 2.55 GB" in said, said[-800:]
+    assert "disk per run (the largest, 255.4 M parameters): at the end 2.55 GB" in said, said[-800:]
     assert "disk for the sweep: 1.43 TB at the end" in said and "a resume reads 4.09 GB (latest.pt)" in said
     assert not (tmp_path / "runs").exists()  # a dry run writes nothing
     probe = subprocess.run([sys.executable, "-c", (
