@@ -2,7 +2,7 @@
 one-episode evaluations (epoch 0 and the last), and the folder it leaves against core/budget.py's estimate and the
 3 GB a finished paper-size run may hold.
 
-Opt-in, by hand (OMP_BENCH_PAPER_SIZE_TESTS=1): a few minutes, about 10 GB of host memory and 9 GB of disk while it
+Opt-in (OMP_BENCH_PAPER_SIZE_TESTS=1, which .ci/run sets; 67 s on the 2-core CPU): about 10 GB of host memory and 9 GB of disk while it
 runs. tests/run/test_keep.py checks the same accounting on the smoke network in every CI run; the numbers of the
 last run by hand are in docs/results.md ("Disk per run").
 """
