@@ -181,9 +181,13 @@ def _train(cfg: RunConfig, run_dir: Path, device: str, show_progress: bool, on_e
         restore(ck, policy, ema, optimizer, scheduler, gen, cfg.train.optimizer_impl)
         epoch, step, last_eval, best = ck["epoch"], ck["step"], ck["last_eval"], ck["best_success"]
         saved = epoch
-        # evaluation lines written after this checkpoint would be repeated: drop them
+        # evaluation and training lines written after this checkpoint would be repeated: drop them, so that the
+        # logs of a resumed run are those of the uninterrupted run
         kept = [r for r in store.read_jsonl(eval_log) if r["epoch"] <= last_eval]
         store.rewrite_jsonl(eval_log, kept)
+        logged = store.read_jsonl(train_log)
+        if any(r["step"] > step for r in logged):
+            store.rewrite_jsonl(train_log, [r for r in logged if r["step"] <= step])
         say(kind="resume", epoch=epoch)
     else:  # an attempt killed before its first checkpoint may have logged: start its logs afresh too
         for log in (eval_log, train_log):

@@ -2,6 +2,7 @@ import shutil
 from pathlib import Path
 
 import pytest
+import torch
 
 from omp_bench.core import rundir, store
 from omp_bench.run import train
@@ -84,9 +85,12 @@ def test_run_stopped_after_first_evaluation_resumes_without_repeating_or_losing(
 
 
 def test_a_line_written_after_the_last_checkpoint_is_dropped_on_resume(killed_run, uninterrupted, same_training):
-    """A kill between the evaluation line and its checkpoint must not leave a duplicate."""
+    """A kill between the evaluation line and its checkpoint, or after training steps the checkpoint does not hold
+    (a Slurm requeue mid-epoch), must not leave a duplicate in eval.jsonl or train.jsonl."""
     run_dir = killed_run
     store.append_jsonl(run_dir / "eval.jsonl", {"epoch": 2, "step": 10, "success_rate": 0.0})  # orphan line
+    resumed_at = torch.load(run_dir / "checkpoints" / "latest.pt", weights_only=True)["step"]
+    store.append_jsonl(run_dir / "train.jsonl", {"step": resumed_at + 1, "epoch": 1, "loss": 0.0})  # a lost step
     train.train_run(three_epochs(), run_dir, show_progress=False)
     evals = store.read_jsonl(run_dir / "eval.jsonl")
     assert [r["epoch"] for r in evals] == [0, 1, 2, 3]
