@@ -6,7 +6,9 @@ with +y up. `cam_xmat`/`cam_xpos` take the points to the world frame, where the 
 """
 from __future__ import annotations
 
+import atexit
 import os
+import weakref
 from dataclasses import dataclass
 
 os.environ.setdefault("MUJOCO_GL", "egl")
@@ -68,6 +70,30 @@ def make_cloud(xyz: np.ndarray, rgb: np.ndarray | None, box: CropBox, n_points: 
     return out
 
 
+# Every camera still open. A script that forgets env.close() would otherwise leave its renderer to the garbage
+# collector at interpreter shutdown, when MuJoCo's EGL module is already torn down and Renderer.__del__ prints
+# "'NoneType' object has no attribute 'eglGetCurrentContext'" twice. atexit runs before module teardown, and runs
+# its hooks last-registered first: ours is registered after the first renderer exists, so after mujoco.egl's own
+# hook (eglTerminate, registered when the renderer imports it), and so it closes the cameras while EGL still works.
+_OPEN_CAMERAS: weakref.WeakSet = weakref.WeakSet()
+
+
+def _close_open_cameras() -> None:
+    for camera in list(_OPEN_CAMERAS):
+        camera.close()
+
+
+_hook_registered = False
+
+
+def _track(camera: "DepthCamera") -> None:
+    global _hook_registered
+    if not _hook_registered:
+        atexit.register(_close_open_cameras)
+        _hook_registered = True
+    _OPEN_CAMERAS.add(camera)
+
+
 class DepthCamera:
     """Renders depth (and optionally RGB) from one named camera of a MuJoCo model, headless (EGL by default)."""
 
@@ -79,6 +105,7 @@ class DepthCamera:
             raise ValueError(f"camera {camera!r} not in the model; cameras: {names}")
         self.size = size
         self.renderer = mujoco.Renderer(model, size, size)
+        _track(self)
 
     def render(self, data: mujoco.MjData, rgb: bool) -> tuple[np.ndarray, np.ndarray | None]:
         """-> (depth (H, W) float32 metres, rgb (H, W, 3) uint8 or None). Points are the caller's: each frame
@@ -112,3 +139,4 @@ class DepthCamera:
         if self.renderer is not None:
             self.renderer.close()  # avoids an EGL error at interpreter exit
             self.renderer = None
+        _OPEN_CAMERAS.discard(self)

@@ -1,5 +1,6 @@
 """Every point-cloud task as a gymnasium environment, and one evaluation's episodes on gymnasium's AsyncVectorEnv
 with the policy batched across the environments, equal to one worker's."""
+import os
 import subprocess
 import sys
 import warnings
@@ -135,3 +136,18 @@ def test_eval_workers_leave_the_config_hash_alone():
     assert base.eval.workers == 1
     assert resolve("omp-dde", "metaworld-reach", 0, "smoke", {"eval": {"workers": 4}}).config_hash() == \
         base.config_hash()
+
+
+def test_a_script_that_never_closes_its_env_exits_quietly(tmp_path):
+    """Issue 24.7: without env.close(), MuJoCo's Renderer.__del__ ran after EGL's teardown at interpreter exit and
+    printed two "'NoneType' object has no attribute 'eglGetCurrentContext'" tracebacks."""
+    script = tmp_path / "forgets_close.py"
+    script.write_text(
+        "import gymnasium\nimport omp_bench.envs\n"
+        "env = gymnasium.make('omp_bench/metaworld-drawer-close')\n"
+        "env.reset(seed=0)\n"
+        "for _ in range(3):\n    env.step(env.action_space.sample())\n")
+    done = subprocess.run([sys.executable, str(script)], capture_output=True, text=True, timeout=300,
+                          env={**os.environ, "MUJOCO_GL": "egl"})
+    assert done.returncode == 0, done.stderr
+    assert done.stderr == ""
