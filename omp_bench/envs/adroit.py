@@ -159,7 +159,8 @@ class AdroitEnv:
         self._t = 0
         return self.observe()
 
-    def step(self, action: np.ndarray) -> Step:
+    def step(self, action: np.ndarray, observe: bool = True) -> Step:
+        """observe=False: no render and no cloud (Step.obs None), for a step whose observation nobody reads."""
         if self._t >= self.episode_length:
             raise RuntimeError(f"episode over: {self.episode_length} decisions taken; call reset")
         action = np.clip(np.asarray(action, dtype=np.float64), -1.0, 1.0)
@@ -168,7 +169,7 @@ class AdroitEnv:
             self._obs, r, _, _, info = self._env.step(action)
             reward += float(r)
         self._t += 1
-        return Step(self.observe(), reward, bool(info["success"]))
+        return Step(self.observe() if observe else None, reward, bool(info["success"]))
 
     def episode_success(self, flags: list[bool]) -> float:
         """'end' (default, the references): the mean of the last two decisions' goal flags, so 0.5 is possible.

@@ -9,7 +9,9 @@ import numpy as np
 
 @dataclass
 class Step:
-    obs: dict[str, np.ndarray]  # point_cloud (P, 6), agent_pos (D,), and with record=True: img, depth, full_state
+    # point_cloud (P, 6), agent_pos (D,), and with record=True: img, depth, full_state; None after
+    # step(action, observe=False), when the caller will not read it (the evaluator: run/window.py)
+    obs: dict[str, np.ndarray] | None
     reward: float
     success: bool  # this step's success flag (info['success'] / goal achieved)
 
@@ -22,7 +24,7 @@ class PointCloudEnv(Protocol):
 
     def reset(self, seed: int) -> dict[str, np.ndarray]: ...
 
-    def step(self, action: np.ndarray) -> Step: ...
+    def step(self, action: np.ndarray, observe: bool = True) -> Step: ...
 
     def expert_action(self) -> np.ndarray: ...
 

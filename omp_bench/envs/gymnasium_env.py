@@ -6,6 +6,11 @@ nor Meta-World; an environment is built only by `gymnasium.make`. Observations a
 and `agent_pos`; actions are the task's [-1, 1] box. An episode is `episode_length` policy decisions and then
 truncates (success never terminates it, as in the references' evaluation); `info["success"]` is the step's flag and
 the last step's `info["episode_success"]` the episode's success by the task's rule (`env.success_rule`).
+
+Every step returns its observation unless the caller says otherwise: `reset(options={"observe": read})`, with read
+(episode_length + 1 booleans, the reset's observation first) marking the observations it will read, makes the other
+steps skip the render and the cloud and return zeros with `info["observed"] = False` (the evaluator's choice,
+run/window.py). The schedule lasts one episode.
 """
 from __future__ import annotations
 
@@ -70,6 +75,8 @@ class PointCloudTaskEnv(gymnasium.Env):
             "agent_pos": spaces.Box(-STATE_BOUND, STATE_BOUND, (state_dim,), dtype=np.float32)})
         self.action_space = spaces.Box(-1.0, 1.0, (action_dim,), dtype=np.float32)
         self._flags: list[bool] = []
+        self._read = None  # this episode's observe schedule (None: every step)
+        self._blank = {k: np.zeros(space.shape, space.dtype) for k, space in self.observation_space.spaces.items()}
 
     def _obs(self, raw: dict) -> dict:
         return {"point_cloud": raw["point_cloud"], "agent_pos": raw["agent_pos"]}
@@ -79,17 +86,23 @@ class PointCloudTaskEnv(gymnasium.Env):
         # the task's layout is a function of the episode seed; without one, a seed is drawn from np_random
         episode_seed = int(seed) if seed is not None else int(self.np_random.integers(2**31 - 1))
         self._flags = []
+        self._read = None if options is None or options.get("observe") is None else \
+            np.asarray(options["observe"], dtype=bool)
+        if self._read is not None and self._read.shape != (self.episode_length + 1,):
+            raise ValueError(f"options['observe'] has {self._read.size} entries; it needs episode_length + 1 = "
+                             f"{self.episode_length + 1} (the reset's observation first)")
         return self._obs(self.env.reset(episode_seed)), {"episode_seed": episode_seed}
 
     def step(self, action):
-        step = self.env.step(np.asarray(action))
+        observe = self._read is None or bool(self._read[len(self._flags) + 1])
+        step = self.env.step(np.asarray(action), observe=observe)
         self._flags.append(step.success)
         truncated = len(self._flags) >= self.episode_length
-        info = {"success": step.success}
+        info = {"success": step.success, "observed": observe}
         if truncated:
             info["episode_success"] = float(self.env.episode_success(self._flags))
             info["success_steps"] = int(sum(self._flags))
-        return self._obs(step.obs), step.reward, False, truncated, info
+        return (self._obs(step.obs) if observe else self._blank), step.reward, False, truncated, info
 
     def close(self):
         if self.env is not None:

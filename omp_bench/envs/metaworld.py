@@ -137,13 +137,14 @@ class MetaWorldEnv:
         self._t = 0
         return self.observe()
 
-    def step(self, action: np.ndarray) -> Step:
+    def step(self, action: np.ndarray, observe: bool = True) -> Step:
+        """observe=False: no render and no cloud (Step.obs None), for a step whose observation nobody reads."""
         if self._t >= self.episode_length:
             raise RuntimeError(f"episode over: {self.episode_length} steps taken; call reset")
         action = np.clip(np.asarray(action, dtype=np.float64), -1.0, 1.0)
         self._state, reward, _, _, info = self._env.step(action)
         self._t += 1
-        return Step(self.observe(), float(reward), bool(info["success"]))
+        return Step(self.observe() if observe else None, float(reward), bool(info["success"]))
 
     def episode_success(self, flags: list[bool]) -> float:
         """'any': success at any step (default). 'reference': the references' multi-step wrapper reported only the

@@ -2,7 +2,8 @@
 
 The observation window holds the last n_obs_steps observations (the first one repeated at reset, like the
 references' multi-step wrapper); each policy call executes n_action_steps actions. Every episode's seed is recorded,
-so any evaluation can be replayed exactly.
+so any evaluation can be replayed exactly. Only the observations that enter a window are rendered (run/window.py);
+`observe_every_step` renders every one, as omp-bench did before, with the same actions and results.
 """
 from __future__ import annotations
 
@@ -13,6 +14,7 @@ import numpy as np
 import torch
 
 from omp_bench.envs import tasks
+from omp_bench.run import window as obs_window
 
 
 FRESH_SEED_FLOOR = 2 ** 30  # fresh seeds lie in [2^30, 2^31): above every fixed, re-evaluation and demo seed
@@ -41,8 +43,11 @@ def _window_tensor(window: deque, device) -> dict:
                                                                                           "agent_pos")}
 
 
-def run_episode(env, policy, seed: int, device, recorder=None) -> dict:
-    """One seeded episode; a `video.EpisodeRecorder` also gets the colour frame of every step."""
+def run_episode(env, policy, seed: int, device, recorder=None, observe_every_step: bool = False) -> dict:
+    """One seeded episode; a `video.EpisodeRecorder` also gets the colour frame of every step (rendered apart from
+    the observation, so recording does not change which observations are built)."""
+    read = obs_window.read_steps(env.episode_length, policy.n_obs_steps, policy.n_action_steps,
+                                 every_step=observe_every_step)
     obs = env.reset(seed)
     policy.reset()
     window = deque([obs] * policy.n_obs_steps, maxlen=policy.n_obs_steps)
@@ -55,10 +60,11 @@ def run_episode(env, policy, seed: int, device, recorder=None) -> dict:
     while len(flags) < env.episode_length:
         actions = policy.predict_action(_window_tensor(window, device), generator=generator)["action"][0]
         chunk += 1
+        obs_window.check_chunk(len(actions), policy.n_action_steps)
         for i, action in enumerate(actions.cpu().numpy()):
             if len(flags) >= env.episode_length:
                 break
-            step = env.step(action)
+            step = env.step(action, observe=bool(read[len(flags) + 1]))  # obs None: never in a window
             window.append(step.obs)
             flags.append(step.success)
             ret += step.reward
@@ -71,11 +77,13 @@ def run_episode(env, policy, seed: int, device, recorder=None) -> dict:
 class Evaluator:
     """Holds the environment(s) for all of a run's evaluations (building one costs a renderer and a model).
     eval.workers > 1: that many environments on gymnasium's AsyncVectorEnv, the policy batched across them
-    (`vector_eval`), with per-episode results equal to one worker's."""
+    (`vector_eval`), with per-episode results equal to one worker's. observe_every_step: build every step's
+    observation, not only those the policy reads (the same results, slower: for comparisons)."""
 
-    def __init__(self, cfg, device, workers: int | None = None):
+    def __init__(self, cfg, device, workers: int | None = None, observe_every_step: bool = False):
         self.cfg = cfg
         self.device = device
+        self.observe_every_step = observe_every_step
         self.workers = int(workers or cfg.eval.workers)
         if self.workers > 1:
             from omp_bench.run import vector_eval
@@ -99,8 +107,9 @@ class Evaluator:
         if self.workers > 1:
             from omp_bench.run import vector_eval
 
-            return vector_eval.run_episodes(self.env, policy, seeds, self.device)
-        return [run_episode(self.env, policy, s, self.device) for s in seeds]
+            return vector_eval.run_episodes(self.env, policy, seeds, self.device, self.observe_every_step)
+        return [run_episode(self.env, policy, s, self.device, observe_every_step=self.observe_every_step)
+                for s in seeds]
 
     def evaluate(self, policy, seeds: list[int], videos: int = 0, video_path=None, label: str = "") -> dict:
         """Success over seeded episodes; the first `videos` episodes are also written as MP4 to
@@ -113,7 +122,7 @@ class Evaluator:
         episodes, written = [], []
         for s in seeds[:videos]:  # recorded episodes run on one environment (their results equal the others')
             recorder = EpisodeRecorder(self.single_env.episode_length, s, label)
-            episodes.append(run_episode(self.single_env, policy, s, self.device, recorder))
+            episodes.append(run_episode(self.single_env, policy, s, self.device, recorder, self.observe_every_step))
             written.append(str(write_mp4(recorder.frames, video_path(s))))
         episodes += self.rollouts(policy, seeds[videos:])
         policy.train(was_training)
