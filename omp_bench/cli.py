@@ -807,29 +807,47 @@ def prelim_starvation(out: Path = typer.Option(PRELIM_OUT, help="Folder for star
 
 @prelim_app.command("spectral")
 def prelim_spectral(out: Path = typer.Option(PRELIM_OUT, help="Folder for the table, JSON and figure."),
+                    variant: str = typer.Option("action-time", help="action-time: policies whose chunk is the sines "
+                                                "(App. C.2.1); flow-time: the sines over the flow time regressed, "
+                                                "MeanFlow through the inverse transform (App. C.1.1, Fig. 2a)."),
                     budgets: str = typer.Option("200,1000,2000", help="Training steps at which to measure."),
                     time_embed: str = typer.Option("sinusoidal", help="How tau, t, r enter: sinusoidal or raw."),
-                    methods_: str = typer.Option("flow,meanflow,omp", "--methods", help="flow, meanflow, omp."),
-                    derivative: str = typer.Option("dde", help="du/dt of MeanFlow and OMP: dde or jvp."),
-                    batch: int = typer.Option(32, help="Trajectories per training step."),
+                    methods_: Optional[str] = typer.Option(None, "--methods", help="action-time: flow, meanflow, "
+                                                           "omp (all by default); flow-time: flow, meanflow."),
+                    derivative: str = typer.Option("dde", help="action-time: du/dt of MeanFlow and OMP, dde or jvp."),
+                    batch: Optional[int] = typer.Option(None, help="Samples per training step (32 trajectories; "
+                                                        "flow-time: 256 times)."),
                     lr: float = typer.Option(1e-3, help="Adam learning rate (all methods)."),
-                    hidden: int = typer.Option(64, help="MLP width."),
+                    hidden: Optional[int] = typer.Option(None, help="MLP width (64; flow-time: 128)."),
                     layers: int = typer.Option(3, help="MLP layers."),
-                    horizon: int = typer.Option(32, help="Samples per 1 s trajectory."),
-                    flow_steps: int = typer.Option(10, help="Euler steps of the vanilla multi-step policy."),
-                    lambda_da: float = typer.Option(1.0, help="OMP's weight of directional alignment."),
+                    horizon: int = typer.Option(32, help="action-time: samples per 1 s trajectory."),
+                    flow_steps: int = typer.Option(10, help="action-time: Euler steps of the vanilla policy."),
+                    lambda_da: float = typer.Option(1.0, help="action-time: OMP's weight of directional alignment."),
                     seed: int = typer.Option(0, help="Seed of weights, data and noise."),
-                    name: Optional[str] = typer.Option(None, help="File stem (default spectral[-raw]).")):
+                    name: Optional[str] = typer.Option(None, help="File stem (default spectral[-raw], "
+                                                       "spectral-flow-time[-raw]).")):
     """Magnitude response |H(f)| of vanilla flow matching, MeanFlow and OMP trained on a sum of sines."""
     import torch
 
-    from omp_bench.prelim import spectral
-
     torch.set_num_threads(1)
-    s = spectral.SpectralSettings(budgets=tuple(_list_of(budgets, int, "--budgets")), time_embed=time_embed,
-                                  methods=tuple(m.strip() for m in methods_.split(",") if m.strip()),
-                                  derivative=derivative, batch=batch, lr=lr, hidden=hidden, layers=layers,
-                                  horizon=horizon, flow_steps=flow_steps, lambda_da=lambda_da, seed=seed)
+    common = {"budgets": tuple(_list_of(budgets, int, "--budgets")), "time_embed": time_embed, "lr": lr,
+              "layers": layers, "seed": seed}
+    common.update({k: v for k, v in (("batch", batch), ("hidden", hidden)) if v is not None})
+    if methods_ is not None:
+        common["methods"] = tuple(m.strip() for m in methods_.split(",") if m.strip())
+    if variant == "flow-time":
+        from omp_bench.prelim import spectral_flowtime as experiment
+
+        s = experiment.FlowTimeSettings(**common)
+        stem = "spectral-flow-time"
+    elif variant == "action-time":
+        from omp_bench.prelim import spectral as experiment
+
+        s = experiment.SpectralSettings(**common, derivative=derivative, horizon=horizon, flow_steps=flow_steps,
+                                        lambda_da=lambda_da)
+        stem = "spectral"
+    else:
+        raise UserError(f"unknown --variant {variant!r}; allowed: action-time, flow-time")
     s.validate()
     preflight.folder_path(out, "--out")
 
@@ -837,8 +855,8 @@ def prelim_spectral(out: Path = typer.Option(PRELIM_OUT, help="Folder for the ta
         console.print(f"{method:9s} {step:6d} steps  |H| " + " ".join(f"{r['H'][f]:.2f}" for f in s.freqs)
                       + f"  ({r['seconds']:.0f} s)", highlight=False)
 
-    stem = name or ("spectral" if time_embed == "sinusoidal" else f"spectral-{time_embed}")
-    files = spectral.write(spectral.run(s, progress), out, stem)
+    stem = name or (stem if time_embed == "sinusoidal" else f"{stem}-{time_embed}")
+    files = experiment.write(experiment.run(s, progress), out, stem)
     print(files[0].read_text())
     console.print("wrote " + ", ".join(map(str, files)))
 

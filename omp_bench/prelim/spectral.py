@@ -349,12 +349,14 @@ def load(path: Path) -> dict:
     return result
 
 
-def write(result: dict, out: Path, name: str = "spectral") -> list[Path]:
-    """out/<name>.md, out/<name>.json (everything), out/prelim-<name>.png/.pdf."""
+def write(result: dict, out: Path, name: str = "spectral", render=None) -> list[Path]:
+    """out/<name>.md, out/<name>.json (everything), out/prelim-<name>.png/.pdf; `render` = (markdown, figure) of
+    another variant (spectral_flowtime's), this module's by default."""
     from omp_bench.report.plots import save_figure
     from omp_bench.core.store import atomic_write_json, atomic_write_text
 
+    to_markdown, to_figure = render or (markdown, figure)
     out = Path(out)
-    atomic_write_text(out / f"{name}.md", markdown(result))
+    atomic_write_text(out / f"{name}.md", to_markdown(result))
     atomic_write_json(out / f"{name}.json", result)
-    return [out / f"{name}.md", out / f"{name}.json", *save_figure(figure(result), out / f"prelim-{name}")]
+    return [out / f"{name}.md", out / f"{name}.json", *save_figure(to_figure(result), out / f"prelim-{name}")]

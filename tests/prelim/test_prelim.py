@@ -8,6 +8,7 @@ import torch
 
 from omp_bench.core.errors import UserError
 from omp_bench.prelim import spectral
+from omp_bench.prelim import spectral_flowtime as flowtime
 from omp_bench.prelim import starvation
 
 
@@ -137,6 +138,7 @@ def test_cli_defaults_are_the_settings_defaults():
     from omp_bench import cli
 
     pairs = ((cli.prelim_spectral, spectral.SpectralSettings(), {"methods_": "methods", "budgets": "budgets"}),
+             (cli.prelim_spectral, flowtime.FlowTimeSettings(), {"methods_": "methods", "budgets": "budgets"}),
              (cli.prelim_starvation, starvation.StarvationSettings(), {"threshold": "threshold_deg"}))
     for command, settings, renames in pairs:
         checked = 0
@@ -145,12 +147,14 @@ def test_cli_defaults_are_the_settings_defaults():
             if not hasattr(settings, field):
                 continue
             default = param.default.default
+            if default is None:  # None: each variant's own default is used
+                continue
             expected = getattr(settings, field)
             if isinstance(expected, tuple):
                 default = tuple(type(expected[0])(v) for v in default.split(","))
             assert default == expected, (command.__name__, name)
             checked += 1
-        assert checked >= 8
+        assert checked >= 4
 
 
 def test_spectral_result_round_trips_through_json(tmp_path):
@@ -159,3 +163,56 @@ def test_spectral_result_round_trips_through_json(tmp_path):
     spectral.write(result, tmp_path, "t")
     again = spectral.load(tmp_path / "t.json")
     assert spectral.markdown(again) == (tmp_path / "t.md").read_text()
+
+
+def test_flow_time_target_is_the_exact_running_average_of_the_sines():
+    s = flowtime.FlowTimeSettings()
+    g = torch.Generator().manual_seed(0)
+    phases, r, t = flowtime.draw(16, s, g)
+    phases, r, t = phases.double(), r.double(), t.double()
+    taus = r[:, None] + (t - r)[:, None] * torch.linspace(0, 1, 4001, dtype=torch.float64)[None]
+    v = torch.stack([flowtime.velocity(taus[:, k], phases, s) for k in range(taus.shape[1])], dim=1)
+    numeric = torch.trapezoid(v, taus, dim=1) / (t - r)
+    assert torch.allclose(flowtime.average_velocity(r, t, phases, s), numeric, atol=1e-6)
+    # where the interval closes, the average is the velocity itself
+    assert torch.allclose(flowtime.average_velocity(t, t, phases, s), flowtime.velocity(t, phases, s))
+
+
+def test_inverse_transform_of_the_exact_average_recovers_the_velocity():
+    """u + (t - r) du/dt of the true u(0, t) is v(t) (the MeanFlow identity): a network that learnt u exactly is
+    scored 1.0 at every frequency, and one that learnt v in u's place is not."""
+    s = flowtime.FlowTimeSettings()
+    phases = torch.rand(8, len(s.freqs), dtype=torch.float64) * 6.28
+    t = (torch.arange(s.grid, dtype=torch.float64) / s.grid).repeat(8)
+    rep = phases.repeat_interleave(s.grid, dim=0)
+    v = flowtime.velocity(t, rep, s).reshape(8, s.grid, 1)
+    exact = lambda r_, t_, ph: flowtime.average_velocity(r_, t_, ph, s)  # noqa: E731
+    recovered = flowtime.implied_velocity("meanflow", exact, t, rep).reshape(v.shape)
+    assert torch.allclose(recovered, v, atol=1e-6)
+    wrong = lambda r_, t_, ph: flowtime.velocity(t_, ph, s)  # noqa: E731
+    scored = spectral.response(flowtime.implied_velocity("meanflow", wrong, t, rep).reshape(v.shape), v, s.freqs)
+    assert scored["rel_error"] > 0.5
+
+
+def test_flow_time_target_power_falls_with_frequency_and_its_bound_is_the_papers_1_over_64():
+    p = flowtime.target_power_ratio(flowtime.FlowTimeSettings(target_samples=20_000))
+    assert p["envelope"][8] / p["envelope"][1] == pytest.approx(1 / 64)
+    for key in ("spectrum", "drawn"):
+        values = [p[key][f] for f in (1, 2, 4, 8)]
+        assert values == sorted(values, reverse=True) and values[0] < 1, key
+
+
+def test_cli_flow_time_variant_writes_its_report(tmp_path):
+    from typer.testing import CliRunner
+
+    from omp_bench.cli import app
+
+    res = CliRunner().invoke(app, ["prelim", "spectral", "--variant", "flow-time", "--out", str(tmp_path),
+                                   "--budgets", "3,6", "--batch", "8", "--hidden", "16"])
+    assert res.exit_code == 0, res.output
+    md = (tmp_path / "spectral-flow-time.md").read_text()
+    assert "(1/64)" in md and "inverse transform" in md and "At 6 steps" in md
+    assert set(json.loads((tmp_path / "spectral-flow-time.json").read_text())["methods"]) == {"flow", "meanflow"}
+    assert (tmp_path / "prelim-spectral-flow-time.png").stat().st_size > 0
+    with pytest.raises(UserError, match="allowed: flow, meanflow"):
+        flowtime.FlowTimeSettings(methods=("omp",)).validate()
