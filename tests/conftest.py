@@ -17,7 +17,12 @@ warnings.filterwarnings("ignore", message="Constant\\(s\\) may be too high")
 def _cache(tmp_path_factory):
     """Every test shares one demo cache (CI points it inside the clone); never the user's own."""
     if "OMP_BENCH_CACHE" not in os.environ:
-        os.environ["OMP_BENCH_CACHE"] = str(tmp_path_factory.mktemp("cache"))
+        # under pytest-xdist each worker has its own basetemp below one shared folder: the workers share the cache
+        # there (demo generation takes a file lock), so a dataset is made once per session, not once per worker
+        shared = tmp_path_factory.getbasetemp()
+        if os.environ.get("PYTEST_XDIST_WORKER"):
+            shared = shared.parent
+        os.environ["OMP_BENCH_CACHE"] = str(shared / "cache")
     import torch
 
     torch.set_num_threads(1)
