@@ -23,7 +23,8 @@ from omp_bench.core.validation import (Count, Flag, NonNegative, NonNegativeInt,
                                        build, choice)
 
 Device = choice(r"auto|cpu|mps|cuda(:\d+)?", "auto, cpu, mps, cuda, cuda:N")
-SUCCESS_RULES = {"metaworld": ("any", "reference"), "adroit": ("end", "any")}
+SUCCESS_RULES = {"metaworld": ("any", "reference"), "adroit": ("end", "any"), "gym": ("any", "end")}
+EXPERT_REF = re.compile(r"[A-Za-z_]\w*(\.[A-Za-z_]\w*)*:[A-Za-z_]\w*")
 
 
 @dataclass
@@ -84,6 +85,7 @@ class EnvConfig:
     # Meta-World: "any" = success at any step; "reference" = only the last n_obs_steps flags of every executed chunk
     # of n_action_steps are checked (the references' multi-step wrapper)
     # Adroit: "end" = goal achieved at the end (mean of the last two flags, the references); "any" = any step
+    # plugin tasks (gym:...): "any" = success at any step (default); "end" = the last step's info["success"]
     success_rule: Literal["any", "reference", "end"] | None = None
     action_repeat: Count | None = None  # None: family default (Adroit references: 2; Meta-World 1)
     # Meta-World point-cloud frame: "reference" (the references' camera-based frame and crop, so their datasets and
@@ -98,6 +100,9 @@ class DataConfig:
     min_success_steps: Count | None = None  # None: family default (Meta-World 5, Adroit 10)
     holdout_validation: Flag = False  # references hold out 2% (>= 1 episode): "10 demos" trained on 9
     dataset: Text | None = None  # a dataset in the reference zarr layout instead of the cached demos
+    # module:function, observation dict -> action: the expert whose episodes are the demos, in place of the task's
+    # scripted one (a plugin task has none); None: the scripted expert
+    expert: Text | None = None
     demo_seed: NonNegativeInt = 0  # seed of the first demo episode (episodes use demo_seed, demo_seed+1, ...)
 
 
@@ -187,11 +192,26 @@ class RunConfig:
         stored = self.data.points_stored
         if points is not None and self.data.dataset is None and stored is not None and points > stored:
             raise ValueError(f"train.train_points={points} must be <= data.points_stored={self.data.points_stored}")
+        self._demos_have_a_source()
         rules = SUCCESS_RULES.get(self.family)
         if self.env.success_rule is not None and rules and self.env.success_rule not in rules:
             raise ValueError(f"env.success_rule={self.env.success_rule!r} is not a {self.family} rule; allowed: "
                              f"{', '.join(rules)}")
         return self
+
+    def _demos_have_a_source(self) -> None:
+        expert = self.data.expert
+        if expert is not None and not EXPERT_REF.fullmatch(expert):
+            raise ValueError(f"data.expert={expert!r} must name a function as module:function, e.g. "
+                             f"mylab.experts:reach")
+        if self.family != "gym":
+            return
+        if self.data.dataset is None and expert is None:
+            raise ValueError(f"task {self.task} has no scripted expert: give its demos as --dataset PATH (DP3's zarr "
+                             f"layout) or --set data.expert=module:function (observation dict -> action)")
+        if self.eval.video_episodes:
+            raise ValueError(f"eval.video_episodes={self.eval.video_episodes}: plugin task {self.task} records no "
+                             f"videos; set it to 0")
 
     def _fill_task_defaults(self) -> None:
         """Settings left None mean the task's reference value; write it in, so the config (its hash, the demo cache
@@ -199,6 +219,8 @@ class RunConfig:
         from omp_bench.envs import tasks  # no simulator: names and reference values only
 
         spec = tasks.registry().get(self.task)
+        if spec is None and self.family == "gym" and None in (self.env.episode_length, self.data.points_stored):
+            spec = tasks.get(self.task)  # a plugin task's defaults are its environment's: built once, then cached
         if spec is None:  # an unknown task is resolve()'s one-line error
             return
         if self.env.episode_length is None:
@@ -215,7 +237,9 @@ class RunConfig:
 
     @property
     def family(self) -> str:
-        return self.task.split("-", 1)[0]
+        from omp_bench.envs import tasks
+
+        return tasks.family_of(self.task)
 
     @property
     def epochs(self) -> int:
@@ -234,8 +258,10 @@ NOT_HASHED = {"train": ("keep_top_k", "kept_precision", "keep_resume_state", "op
 # fills it into a config.yaml that lacks the key: the folder reads back, and resumes, as what it was.
 # objective.dde_precision: every earlier OMP-DDE ran its difference passes at the step's precision (inherit).
 # train.kept_precision, train.keep_resume_state: an earlier folder kept float32 policies and its whole latest.pt.
+# data.expert: every earlier folder's demos came from its task's scripted expert (None).
 SINCE_ADDED = {("train", "drop_last"): True, ("objective", "dde_precision"): "inherit",
-               ("train", "kept_precision"): "float32", ("train", "keep_resume_state"): True}
+               ("train", "kept_precision"): "float32", ("train", "keep_resume_state"): True,
+               ("data", "expert"): None}
 # An objective setting exists only in the objectives that declare it: (section, key) -> a key its section then
 # holds too (objective.derivative: MeanFlow's family, OMP and MP1; FlowPolicy's and DP3's settings have neither).
 SINCE_ADDED_BESIDE = {("objective", "dde_precision"): "derivative"}
@@ -387,6 +413,10 @@ def resolve(method: str, task: str, seed: int, profile: str = "paper", overrides
         check_keys(layer)
         values = deep_update(values, layer)
     cfg = build(RunConfig, values)  # first, and without torch: a bad section value is refused in a blink
+    if cfg.data.expert is not None:  # importable and callable, or refused before any run starts
+        from omp_bench.core.imports import load_function
+
+        load_function(cfg.data.expert, "data.expert")
     cfg.objective = spec.objective_settings(cfg.objective)  # fills defaults; imports the objective (and torch)
     if cfg.train.compile and cfg.objective.get("derivative") == "jvp" and cfg.objective.get("jvp_mode") == "mp1":
         raise UserError("objective.jvp_mode=mp1 cannot run with train.compile=true (MP1's JVP is a double backward, "

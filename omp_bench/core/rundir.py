@@ -67,7 +67,10 @@ class RunKey:
 
     @property
     def parts(self) -> tuple[str, ...]:
-        return tuple(p for p in (self.method, self.variant, self.task, f"{SEED_PREFIX}{self.seed}") if p)
+        from omp_bench.envs.tasks import folder_name
+
+        return tuple(p for p in (self.method, self.variant, folder_name(self.task), f"{SEED_PREFIX}{self.seed}")
+                     if p)
 
     def path(self, experiment_dir: Path) -> Path:
         return Path(experiment_dir).joinpath(*self.parts)
@@ -78,7 +81,10 @@ class RunKey:
         parts = Path(rel).parts
         if len(parts) not in (3, 4) or not re.fullmatch(rf"{SEED_PREFIX}-?\d+", parts[-1]):
             return None
-        return cls(parts[0], parts[1] if len(parts) == 4 else "", parts[-2], int(parts[-1][len(SEED_PREFIX):]))
+        from omp_bench.envs.tasks import from_folder_name
+
+        return cls(parts[0], parts[1] if len(parts) == 4 else "", from_folder_name(parts[-2]),
+                   int(parts[-1][len(SEED_PREFIX):]))
 
 
 def single_run_dir(results: Path, method: str, task: str, seed: int) -> Path:

@@ -3,7 +3,8 @@
 An episode is the expert acting for `episode_length` steps from a seeded reset; it is kept when it has at least
 `min_success_steps` success steps (Meta-World 5, Adroit 10: the references' filters). Seeds run demo_seed,
 demo_seed + 1, ... until enough episodes are accepted, and every accepted seed is stored in meta/episode_seeds,
-so the same settings give byte-identical datasets.
+so the same settings give byte-identical datasets. The expert is the task's scripted one, or the function that
+data.expert names (module:function, observation dict -> action: how a plugin task gets its demos).
 """
 from __future__ import annotations
 
@@ -21,7 +22,7 @@ from omp_bench.core.errors import UserError
 from omp_bench.core.store import cache_dir, file_lock, replace_dir
 from omp_bench.data.zarr_io import read_dataset, write_dataset
 
-FAMILY_MIN_SUCCESS = {"metaworld": 5, "adroit": 10}
+FAMILY_MIN_SUCCESS = {"metaworld": 5, "adroit": 10, "gym": 1}  # plugin tasks: at least one success step
 MAX_ATTEMPTS_FACTOR = 5  # give up after this many rejected episodes per wanted episode
 
 
@@ -36,29 +37,51 @@ class DemoSettings:
     action_repeat: int | None = None
     seed: int = 0
     pc_frame: str = "reference"
+    expert: str | None = None  # module:function; None: the task's scripted expert
 
     @classmethod
     def from_run(cls, cfg) -> "DemoSettings":
         return cls(task=cfg.task, episodes=cfg.data.demos, points=cfg.data.points_stored,
                    episode_length=cfg.env.episode_length, image_size=cfg.env.image_size,
                    min_success_steps=cfg.data.min_success_steps, action_repeat=cfg.env.action_repeat,
-                   seed=cfg.data.demo_seed, pc_frame=cfg.env.pc_frame)
+                   seed=cfg.data.demo_seed, pc_frame=cfg.env.pc_frame, expert=cfg.data.expert)
 
     def key(self) -> str:
-        blob = json.dumps(self.__dict__, sort_keys=True).encode()
+        """The settings' hash; a setting added later is left out at its earlier value (the scripted expert), so
+        the datasets cached before it keep their names."""
+        kept = {k: v for k, v in self.__dict__.items() if not (k == "expert" and v is None)}
+        blob = json.dumps(kept, sort_keys=True).encode()
         return hashlib.sha256(blob).hexdigest()[:10]
 
     def path(self) -> Path:
-        return cache_dir("demos") / f"{self.task}-{self.episodes}ep-{self.key()}.zarr"
+        return cache_dir("demos") / f"{tasks.folder_name(self.task)}-{self.episodes}ep-{self.key()}.zarr"
 
 
-def collect_episode(env, seed: int, min_success: int) -> dict[str, np.ndarray] | None:
-    """One expert rollout; None if it fails the success filter."""
+def load_expert(ref: str, action_dim: int):
+    """The function data.expert names, wrapped so that what it returns is checked: (action_dim,) finite numbers."""
+    from omp_bench.core.imports import load_function
+
+    fn = load_function(ref, "data.expert")
+
+    def act(obs: dict) -> np.ndarray:
+        action = np.asarray(fn(obs), dtype=np.float32)
+        wrong = f"an action of shape {action.shape}" if action.shape != (action_dim,) else \
+            "NaN or inf" if not np.isfinite(action).all() else None
+        if wrong:
+            raise UserError(f"data.expert={ref!r} returned {wrong}; the task takes finite actions of shape "
+                            f"({action_dim},)")
+        return action
+
+    return act
+
+
+def collect_episode(env, seed: int, min_success: int, expert=None) -> dict[str, np.ndarray] | None:
+    """One expert rollout (`expert(obs)`, else the env's scripted expert); None if it fails the success filter."""
     obs = env.reset(seed)
     rows: dict[str, list] = {k: [] for k in ("point_cloud", "state", "action", "img", "depth", "full_state")}
     successes = 0
     for _ in range(env.episode_length):
-        action = env.expert_action()
+        action = env.expert_action() if expert is None else expert(obs)
         for key, src in (("point_cloud", "point_cloud"), ("state", "agent_pos"), ("img", "img"),
                          ("depth", "depth"), ("full_state", "full_state")):
             if src in obs:
@@ -81,6 +104,7 @@ def generate(settings: DemoSettings, out: Path, progress=None) -> dict:
     env_cfg = EnvConfig(episode_length=settings.episode_length, image_size=settings.image_size,
                         action_repeat=settings.action_repeat, pc_frame=settings.pc_frame)
     env = tasks.make_env(settings.task, env_cfg, n_points=settings.points, record=True, color=True)
+    expert = None if settings.expert is None else load_expert(settings.expert, env.action_dim)
     episodes, seeds, rejected = [], [], []
     seed = settings.seed
     try:
@@ -88,7 +112,7 @@ def generate(settings: DemoSettings, out: Path, progress=None) -> dict:
             if len(rejected) > MAX_ATTEMPTS_FACTOR * settings.episodes:
                 raise UserError(f"{settings.task}: the expert passed the success filter in only {len(episodes)} of "
                                 f"{len(episodes) + len(rejected)} episodes; wanted {settings.episodes}")
-            ep = collect_episode(env, seed, min_success)
+            ep = collect_episode(env, seed, min_success, expert)
             (episodes.append(ep), seeds.append(seed)) if ep is not None else rejected.append(seed)
             seed += 1
             if progress:

@@ -41,7 +41,9 @@ def make(task: str, **kwargs) -> gymnasium.Env:
     """gymnasium.make of a task by its omp-bench name; importable by name, so AsyncVectorEnv workers can use it."""
     from omp_bench.envs import tasks
 
-    tasks.get(task)  # an unknown name: a one-line error naming the allowed ones
+    spec = tasks.get(task)  # an unknown name: a one-line error naming the allowed ones
+    if spec.family == "gym":  # a plugin task is a gymnasium env already: adapted here, not registered again
+        return PointCloudTaskEnv(task, **kwargs)
     register_all()
     return gymnasium.make(env_id(task), **kwargs)
 

@@ -1,10 +1,11 @@
-"""Task names (`metaworld-<task>`, `adroit-<task>`), their families and difficulty groups, and the env factory."""
+"""Task names (`metaworld-<task>`, `adroit-<task>`, plugin tasks `gym:...`: envs/gym_tasks.py), their families and
+difficulty groups, and the env factory."""
 from __future__ import annotations
 
-from dataclasses import dataclass
 from functools import lru_cache
 
 from omp_bench.core.errors import unknown
+from omp_bench.envs.task_spec import TaskSpec
 
 # Seo et al. 2022 difficulty split of all 50 Meta-World tasks; the paper's 34 are marked in PAPER_METAWORLD.
 METAWORLD_GROUPS = {
@@ -22,30 +23,6 @@ NOT_IN_PAPER = {"button-press-topdown", "button-press-topdown-wall", "coffee-but
                 "handle-press-side", "handle-pull-side", "basketball", "bin-picking", "box-close", "coffee-push",
                 "push-wall", "sweep", "sweep-into", "pick-out-of-hole", "push-back"}
 ADROIT_TASKS = ["hammer", "door", "pen"]
-# The references' per-task protocol, the defaults of env.episode_length and data.points_stored:
-# pen-v0 had 100 simulator steps (every other task 200); Adroit demos and evaluation used 512 points throughout,
-# Meta-World demos 1024 (evaluated on 512, the references' own quirk).
-REFERENCE_EPISODE_LENGTH = {"adroit-pen": 100}
-DEFAULT_EPISODE_LENGTH = 200
-FAMILY_POINTS_STORED = {"metaworld": 1024, "adroit": 512}
-
-
-@dataclass(frozen=True)
-class TaskSpec:
-    name: str  # e.g. metaworld-reach
-    family: str  # metaworld | adroit
-    env_task: str  # the family's own name, e.g. reach
-    group: str  # easy | medium | hard | very-hard for Meta-World; the task itself for Adroit
-    in_paper: bool
-
-    @property
-    def episode_length(self) -> int:
-        """The reference episode length in simulator steps."""
-        return REFERENCE_EPISODE_LENGTH.get(self.name, DEFAULT_EPISODE_LENGTH)
-
-    @property
-    def points_stored(self) -> int:
-        return FAMILY_POINTS_STORED[self.family]
 
 
 @lru_cache(maxsize=1)
@@ -59,7 +36,29 @@ def registry() -> dict[str, TaskSpec]:
     return out
 
 
+def family_of(name: str) -> str:
+    """The task's family from its name alone (no module imported, no environment built)."""
+    from omp_bench.envs import gym_tasks
+
+    return gym_tasks.FAMILY if gym_tasks.is_plugin(name) else name.split("-", 1)[0]
+
+
+# A plugin task's env id may hold a namespace (gym:ALE/Pong-v5): in folder and file names its "/" is "+", a
+# character no task name, module or gymnasium id holds, so the name reads back from the folder.
+def folder_name(name: str) -> str:
+    return name.replace("/", "+")
+
+
+def from_folder_name(folder: str) -> str:
+    return folder.replace("+", "/")
+
+
 def get(name: str) -> TaskSpec:
+    """A built-in task, or a plugin task resolved (its environment built once and checked against the contract)."""
+    from omp_bench.envs import gym_tasks
+
+    if gym_tasks.is_plugin(name):
+        return gym_tasks.spec(name)
     reg = registry()
     if name not in reg:
         raise unknown("task", name, reg)
@@ -73,6 +72,8 @@ METAWORLD_DIMS = (4, 9)
 
 def dims(name: str) -> tuple[int, int]:
     spec = get(name)
+    if spec.family == "gym":
+        return spec.action_dim, spec.state_dim
     return METAWORLD_DIMS if spec.family == "metaworld" else ADROIT_DIMS[spec.env_task]
 
 
@@ -82,6 +83,10 @@ def make_env(name: str, env_cfg, n_points: int, record: bool = False, color: boo
     `horizon` (a HorizonConfig) tells Meta-World's `reference` success rule which steps the references checked."""
     spec = get(name)
     episode_length = env_cfg.episode_length or spec.episode_length
+    if spec.family == "gym":
+        from omp_bench.envs.gym_tasks import GymTaskEnv
+
+        return GymTaskEnv(spec, n_points=n_points, episode_length=episode_length, success_rule=env_cfg.success_rule)
     if spec.family == "metaworld":
         from omp_bench.envs.metaworld import MetaWorldEnv
 

@@ -4,6 +4,8 @@ Aggregation, in this order: each run's score from its eval.jsonl (`scoring`, top
 and std over seeds; per column (an Adroit task, a Meta-World difficulty group) the mean of the task means and the
 mean of the task stds (the references' convention); "Average" the task-weighted mean over all tasks present. A
 column whose tasks are not all present is marked with the count it covers, never silently averaged over fewer.
+A plugin task (gym:...) with runs gets a column of its own after the paper's, outside the Average, which stays
+the paper's suite.
 """
 from __future__ import annotations
 
@@ -36,6 +38,7 @@ class Column:
     key: str  # the paper CSV's prefix, e.g. mw_easy
     title: str
     tasks: tuple[str, ...]
+    in_average: bool = True  # false: a plugin task's column, beside the paper's suite and not in its Average
 
 
 def paper_columns() -> list[Column]:
@@ -48,6 +51,12 @@ def paper_columns() -> list[Column]:
             Column("mw_medium", f"Medium ({len(groups['medium'])})", groups["medium"]),
             Column("mw_hard", f"Hard ({len(groups['hard'])})", groups["hard"]),
             Column("mw_very_hard", f"Very Hard ({len(groups['very-hard'])})", groups["very-hard"])]
+
+
+def columns_for(runs: list["RunScore"]) -> list[Column]:
+    """The paper's columns, then one per plugin task the runs have."""
+    plugins = sorted({r.task for r in runs if tasks.family_of(r.task) == "gym"})
+    return paper_columns() + [Column(t, t, (t,), in_average=False) for t in plugins]
 
 
 # -- reading runs ---------------------------------------------------------------------------------------------
@@ -147,14 +156,15 @@ def aggregate(runs: list[RunScore], columns: list[Column], seeds: tuple[int, ...
             cell.missing_seeds = any(stats[t][2] != expected_seeds for t in present)
             cell.max_seeds = max(len(stats[t][2]) for t in present)
         cells[col.key] = cell
-        all_present += present
-    avg = Cell(tasks_present=len(all_present), tasks_expected=sum(len(c.tasks) for c in columns),
+        all_present += present if col.in_average else []
+    averaged = [c for c in columns if c.in_average]
+    avg = Cell(tasks_present=len(all_present), tasks_expected=sum(len(c.tasks) for c in averaged),
                seeds=expected_seeds, protocols=tuple(sorted({r.seed_protocol for r in runs
                                                              if r.task in all_present})))
     if all_present:
         avg.mean = float(np.mean([stats[t][0] for t in all_present]))  # task-weighted
         avg.std = float(np.mean([stats[t][1] for t in all_present]))
-        avg.missing_seeds = any(cells[c.key].missing_seeds for c in columns)
+        avg.missing_seeds = any(cells[c.key].missing_seeds for c in averaged)
         avg.max_seeds = max(len(stats[t][2]) for t in all_present)
     cells["average"] = avg
     return cells
@@ -209,7 +219,8 @@ def build_rows(kind: str, runs: list[RunScore], with_paper: bool, seeds=None) ->
     if kind not in TABLES:
         raise UserError(f"unknown table {kind!r}; allowed: {', '.join(TABLES)}")
     csv_name, variant_col, shown_variants = TABLES[kind]
-    columns = paper_columns()
+    columns = columns_for(runs)
+    published = [c for c in columns if c.in_average]
     paper = read_paper_csv(csv_name)
     if kind in ("main", "ablation"):
         paper = [r for r in paper if (r["table"] == "main") == (kind == "main") or (kind == "ablation"
@@ -260,15 +271,15 @@ def build_rows(kind: str, runs: list[RunScore], with_paper: bool, seeds=None) ->
             label = f"{method_label} {variant}"
         row = Row(label, method, variant, nfe, aggregate(runs_k, columns, seeds) if runs_k else
                   {c.key: Cell(tasks_expected=len(c.tasks)) for c in columns} | {"average": Cell(
-                      tasks_expected=sum(len(c.tasks) for c in columns))})
+                      tasks_expected=sum(len(c.tasks) for c in published))})
         if p is not None and with_paper:
-            for c in columns:
+            for c in published:
                 row.cells[c.key].paper_mean = _num(p[f"{c.key}_mean"])
                 row.cells[c.key].paper_std = _num(p[f"{c.key}_std"])
             row.cells["average"].paper_mean = _num(p["average_mean"])
             row.cells["average"].paper_std = _num(p["average_std"])
             row.paper_average_printed = _num(p["average_mean"])
-            row.paper_average_recomputed = recomputed_average(p, columns)
+            row.paper_average_recomputed = recomputed_average(p, published)
         rows.append(row)
     _mark_best(rows, columns)
     return rows, columns
@@ -394,14 +405,16 @@ def render(rows: list[Row], columns: list[Column], fmt: str, with_paper: bool, c
                    if with_paper else []))
         return buf.getvalue()
     if fmt == "latex":
-        adroit = [c for c in columns if not c.key.startswith("mw_")]
+        adroit = [c for c in columns if c.in_average and not c.key.startswith("mw_")]
         mw = [c for c in columns if c.key.startswith("mw_")]
+        plugins = [c for c in columns if not c.in_average]
+        plugin_head = f"\\multicolumn{{{len(plugins)}}}{{c}}{{Plugin tasks}} & " if plugins else ""
         spec = "@{}" + "c" * len(headers) + "@{}"
         lines = ["\\begin{table*}[ht]", "\\centering", "\\scriptsize", f"\\begin{{tabular}}{{{spec}}}", "\\toprule",
                  "\\multirow{2}{*}{Methods} & \\multirow{2}{*}{NFE} & "
                  f"\\multicolumn{{{len(adroit)}}}{{c}}{{Adroit}} & \\multicolumn{{{len(mw)}}}{{c}}{{Meta-World}} & "
-                 "\\multirow{2}{*}{\\textbf{Average}} \\\\",
-                 " & & " + " & ".join(c.title for c in columns) + " & \\\\ \\midrule"]
+                 f"{plugin_head}\\multirow{{2}}{{*}}{{\\textbf{{Average}}}} \\\\",
+                 " & & " + " & ".join(latex_escape(c.title) for c in columns) + " & \\\\ \\midrule"]
         for row in body:
             lines.append(" & ".join(latex_escape(x) for x in row) + " \\\\")
         lines += ["\\bottomrule", "\\end{tabular}", f"\\caption{{{latex_escape(caption)}}}", "\\end{table*}"]
@@ -528,7 +541,7 @@ def grid_table(results: Path, grid: str, fmt: str = "markdown", score: str = "to
     runs = [r for r in collect(results, experiment, score) if r.variant in variants]
     if not runs:
         raise UserError(f"no runs of grid {grid!r} under {results}; run `omp-bench run --grid {grid} ...` first")
-    columns = paper_columns()
+    columns = columns_for(runs)
     order = {m: i for i, m in enumerate(METHOD_DISPLAY)}
     keys = sorted({(r.method, r.variant) for r in runs}, key=lambda k: (order.get(k[0], 99), variants.index(k[1])))
     rows = []

@@ -1,0 +1,231 @@
+"""Task plugins: any gymnasium environment that speaks omp-bench's observation and action contract is a task.
+
+    --tasks gym:<env id>             an id gymnasium already knows, or one a module of the `omp_bench.tasks`
+                                     entry-point group registers when imported
+    --tasks gym:<module>:<env id>    the module that registers it, imported first (as gymnasium.make does)
+
+The contract, checked when the task is resolved (one line naming what is wrong, before anything runs): the
+observation space is a Dict of `point_cloud`, a Box of shape (P, 6) (xyz, rgb in [0, 1]), and `agent_pos`, a Box of
+shape (D,); the action space a Box of shape (A,) bounded by [-1, 1]; a step's info holds `success`. An episode
+runs env.episode_length policy steps (default: the env's max_episode_steps, else 200); an environment that
+terminates earlier holds its last observation and success flag to the end. The episode's success follows
+env.success_rule: `any` (success at any step, the default) or `end` (the last step's flag). Clouds are brought to
+the points a run asks for as the built-in tasks' are: farthest point sampling, zero rows where there are fewer.
+A plugin task has no scripted expert: its demos are a zarr dataset (data.dataset) or the episodes of an expert
+callable (data.expert = module:function, observation dict -> action), which data/demos.py rolls out.
+"""
+from __future__ import annotations
+
+import importlib
+import re
+from dataclasses import dataclass
+from functools import lru_cache
+
+import numpy as np
+
+from omp_bench.core.errors import UserError
+from omp_bench.core.imports import first_line
+from omp_bench.envs.base import Step
+from omp_bench.envs.task_spec import DEFAULT_EPISODE_LENGTH, TaskSpec
+
+PREFIX = "gym:"
+FAMILY = "gym"
+ENTRY_POINT_GROUP = "omp_bench.tasks"
+SUCCESS_RULES = ("any", "end")
+_MODULE = re.compile(r"[A-Za-z_][\w]*(\.[A-Za-z_][\w]*)*")
+
+
+def is_plugin(name: str) -> bool:
+    return name.startswith(PREFIX)
+
+
+@dataclass(frozen=True)
+class GymTaskSpec(TaskSpec):
+    """A plugin task: its sizes are read from the environment's spaces when it is resolved."""
+    module: str | None = None  # imported before gymnasium.make (gym:<module>:<env id>)
+    default_length: int = DEFAULT_EPISODE_LENGTH
+    cloud_points: int = 0  # P of the environment's point_cloud
+    action_dim: int = 0
+    state_dim: int = 0
+
+    @property
+    def episode_length(self) -> int:
+        return self.default_length
+
+    @property
+    def points_stored(self) -> int:
+        return self.cloud_points
+
+
+def parse(name: str) -> tuple[str | None, str]:
+    """gym:<module>:<env id> -> (module, env id); gym:<env id> -> (None, env id)."""
+    rest = name[len(PREFIX):]
+    module, sep, env_id = rest.partition(":")
+    if not sep:
+        module, env_id = None, rest
+    if not env_id or (module is not None and not _MODULE.fullmatch(module)):
+        raise UserError(f"task {name!r}: expected gym:<env id> or gym:<module>:<env id>, e.g. "
+                        f"gym:mylab.envs:PointMass-v0")
+    return module, env_id
+
+
+def _import(name: str, module: str) -> None:
+    try:
+        importlib.import_module(module)
+    except Exception as exc:  # the user's module: any failure while importing it is theirs to see, in one line
+        raise UserError(f"task {name!r}: cannot import module {module!r} ({first_line(exc)})") from None
+
+
+def load_entry_points() -> list[str]:
+    """Import every module of the `omp_bench.tasks` entry-point group (value `module`, or `module:function`,
+    which is called with no arguments); returns their names."""
+    from importlib.metadata import entry_points
+
+    names = []
+    for ep in entry_points(group=ENTRY_POINT_GROUP):
+        try:
+            loaded = ep.load()
+            if callable(loaded):
+                loaded()
+        except Exception as exc:
+            raise UserError(f"entry point {ep.name!r} ({ep.value}) of group {ENTRY_POINT_GROUP} failed: "
+                            f"{first_line(exc)}") from None
+        names.append(ep.name)
+    return names
+
+
+def _registered(name: str, module: str | None, env_id: str) -> None:
+    """Make gymnasium know env_id: import the named module, else the entry-point group's modules."""
+    import gymnasium
+
+    if module is not None:
+        _import(name, module)
+    if env_id not in gymnasium.registry:
+        loaded = load_entry_points()
+        if env_id not in gymnasium.registry:
+            where = f"importing {module!r}" if module else (
+                f"importing the {ENTRY_POINT_GROUP} entry points ({', '.join(loaded)})" if loaded else
+                f"no {ENTRY_POINT_GROUP} entry point is installed")
+            raise UserError(f"task {name!r}: gymnasium has no environment {env_id!r} after {where}; name the module "
+                            f"that registers it: gym:<module>:{env_id}")
+
+
+def _make(name: str, module: str | None, env_id: str, **kwargs):
+    import gymnasium
+
+    _registered(name, module, env_id)
+    try:
+        return gymnasium.make(env_id, disable_env_checker=True, **kwargs)
+    except Exception as exc:
+        raise UserError(f"task {name!r}: gymnasium.make({env_id!r}) failed ({first_line(exc)})") from None
+
+
+def contract_violation(observation_space, action_space) -> str | None:
+    """What the spaces break of the contract (None: nothing)."""
+    from gymnasium import spaces
+
+    if not isinstance(observation_space, spaces.Dict):
+        return f"its observation space is {type(observation_space).__name__}, not a Dict of point_cloud and agent_pos"
+    missing = [k for k in ("point_cloud", "agent_pos") if k not in observation_space.spaces]
+    if missing:
+        return f"its observation Dict has no {' or '.join(missing)} (it has {', '.join(observation_space.spaces)})"
+    cloud, state = observation_space["point_cloud"], observation_space["agent_pos"]
+    if not isinstance(cloud, spaces.Box) or len(cloud.shape) != 2 or cloud.shape[1] != 6 or cloud.shape[0] < 1:
+        return f"its point_cloud space is {cloud}; expected a Box of shape (points, 6): xyz and rgb"
+    if not isinstance(state, spaces.Box) or len(state.shape) != 1 or state.shape[0] < 1:
+        return f"its agent_pos space is {state}; expected a Box of shape (state dim,)"
+    if not isinstance(action_space, spaces.Box) or len(action_space.shape) != 1 or action_space.shape[0] < 1:
+        return f"its action space is {action_space}; expected a Box of shape (action dim,) bounded by [-1, 1]"
+    if not (np.all(action_space.low == -1.0) and np.all(action_space.high == 1.0)):
+        return (f"its action space is bounded by [{np.min(action_space.low):g}, {np.max(action_space.high):g}], "
+                f"not [-1, 1]")
+    return None
+
+
+@lru_cache(maxsize=None)
+def spec(name: str) -> GymTaskSpec:
+    """Resolve a plugin task: build its environment once, check the contract (spaces, and `success` in the info
+    of one step from a reset), and read its sizes."""
+    module, env_id = parse(name)
+    env = _make(name, module, env_id)
+    try:
+        problem = contract_violation(env.observation_space, env.action_space)
+        if problem is None:
+            env.reset(seed=0)
+            _, _, _, _, info = env.step(np.zeros(env.action_space.shape, dtype=env.action_space.dtype))
+            if "success" not in info:
+                problem = f"its step info has no 'success' (it has: {', '.join(info) or 'nothing'})"
+        if problem:
+            raise UserError(f"task {name!r} is not an omp-bench task: {problem}")
+        length = env.spec.max_episode_steps if env.spec is not None and env.spec.max_episode_steps else \
+            DEFAULT_EPISODE_LENGTH
+        return GymTaskSpec(name, FAMILY, env_id, FAMILY, False, module=module, default_length=int(length),
+                           cloud_points=int(env.observation_space["point_cloud"].shape[0]),
+                           action_dim=int(env.action_space.shape[0]),
+                           state_dim=int(env.observation_space["agent_pos"].shape[0]))
+    finally:
+        env.close()
+
+
+def resample(cloud: np.ndarray, n_points: int) -> np.ndarray:
+    """(P, 6) -> (n_points, 6) float32 as the built-in tasks make theirs: FPS on xyz down to n_points (in
+    selection order, so a prefix is itself an FPS), zero rows appended where P < n_points."""
+    from omp_bench.envs.pointcloud import farthest_point_sample
+
+    cloud = np.asarray(cloud, dtype=np.float32)
+    idx = farthest_point_sample(cloud[:, :3], n_points)
+    out = np.zeros((n_points, 6), dtype=np.float32)
+    out[:len(idx)] = cloud[idx]
+    return out
+
+
+class GymTaskEnv:
+    """A plugin task's environment as `envs.base.PointCloudEnv`, the interface the evaluator and demo writer use."""
+
+    def __init__(self, task_spec: GymTaskSpec, n_points: int, episode_length: int, success_rule: str | None):
+        from omp_bench.envs.pointcloud import CropBox
+
+        rule = success_rule or "any"
+        if rule not in SUCCESS_RULES:
+            raise UserError(f"env.success_rule={rule!r} is not a rule of plugin tasks; allowed: "
+                            f"{', '.join(SUCCESS_RULES)}")
+        self.spec = task_spec
+        self.n_points, self.episode_length, self.success_rule = n_points, episode_length, rule
+        self.action_dim, self.state_dim = task_spec.action_dim, task_spec.state_dim
+        self._env = _make(task_spec.name, task_spec.module, task_spec.env_task, max_episode_steps=episode_length)
+        box = self._env.observation_space["point_cloud"]
+        self.crop = CropBox(tuple(np.min(box.low[:, :3], axis=0)), tuple(np.max(box.high[:, :3], axis=0)))
+        self._last: Step | None = None
+        self._done = False
+
+    def _obs(self, raw: dict) -> dict[str, np.ndarray]:
+        return {"point_cloud": resample(raw["point_cloud"], self.n_points),
+                "agent_pos": np.asarray(raw["agent_pos"], dtype=np.float32)}
+
+    def reset(self, seed: int) -> dict[str, np.ndarray]:
+        raw, _ = self._env.reset(seed=int(seed))
+        self._last, self._done = None, False
+        return self._obs(raw)
+
+    def step(self, action: np.ndarray) -> Step:
+        if self._done:  # terminated early: the episode holds its last observation and flag
+            return Step(self._last.obs, 0.0, self._last.success)
+        action = np.clip(np.asarray(action, dtype=np.float32), -1.0, 1.0)
+        raw, reward, terminated, truncated, info = self._env.step(action)
+        self._last = Step(self._obs(raw), float(reward), bool(info["success"]))
+        self._done = bool(terminated or truncated)
+        return self._last
+
+    def episode_success(self, flags: list[bool]) -> float:
+        """'any': success at any step; 'end': the last step's flag."""
+        return float(any(flags)) if self.success_rule == "any" else float(bool(flags) and flags[-1])
+
+    def expert_action(self) -> np.ndarray:
+        raise UserError(f"task {self.spec.name!r} has no scripted expert; give its demos as --dataset PATH or "
+                        f"--set data.expert=module:function")
+
+    def color_frame(self) -> np.ndarray:
+        raise UserError(f"task {self.spec.name!r} records no videos (eval.video_episodes must be 0)")
+
+    def close(self) -> None:
+        self._env.close()

@@ -1,0 +1,161 @@
+"""Task plugins (envs/gym_tasks.py): a gymnasium environment of the test suite's own (pointmass_task.py) is a task
+like the built-in ones: resolved against the contract, its demos from an expert function or a zarr, trained,
+evaluated, re-evaluated and tabled through the CLI."""
+import json
+import os
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from omp_bench.core.errors import UserError
+
+HERE = Path(__file__).parent
+TASK = "gym:pointmass_task:PointMass-v0"
+EXPERT = "pointmass_task:expert"
+
+
+def _env_with_plugin_path() -> dict:
+    """The CLI's environment: the plugin module importable, as a user's installed package would be."""
+    return {**os.environ, "PYTHONPATH": os.pathsep.join([str(HERE), os.environ.get("PYTHONPATH", "")])}
+
+
+def test_plugin_task_trains_evaluates_reevaluates_and_tables(cli, tmp_path):
+    env = _env_with_plugin_path()
+    results = tmp_path / "results"
+    ran = cli("run", "--tasks", TASK, "--methods", "omp-dde", "--seeds", "0", "--profile", "smoke",
+              "--set", f"data.expert={EXPERT}", "--set", "env.episode_length=30", "--results", results,
+              "--experiment", "plug", env=env, timeout=300)
+    assert ran.returncode == 0, ran.stdout + ran.stderr
+    run_dir = results / "plug" / "omp-dde" / TASK / "seed0"
+    status = json.loads((run_dir / "status.json").read_text())
+    assert status["state"] == "done"
+    evals = [json.loads(line) for line in (run_dir / "eval.jsonl").read_text().splitlines()]
+    assert [e["epoch"] for e in evals] == [0, 1, 2] and all(e["episodes"] == 2 for e in evals)
+
+    reeval = cli("reeval", "--run", run_dir, "--episodes", "3", env=env, timeout=300)
+    assert reeval.returncode == 0, reeval.stdout + reeval.stderr
+    result = json.loads((run_dir / "reeval-best.json").read_text())
+    assert result["episodes"] == 3 and len(result["seeds"]) == 3
+
+    table = cli("table", "--results", results, env=env)
+    assert table.returncode == 0, table.stderr
+    header, _, row = table.stdout.splitlines()[:3]
+    assert header.split(" | ")[-2] == TASK  # its own column, after the paper's and before their Average
+    cells = [c.strip() for c in row.strip("|").split("|")]
+    assert cells[0] == "OMP-DDE" and cells[-2].endswith("(n=1)") and cells[-1] == "-"
+
+
+def test_contract_is_checked_when_the_task_is_resolved(cli):
+    out = cli("run", "--tasks", "gym:pointmass_task:WideAction-v0", "--methods", "omp-dde", "--seeds", "0",
+              "--profile", "smoke", "--set", f"data.expert={EXPERT}", "--dry-run", env=_env_with_plugin_path())
+    assert out.returncode == 2
+    assert out.stderr.strip().count("\n") == 0 and "bounded by [-2, 2], not [-1, 1]" in out.stderr
+
+
+@pytest.fixture
+def plugin_on_path(monkeypatch):
+    monkeypatch.syspath_prepend(str(HERE))
+
+
+@pytest.mark.parametrize("name, message", [
+    ("gym:pointmass_task:Nowhere-v0", "gymnasium has no environment 'Nowhere-v0' after importing 'pointmass_task'"),
+    ("gym:no_such_module_xyz:PointMass-v0", "cannot import module 'no_such_module_xyz'"),
+    ("gym:", "expected gym:<env id> or gym:<module>:<env id>"),
+])
+def test_unresolvable_names_are_one_line(plugin_on_path, name, message):
+    from omp_bench.envs import tasks
+
+    with pytest.raises(UserError, match=message.replace("[", r"\[").replace("(", r"\(")):
+        tasks.get(name)
+
+
+def test_spaces_that_break_the_contract_are_named():
+    from gymnasium import spaces
+
+    from omp_bench.envs.gym_tasks import contract_violation
+
+    cloud = spaces.Box(-1, 1, (16, 6))
+    state = spaces.Box(-1, 1, (3,))
+    good = spaces.Dict({"point_cloud": cloud, "agent_pos": state})
+    action = spaces.Box(-1, 1, (2,))
+    assert contract_violation(good, action) is None
+    assert "not a Dict" in contract_violation(cloud, action)
+    assert "no agent_pos" in contract_violation(spaces.Dict({"point_cloud": cloud}), action)
+    assert "(points, 6)" in contract_violation(spaces.Dict({"point_cloud": spaces.Box(-1, 1, (16, 3)),
+                                                            "agent_pos": state}), action)
+    assert "Box of shape (action dim,)" in contract_violation(good, spaces.Discrete(3))
+
+
+def test_a_plugin_task_needs_a_source_of_demos(plugin_on_path):
+    from omp_bench.core.config import resolve
+
+    with pytest.raises(UserError, match="has no scripted expert: give its demos as --dataset"):
+        resolve("omp-dde", TASK, 0, "smoke")
+    with pytest.raises(UserError, match="module 'pointmass_task' has no 'nobody'"):
+        resolve("omp-dde", TASK, 0, "smoke", {"data": {"expert": "pointmass_task:nobody"}})
+    cfg = resolve("omp-dde", TASK, 0, "smoke", {"data": {"dataset": "robot.zarr"}})
+    assert cfg.family == "gym" and cfg.env.episode_length == 100  # the smoke profile's
+    cfg = resolve("omp-dde", TASK, 0, "paper", {"data": {"expert": EXPERT}})
+    assert cfg.env.episode_length == 40 and cfg.data.points_stored == 32  # the environment's own
+    with pytest.raises(UserError, match="is not a gym rule; allowed: any, end"):
+        resolve("omp-dde", TASK, 0, "smoke", {"data": {"expert": EXPERT}, "env": {"success_rule": "reference"}})
+
+
+def test_a_given_dataset_is_checked_against_the_task_sizes(plugin_on_path, tmp_path):
+    from omp_bench.core import preflight
+    from omp_bench.data.zarr_io import write_dataset
+
+    rows = 6
+    arrays = {"point_cloud": np.zeros((rows, 32, 6), np.float32), "state": np.zeros((rows, 2), np.float32),
+              "action": np.zeros((rows, 4), np.float32)}
+    write_dataset(tmp_path / "robot.zarr", arrays, np.array([rows]))
+    with pytest.raises(UserError, match=f"4-D data/action, but task {TASK} takes 2-D actions"):
+        preflight.dataset(tmp_path / "robot.zarr", task=TASK)
+    arrays["action"] = np.zeros((rows, 2), np.float32)
+    write_dataset(tmp_path / "fits.zarr", arrays, np.array([rows]))
+    preflight.dataset(tmp_path / "fits.zarr", task=TASK)
+
+
+def test_expert_demos_and_the_success_rule(plugin_on_path):
+    from omp_bench.core.config import EnvConfig
+    from omp_bench.data.demos import collect_episode, load_expert
+    from omp_bench.envs import tasks
+
+    env = tasks.make_env(TASK, EnvConfig(episode_length=40), n_points=48)
+    try:
+        episode = collect_episode(env, seed=3, min_success=1, expert=load_expert(EXPERT, env.action_dim))
+        assert episode["point_cloud"].shape == (40, 48, 6) and episode["action"].shape == (40, 2)
+        assert not episode["point_cloud"][:, 32:].any()  # 32 points of the env's own, then zero rows
+        assert env.episode_success([True, False]) == 1.0 and env.spec.name == TASK
+        env.success_rule = "end"
+        assert env.episode_success([True, False]) == 0.0
+        with pytest.raises(UserError, match=r"returned an action of shape \(3,\); the task takes finite actions "
+                                            r"of shape \(2,\)"):
+            load_expert("pointmass_task:three_d_expert", 2)(env.reset(0))
+    finally:
+        env.close()
+
+
+def test_an_entry_point_registers_the_environment(tmp_path, monkeypatch):
+    """`gym:<env id>` alone: the env id comes from a module the `omp_bench.tasks` entry-point group names."""
+    from omp_bench.envs import tasks
+
+    (tmp_path / "ep_pointmass.py").write_text(
+        "import gymnasium\nfrom pointmass_task import PointMassEnv\n"
+        "gymnasium.register('EntryPointMass-v0', entry_point=PointMassEnv, max_episode_steps=25)\n")
+    dist = tmp_path / "ep_pointmass-0.1.dist-info"
+    dist.mkdir()
+    (dist / "METADATA").write_text("Metadata-Version: 2.1\nName: ep-pointmass\nVersion: 0.1\n")
+    (dist / "entry_points.txt").write_text("[omp_bench.tasks]\npointmass = ep_pointmass\n")
+    monkeypatch.syspath_prepend(str(HERE))
+    monkeypatch.syspath_prepend(str(tmp_path))
+    spec = tasks.get("gym:EntryPointMass-v0")
+    assert (spec.episode_length, spec.points_stored, tasks.dims(spec.name)) == (25, 32, (2, 2))
+
+
+def test_a_namespaced_env_id_round_trips_through_its_run_folder():
+    from omp_bench.core.rundir import RunKey
+
+    key = RunKey("omp-dde", "", "gym:mylab.envs:mylab/Reach-v1", 10)
+    assert "/" not in key.parts[1] and RunKey.parse(key.rel) == key
