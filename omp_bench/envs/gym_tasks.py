@@ -195,7 +195,8 @@ class GymTaskEnv:
         self._env = _make(task_spec.name, task_spec.module, task_spec.env_task, max_episode_steps=episode_length)
         box = self._env.observation_space["point_cloud"]
         self.crop = CropBox(tuple(np.min(box.low[:, :3], axis=0)), tuple(np.max(box.high[:, :3], axis=0)))
-        self._last: Step | None = None
+        self._last_raw: dict | None = None  # the last observation, which an early termination holds
+        self._last_success = False
         self._done = False
 
     def _obs(self, raw: dict) -> dict[str, np.ndarray]:
@@ -204,17 +205,17 @@ class GymTaskEnv:
 
     def reset(self, seed: int) -> dict[str, np.ndarray]:
         raw, _ = self._env.reset(seed=int(seed))
-        self._last, self._done = None, False
+        self._last_raw, self._last_success, self._done = raw, False, False
         return self._obs(raw)
 
-    def step(self, action: np.ndarray) -> Step:
-        if self._done:  # terminated early: the episode holds its last observation and flag
-            return Step(self._last.obs, 0.0, self._last.success)
-        action = np.clip(np.asarray(action, dtype=np.float32), -1.0, 1.0)
-        raw, reward, terminated, truncated, info = self._env.step(action)
-        self._last = Step(self._obs(raw), float(reward), bool(info["success"]))
-        self._done = bool(terminated or truncated)
-        return self._last
+    def step(self, action: np.ndarray, observe: bool = True) -> Step:
+        """observe=False: no cloud resampled (Step.obs None), for a step whose observation nobody reads."""
+        reward = 0.0
+        if not self._done:  # after an early termination the episode holds its last observation and flag
+            action = np.clip(np.asarray(action, dtype=np.float32), -1.0, 1.0)
+            self._last_raw, reward, terminated, truncated, info = self._env.step(action)
+            self._last_success, self._done = bool(info["success"]), bool(terminated or truncated)
+        return Step(self._obs(self._last_raw) if observe else None, float(reward), self._last_success)
 
     def episode_success(self, flags: list[bool]) -> float:
         """'any': success at any step; 'end': the last step's flag."""

@@ -83,3 +83,15 @@ class WideActionEnv(PointMassEnv):
 
 if "WideAction-v0" not in gymnasium.registry:
     gymnasium.register("WideAction-v0", entry_point=WideActionEnv)
+
+
+class StopAtGoalEnv(PointMassEnv):
+    """Terminates on reaching the goal, before its episode length."""
+
+    def step(self, action):
+        obs, reward, _, truncated, info = super().step(action)
+        return obs, reward, info["success"], truncated, info
+
+
+if "StopAtGoal-v0" not in gymnasium.registry:
+    gymnasium.register("StopAtGoal-v0", entry_point=StopAtGoalEnv, max_episode_steps=40)

@@ -137,6 +137,26 @@ def test_expert_demos_and_the_success_rule(plugin_on_path):
         env.close()
 
 
+def test_an_early_termination_holds_its_last_step_to_the_end(plugin_on_path):
+    from omp_bench.core.config import EnvConfig
+    from omp_bench.data.demos import load_expert
+    from omp_bench.envs import tasks
+
+    env = tasks.make_env("gym:pointmass_task:StopAtGoal-v0", EnvConfig(episode_length=60, success_rule="end"),
+                         n_points=32)
+    try:
+        expert, obs, steps = load_expert(EXPERT, 2), env.reset(1), []
+        for _ in range(env.episode_length):
+            steps.append(env.step(expert(obs)))
+            obs = steps[-1].obs
+        first = next(i for i, s in enumerate(steps) if s.success)
+        assert first < 50 and all(s.success and s.reward == 0.0 for s in steps[first + 1:])
+        assert all(np.array_equal(s.obs["point_cloud"], steps[first].obs["point_cloud"]) for s in steps[first:])
+        assert env.episode_success([s.success for s in steps]) == 1.0
+    finally:
+        env.close()
+
+
 def test_an_entry_point_registers_the_environment(tmp_path, monkeypatch):
     """`gym:<env id>` alone: the env id comes from a module the `omp_bench.tasks` entry-point group names."""
     from omp_bench.envs import tasks
