@@ -110,3 +110,6 @@ class PointCloudTaskEnv(gymnasium.Env):
         if self.env is not None:
             self.env.close()
             self.env = None
+
+
+register_all()  # the import hook leaves it to this line when this module is what first imports gymnasium

@@ -10,6 +10,9 @@ import sys
 
 
 def _register() -> None:
+    mid_import = sys.modules.get("omp_bench.envs.gymnasium_env")
+    if mid_import is not None and not hasattr(mid_import, "register_all"):
+        return  # gymnasium imported by gymnasium_env's own first lines: that module registers the tasks at its end
     from omp_bench.envs.gymnasium_env import register_all
 
     register_all()

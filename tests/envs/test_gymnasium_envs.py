@@ -14,7 +14,8 @@ import omp_bench  # noqa: F401  (registers the environments)
 from omp_bench.envs import tasks
 
 
-@pytest.mark.parametrize("order", ["omp_bench, gymnasium", "gymnasium, omp_bench"])
+@pytest.mark.parametrize("order", ["omp_bench, gymnasium", "gymnasium, omp_bench",
+                                   "omp_bench.envs.gymnasium_env, gymnasium"])
 def test_import_registers_every_task_without_importing_a_simulator(order):
     code = (f"import sys; import {order}; ids = [k for k in gymnasium.registry if k.startswith('omp_bench/')];"
             "print(len(ids), 'torch' in sys.modules, 'mujoco' in sys.modules, 'metaworld' in sys.modules)")
