@@ -45,9 +45,12 @@ def figure(obs: dict, title: str, flip_image: bool = False):
     real = np.any(pc[:, :3] != 0, axis=1)  # zero rows are padding
     xyz, rgb = pc[real, :3], np.clip(pc[real, 3:6], 0, 1)
     fig, axes = plt.subplots(1, 4, figsize=(16, 4.2))
-    axes[0].imshow(obs["img"][::-1] if flip_image else obs["img"])
-    axes[0].set_title(f"camera image {obs['img'].shape[1]}x{obs['img'].shape[0]}"
-                      + (" (flipped for display)" if flip_image else ""))
+    if "img" in obs:
+        axes[0].imshow(obs["img"][::-1] if flip_image else obs["img"])
+        axes[0].set_title(f"camera image {obs['img'].shape[1]}x{obs['img'].shape[0]}"
+                          + (" (flipped for display)" if flip_image else ""))
+    else:  # a plugin task (envs/gym_tasks.py) observes its cloud alone
+        axes[0].text(0.5, 0.5, "no camera image\n(the task observes its cloud alone)", ha="center", va="center")
     axes[0].axis("off")
     for ax, (name, h, v) in zip(axes[1:], VIEWS):
         ax.scatter(xyz[:, h], xyz[:, v], c=rgb, s=4, linewidths=0)

@@ -179,3 +179,20 @@ def test_a_namespaced_env_id_round_trips_through_its_run_folder():
 
     key = RunKey("omp-dde", "", "gym:mylab.envs:mylab/Reach-v1", 10)
     assert "/" not in key.parts[1] and RunKey.parse(key.rel) == key
+
+
+def test_the_gymnasium_face_and_the_picture_of_a_plugin_task(plugin_on_path, tmp_path):
+    """What AsyncVectorEnv workers build (gymnasium_env.make) holds its observations in its spaces; `show` draws it."""
+    from omp_bench.envs import gymnasium_env
+    from omp_bench.tools.show import show
+
+    env = gymnasium_env.make(TASK, points=48, episode_length=5)
+    try:
+        obs, _ = env.reset(seed=2)
+        assert env.observation_space.contains(obs) and env.action_space.shape == (2,)
+        for _ in range(5):
+            obs, _, _, truncated, info = env.step(env.action_space.sample())
+        assert truncated and "episode_success" in info and env.observation_space.contains(obs)
+    finally:
+        env.close()
+    assert show(TASK, tmp_path / "pc.png", points=48).stat().st_size > 0
