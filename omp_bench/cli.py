@@ -45,6 +45,8 @@ def train(method: str = typer.Option(..., help="Method name (omp-bench list meth
                                       "smoke, or the path of a YAML file."),
           out: Optional[Path] = typer.Option(None, help="Run folder (default results/runs/single/METHOD/TASK/seedK)."),
           dataset: Optional[Path] = typer.Option(None, help="Train on this reference-layout zarr dataset."),
+          expert: Optional[str] = typer.Option(None, help="Demos from this expert, module:function (observation "
+                                               "dict -> action): data.expert, for a plugin task (docs/tasks.md)."),
           device: Optional[str] = typer.Option(None, help="cuda, cpu, cuda:1 ... (default: cuda if available)."),
           set_: Optional[List[str]] = typer.Option(None, "--set", help="Override a setting: section.key=value."),
           quiet: bool = typer.Option(False, help="No progress bar.")):
@@ -54,6 +56,8 @@ def train(method: str = typer.Option(..., help="Method name (omp-bench list meth
     overrides = config.parse_set(set_)
     if dataset is not None:
         overrides = config.deep_update(overrides, {"data": {"dataset": str(dataset)}})
+    if expert is not None:
+        overrides = config.deep_update(overrides, {"data": {"expert": expert}})
     if device is not None:
         overrides = config.deep_update(overrides, {"train": {"device": device}})
     cfg = config.resolve(method, task, seed, profile, overrides)
@@ -152,14 +156,17 @@ def list_methods():
 
 @list_app.command("tasks")
 def list_tasks():
-    """Every task with its family and difficulty group."""
-    from omp_bench.envs import tasks
+    """Every task with its family and difficulty group; then the plugin tasks of the omp_bench.tasks entry points
+    (any gymnasium env of the contract is a task too, as gym:<module>:<env id>: docs/tasks.md)."""
+    from omp_bench.envs import gym_tasks, tasks
 
     table = Table(title="tasks")
     for col in ("task", "family", "group", "in paper"):
         table.add_column(col)
     for spec in tasks.registry().values():
         table.add_row(spec.name, spec.family, spec.group, "yes" if spec.in_paper else "")
+    for name, entry_point in gym_tasks.entry_point_tasks().items():
+        table.add_row(name, gym_tasks.FAMILY, f"entry point {entry_point}", "")
     console.print(table)
 
 

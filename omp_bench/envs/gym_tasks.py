@@ -76,22 +76,45 @@ def _import(name: str, module: str) -> None:
         raise UserError(f"task {name!r}: cannot import module {module!r} ({first_line(exc)})") from None
 
 
-def load_entry_points() -> list[str]:
-    """Import every module of the `omp_bench.tasks` entry-point group (value `module`, or `module:function`,
-    which is called with no arguments); returns their names."""
+def _entry_points() -> list:
     from importlib.metadata import entry_points
 
-    names = []
-    for ep in entry_points(group=ENTRY_POINT_GROUP):
-        try:
-            loaded = ep.load()
-            if callable(loaded):
-                loaded()
-        except Exception as exc:
-            raise UserError(f"entry point {ep.name!r} ({ep.value}) of group {ENTRY_POINT_GROUP} failed: "
-                            f"{first_line(exc)}") from None
-        names.append(ep.name)
-    return names
+    return list(entry_points(group=ENTRY_POINT_GROUP))
+
+
+def _load(ep) -> None:
+    """Import an entry point's module (value `module`), or call its function (`module:function`, no arguments)."""
+    try:
+        loaded = ep.load()
+        if callable(loaded):
+            loaded()
+    except Exception as exc:
+        raise UserError(f"entry point {ep.name!r} ({ep.value}) of group {ENTRY_POINT_GROUP} failed: "
+                        f"{first_line(exc)}") from None
+
+
+def load_entry_points() -> list[str]:
+    """Load every entry point of the `omp_bench.tasks` group; returns their names."""
+    eps = _entry_points()
+    for ep in eps:
+        _load(ep)
+    return [ep.name for ep in eps]
+
+
+def entry_point_tasks() -> dict[str, str]:
+    """gym:<env id> -> the entry point that registers it, for `omp-bench list tasks` (gymnasium is imported only
+    when some entry point is installed)."""
+    eps = _entry_points()
+    if not eps:
+        return {}
+    import gymnasium
+
+    out = {}
+    for ep in eps:
+        before = set(gymnasium.registry)
+        _load(ep)
+        out.update({f"{PREFIX}{env_id}": ep.name for env_id in gymnasium.registry if env_id not in before})
+    return out
 
 
 def _registered(name: str, module: str | None, env_id: str) -> None:

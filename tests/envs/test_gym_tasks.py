@@ -159,7 +159,7 @@ def test_an_early_termination_holds_its_last_step_to_the_end(plugin_on_path):
 
 def test_an_entry_point_registers_the_environment(tmp_path, monkeypatch):
     """`gym:<env id>` alone: the env id comes from a module the `omp_bench.tasks` entry-point group names."""
-    from omp_bench.envs import tasks
+    from omp_bench.envs import gym_tasks, tasks
 
     (tmp_path / "ep_pointmass.py").write_text(
         "import gymnasium\nfrom pointmass_task import PointMassEnv\n"
@@ -170,6 +170,9 @@ def test_an_entry_point_registers_the_environment(tmp_path, monkeypatch):
     (dist / "entry_points.txt").write_text("[omp_bench.tasks]\npointmass = ep_pointmass\n")
     monkeypatch.syspath_prepend(str(HERE))
     monkeypatch.syspath_prepend(str(tmp_path))
+    import pointmass_task  # noqa: F401  (its own ids registered already: the entry point adds one)
+
+    assert gym_tasks.entry_point_tasks() == {"gym:EntryPointMass-v0": "pointmass"}  # `omp-bench list tasks` rows
     spec = tasks.get("gym:EntryPointMass-v0")
     assert (spec.episode_length, spec.points_stored, tasks.dims(spec.name)) == (25, 32, (2, 2))
 
