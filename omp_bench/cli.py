@@ -38,7 +38,8 @@ def default_run_dir(cfg) -> Path:
 
 
 @app.command()
-def train(method: str = typer.Option(..., help="Method name (omp-bench list methods)."),
+def train(method: str = typer.Option(..., help="Method name (omp-bench list methods), or module:Class of an "
+                                      "Objective subclass."),
           task: str = typer.Option(..., help="Task name, e.g. metaworld-reach (omp-bench list tasks)."),
           seed: int = typer.Option(0, help="Run seed (the paper uses 0, 10, 20)."),
           profile: str = typer.Option("quick", help="Protocol profile (omp-bench list profiles): paper, quick, "
@@ -85,7 +86,8 @@ def _print_curve(evals: list[dict]) -> None:
 
 
 @app.command("config")
-def show_config(method: str = typer.Option(..., help="Method name (omp-bench list methods)."),
+def show_config(method: str = typer.Option(..., help="Method name (omp-bench list methods), or module:Class of "
+                                            "an Objective subclass."),
                 task: str = typer.Option(..., help="Task name, e.g. adroit-pen (omp-bench list tasks)."),
                 profile: str = typer.Option("paper", help="Protocol profile (suites/profiles/): paper, clean, "
                                             "mp1-code, quick, smoke."),
@@ -143,15 +145,20 @@ def demos(task: Optional[str] = typer.Option(None, help="One task, e.g. metaworl
 
 @list_app.command("methods")
 def list_methods():
-    """The registered methods with their NFE."""
+    """The methods with their NFE and where each comes from: built in, or the entry point of an installed
+    distribution (group omp_bench.methods; a broken one is listed with why it is refused). Any Objective subclass
+    can also be named as module:Class (docs/methods.md)."""
+    from rich.markup import escape
+
     from omp_bench.methods import registry as methods
 
-    table = Table(title="methods")
-    for col in ("method", "NFE", "description"):
+    table = Table(title="methods", caption="also: --methods module:Class, any Objective subclass (docs/methods.md)")
+    for col in ("method", "NFE", "from", "description"):
         table.add_column(col)
-    for name, spec in methods.REGISTRY.items():
-        table.add_row(name, str(spec.nfe), spec.description)
-    console.print(table)
+    for name, spec, origin in methods.listing():
+        table.add_row(escape(name), str(spec.nfe) if spec else "-", escape(origin),
+                      escape(spec.description) if spec else "")
+    _wide().print(table)
 
 
 @list_app.command("tasks")
@@ -873,7 +880,8 @@ def run_sweep(suite: Optional[str] = typer.Option(None, help="Task suite (omp-be
                                                    "metaworld-hard, or the path of a YAML file."),
               tasks_: Optional[str] = typer.Option(None, "--tasks", help="Comma-separated tasks (instead of, or "
                                                    "within, --suite)."),
-              methods_: str = typer.Option(..., "--methods", help="Comma-separated methods, or 'all'."),
+              methods_: str = typer.Option(..., "--methods", help="Comma-separated methods (a plugin as "
+                                           "module:Class too), or 'all'."),
               seeds: str = typer.Option("0,10,20", help="Comma-separated run seeds."),
               profile: str = typer.Option("paper", help="Protocol profile (omp-bench list profiles): paper, "
                                           "quick, smoke, or the path of a YAML file."),

@@ -1,9 +1,14 @@
 """The method registry: name -> objective class (lazy "module:attr"), default settings, and how tables show it.
 
-Adding a method is one objective file and one entry here (docs/methods.md shows how). `defaults` are config
-sections applied before the protocol profile: e.g. simple-dp3's smaller UNet. `display` is the method's name in
-tables and figures, `table_order` its row's place (the paper's order; a method without one comes last, in
+Adding a method to omp-bench is one objective file and one entry here (docs/methods.md shows how). `defaults` are
+config sections applied before the protocol profile: e.g. simple-dp3's smaller UNet. `display` is the method's
+name in tables and figures, `table_order` its row's place (the paper's order; a method without one comes last, in
 registry order). Importing this module imports no objective (and so no torch) until one is built.
+
+A method from outside omp-bench (a plugin: an entry point of the group `omp_bench.methods`, or `module:Class`
+named as the method) goes through `get` like a built-in: omp_bench/methods/plugins.py finds and imports it,
+omp_bench/methods/contract.py refuses it in one line when it breaks the objective contract, and it is then a
+MethodSpec like any other, kept for the rest of the process.
 """
 from __future__ import annotations
 
@@ -12,7 +17,10 @@ import importlib
 from dataclasses import dataclass, field
 from typing import Any
 
-from omp_bench.core.errors import unknown
+from omp_bench.core.errors import UserError
+from omp_bench.methods import plugins
+
+BUILT_IN = "built in"
 
 
 @dataclass(frozen=True)
@@ -27,6 +35,7 @@ class MethodSpec:
     # whether its UNet embeds a second time (the objective's `uses_r`), known here so that planning can size the
     # network without importing the objective (tests/methods/test_registry.py holds the two equal)
     uses_r: bool = False
+    origin: str = BUILT_IN  # built in | entry point of <distribution> <version> | module path
 
     @property
     def label(self) -> str:
@@ -44,6 +53,13 @@ class MethodSpec:
     def build(self, settings: dict[str, Any]):
         cls = self.objective_class()
         return cls(cls.make_settings(settings))
+
+    def provenance(self) -> dict[str, str | None]:
+        """Where the method's code comes from (a run's environment.json keeps it beside the package versions)."""
+        out = {"name": self.name, "objective": self.objective, "origin": self.origin}
+        if self.origin != BUILT_IN:
+            out["file"] = plugins.source_file(self.objective_class())
+        return out
 
     @property
     def nfe(self) -> int:
@@ -67,14 +83,69 @@ REGISTRY: dict[str, MethodSpec] = {m.name: m for m in [
 ]}
 
 
+_PLUGINS: dict[str, MethodSpec] = {}  # the plugin methods loaded and checked in this process
+
+
 def get(name: str) -> MethodSpec:
-    if name not in REGISTRY:
-        raise unknown("method", name, REGISTRY)
-    return REGISTRY[name]
+    """The method of that name: built in, an entry point's, or a `module:Class` (imported and checked against the
+    objective contract the first time it is asked for); anything else is one line naming what is allowed."""
+    if name in REGISTRY:
+        return REGISTRY[name]
+    if name not in _PLUGINS:
+        _PLUGINS[name] = _plugin(name)
+    return _PLUGINS[name]
+
+
+def _plugin(name: str) -> MethodSpec:
+    from omp_bench.methods import contract
+
+    if plugins.is_module_path(name):
+        target, origin = name, "module path"
+    else:
+        declared = plugins.entry_point(name)
+        if declared is None:
+            shown = ", ".join(sorted(names()))
+            raise UserError(f"unknown method {name!r}; allowed: {shown}, or module:Class (an Objective subclass, "
+                            f"e.g. mylab.flows:MyFlow)")
+        target, origin = declared.target, declared.origin
+    cls = plugins.load_class(name, target, origin)
+    contract.check(name, target, origin, cls)
+    doc = (cls.__doc__ or "").strip().splitlines()
+    return MethodSpec(name, target, doc[0] if doc else cls.__name__, uses_r=bool(cls.uses_r), origin=origin)
+
+
+def refresh() -> None:
+    """Forget the entry points found and the plugins loaded so far (after a distribution was installed, or a test
+    put one on sys.path)."""
+    plugins.entry_points.cache_clear()
+    _PLUGINS.clear()
+
+
+def is_built_in(name: str) -> bool:
+    return name in REGISTRY
 
 
 def names() -> list[str]:
-    return list(REGISTRY)
+    """Every method that `--methods all` means: the built-in ones, then the entry points' (a name that a
+    built-in method has already is the built-in's: `omp-bench list methods` shows the entry point as shadowed)."""
+    return list(REGISTRY) + [n for n in plugins.entry_points() if n not in REGISTRY]
+
+
+def listing() -> list[tuple[str, MethodSpec | None, str]]:
+    """(name, its spec or None, where it comes from or why it cannot be used) for every built-in and every entry
+    point, for `omp-bench list methods`: a broken plugin is listed with its refusal, not fatal to the list."""
+    rows: list[tuple[str, MethodSpec | None, str]] = [(n, s, s.origin) for n, s in REGISTRY.items()]
+    for name, declared in plugins.entry_points().items():
+        if name in REGISTRY:
+            rows += [(name, None, f"{e.origin} ({e.target}): not used, a built-in method has this name")
+                     for e in declared]
+            continue
+        try:
+            spec = get(name)
+            rows.append((name, spec, f"{spec.origin} ({spec.objective})"))
+        except UserError as exc:
+            rows.append((name, None, str(exc)))
+    return rows
 
 
 def display_names() -> dict[str, str]:

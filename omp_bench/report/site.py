@@ -413,7 +413,10 @@ class ProfileConfigs:
         layers = json.dumps([config.load_profile(profile), _code_stamp()], sort_keys=True, default=str)
         key = f"{method} {task} {profile}"
         entry = self.entries.get(key)
-        if entry is None or entry["layers"] != layers:
+        from omp_bench.methods import registry
+
+        # a plugin's settings live in its own code, outside the code stamp: resolved afresh
+        if entry is None or entry["layers"] != layers or not registry.is_built_in(method):
             entry = {"layers": layers, "config": config.resolve(method, task, 0, profile).to_dict()}
             self.entries[key] = entry
             self.changed = True

@@ -22,6 +22,7 @@ from omp_bench.core.config import RunConfig
 from omp_bench.data.demos import dataset_for_run
 from omp_bench.data.replay import SequenceDataset
 from omp_bench.envs import egl_device
+from omp_bench.methods import registry as methods
 from omp_bench.core.errors import UserError
 from omp_bench.run import keep, stopping, topk
 from omp_bench.run.evaluate import Evaluator, evaluation_seeds
@@ -150,7 +151,8 @@ def _train(cfg: RunConfig, run_dir: Path, device: str, show_progress: bool, on_e
                                 dde_precision=cfg.objective.get("dde_precision")
                                 if cfg.objective.get("derivative") == "dde" else None,
                                 conv_impl=resolve_conv_impl(cfg.network.conv_impl, device))
-    store.atomic_write_json(rundir.environment_file(run_dir), {**environment, "rendering": rendering})
+    store.atomic_write_json(rundir.environment_file(run_dir), {**environment, "rendering": rendering,
+                                                               "method": methods.get(cfg.method).provenance()})
     if "device_choice" in environment:  # train.device auto: say where it trains, a silent CPU run costs days
         print(f"train.device {environment['device_choice']}", file=sys.stderr, flush=True)
     rundir.write_status(run_dir, state="running", config_hash=cfg.config_hash(), error=None)

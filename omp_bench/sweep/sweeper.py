@@ -218,6 +218,7 @@ _TEMPLATES: dict[str, tuple[RunConfig, dict]] = {}
 def _template(method: str, task: str, profile: str, overrides: dict) -> tuple[RunConfig, dict]:
     """The resolved config for (method, the task's family and defaults, profile, overrides), and its to_dict()."""
     from omp_bench.envs import tasks as tasks_mod
+    from omp_bench.methods import registry as methods_mod
 
     spec = tasks_mod.get(task)
     task_class = [spec.family, spec.episode_length, spec.points_stored]  # pen's shorter episode has its own
@@ -225,6 +226,10 @@ def _template(method: str, task: str, profile: str, overrides: dict) -> tuple[Ru
     key_blob = json.dumps([method, task_class, profile, _profile_stamp(profile), overrides], sort_keys=True,
                           default=str)
     key = f"{fingerprint[:12]}-{hashlib.sha256(key_blob.encode()).hexdigest()[:16]}"
+    if key not in _TEMPLATES and not methods_mod.is_built_in(method):
+        # a plugin's code is outside the fingerprint, and its contract check imported it (and torch) already
+        cfg = config.resolve(method, task, 0, profile, overrides)
+        _TEMPLATES[key] = (cfg, cfg.to_dict())
     if key not in _TEMPLATES:
         folder = store.cache_dir("plans")
         path = folder / f"{key}.json"
