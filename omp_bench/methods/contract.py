@@ -14,7 +14,7 @@ import inspect
 import numbers
 
 from omp_bench.core.errors import UserError
-from omp_bench.methods.plugins import first_line
+from omp_bench.core.imports import first_line
 
 # the tiny problem: batch, chunk length (a multiple of 2 for the UNet's two stages), action and condition sizes
 BATCH, HORIZON, ACTION_DIM, COND_DIM = 4, 4, 3, 8

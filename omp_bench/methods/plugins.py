@@ -10,14 +10,13 @@ only when a name is not built in, or when every method is listed (`--methods all
 from __future__ import annotations
 
 import functools
-import importlib
-import os
 import re
 import sys
 from dataclasses import dataclass
 from importlib import metadata
 
 from omp_bench.core.errors import UserError
+from omp_bench.core.imports import first_line, import_module
 
 GROUP = "omp_bench.methods"
 _IDENT = r"[A-Za-z_][A-Za-z0-9_]*"
@@ -72,22 +71,19 @@ def entry_point(name: str) -> EntryPoint | None:
 
 
 def load_class(name: str, target: str, origin: str):
-    """The object `module:Class` names (not yet checked to be an Objective: contract.check does that). The
-    working directory is importable, as under `python -m`: a module beside the command is found from the
-    console script too, and by the sweep's workers, which inherit PYTHONPATH (local processes, sbatch's default
-    --export=ALL, Ray's runtime_env)."""
+    """The object `module:Class` names (not yet checked to be an Objective: contract.check does that), imported
+    with the working directory importable (core/imports.import_module, which passes it on to the workers)."""
     if not MODULE_PATH.match(target):
         raise UserError(f"method {name!r}: {target!r} is not module:Class (e.g. mylab.flows:MyFlow: a dotted "
                         f"module, a colon, the Objective subclass)")
     module_name, attr = target.split(":")
     try:
-        module = _import(module_name)
+        module = import_module(module_name)
     except ModuleNotFoundError as exc:
         raise UserError(f"method {name!r} ({origin}): cannot import module {module_name!r}: no module named "
                         f"{exc.name!r} (install its package, or run from the folder that holds it)") from None
     except Exception as exc:  # the plugin's own import failed: one line, its first
-        raise UserError(f"method {name!r} ({origin}): importing {module_name!r} raised "
-                        f"{first_line(exc)}") from None
+        raise UserError(f"method {name!r} ({origin}): importing {module_name!r} raised {first_line(exc)}") from None
     obj = module
     for part in attr.split("."):
         if not hasattr(obj, part):
@@ -96,28 +92,7 @@ def load_class(name: str, target: str, origin: str):
     return obj
 
 
-def _import(module_name: str):
-    try:
-        return importlib.import_module(module_name)
-    except ModuleNotFoundError as exc:
-        top = module_name.split(".")[0]
-        cwd = os.getcwd()
-        if exc.name != top or cwd in sys.path or "" in sys.path:
-            raise
-    sys.path.insert(0, cwd)
-    module = importlib.import_module(module_name)
-    # found only in the working directory: the sweep's workers (and a Slurm or Ray job) look there too
-    os.environ["PYTHONPATH"] = os.pathsep.join(p for p in (cwd, os.environ.get("PYTHONPATH")) if p)
-    return module
-
-
 def source_file(obj) -> str | None:
     """The file that defines a plugin's class (recorded in a run's environment.json)."""
     module = sys.modules.get(getattr(obj, "__module__", ""))
     return getattr(module, "__file__", None)
-
-
-def first_line(exc: BaseException) -> str:
-    """A plugin's exception as one line: its type and its message's first line."""
-    text = str(exc).strip()
-    return f"{type(exc).__name__}: {text.splitlines()[0][:300]}" if text else type(exc).__name__

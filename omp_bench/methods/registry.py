@@ -13,11 +13,11 @@ MethodSpec like any other, kept for the rest of the process.
 from __future__ import annotations
 
 import dataclasses
-import importlib
 from dataclasses import dataclass, field
 from typing import Any
 
 from omp_bench.core.errors import UserError
+from omp_bench.core.imports import import_module
 from omp_bench.methods import plugins
 
 BUILT_IN = "built in"
@@ -43,7 +43,7 @@ class MethodSpec:
 
     def objective_class(self):
         module, attr = self.objective.split(":")
-        return getattr(importlib.import_module(module), attr)
+        return getattr(import_module(module), attr)
 
     def objective_settings(self, overrides: dict[str, Any]) -> dict[str, Any]:
         """The method's full objective settings (validated; unknown keys refused with the allowed ones named)."""

@@ -66,7 +66,8 @@ def test_list_methods_says_where_each_comes_from_and_config_shows_a_plugins_sett
     assert listed.exit_code == 0, listed.output
     rows = {line.split("│")[1].strip(): line for line in listed.output.splitlines() if line.count("│") >= 4}
     assert "built in" in rows["omp-dde"] and "│ 1 " in rows["omp-dde"]
-    assert "entry point of omp-bench-toy 0.1 (omp_toy_flow:ToyFlow)" in rows["toy-flow"] and "│ 2 " in rows["toy-flow"]
+    assert "entry point of omp-bench-toy 0.1 (omp_toy_flow:ToyFlow)" in rows["toy-flow"]
+    assert "│ 2 " in rows["toy-flow"]
     shown = CliRunner().invoke(app, ["config", "--method", "omp_toy_flow:ToyFlow", "--task",
                                         "metaworld-reach", "--set", "objective.sample_steps=5"])
     assert shown.exit_code == 0, shown.output
