@@ -48,6 +48,33 @@ def make(task: str, **kwargs) -> gymnasium.Env:
     return gymnasium.make(env_id(task), **kwargs)
 
 
+def task_spaces(task: str, points: int, crop) -> tuple[spaces.Dict, spaces.Box]:
+    """(observation space, action space) of a task whose clouds are cropped to `crop` (a pointcloud.CropBox)."""
+    from omp_bench.envs import tasks
+
+    action_dim, state_dim = tasks.dims(task)
+    # xyz within the crop box (and 0, the padding), rgb in [0, 1]
+    low = np.concatenate([np.minimum(crop.low, 0.0), np.zeros(3)]).astype(np.float32)
+    high = np.concatenate([np.maximum(crop.high, 0.0), np.ones(3)]).astype(np.float32)
+    observation_space = spaces.Dict({
+        "point_cloud": spaces.Box(np.tile(low, (points, 1)), np.tile(high, (points, 1)), dtype=np.float32),
+        "agent_pos": spaces.Box(-STATE_BOUND, STATE_BOUND, (state_dim,), dtype=np.float32)})
+    return observation_space, spaces.Box(-1.0, 1.0, (action_dim,), dtype=np.float32)
+
+
+class SpacesOnly(gymnasium.Env):
+    """A built-in task's spaces and nothing else: what AsyncVectorEnv reads from the environment it builds in the
+    parent process (and closes at once), so that process builds no simulator and no renderer (run/env_worker.py).
+    The crop is the task's own (tasks.crop_box), the one its environment crops to."""
+
+    metadata = {"render_modes": []}
+
+    def __init__(self, task: str, points: int = 512, pc_frame: str = "reference", **_settings):
+        from omp_bench.envs import tasks
+
+        self.observation_space, self.action_space = task_spaces(task, points, tasks.crop_box(task, pc_frame))
+
+
 class PointCloudTaskEnv(gymnasium.Env):
     metadata = {"render_modes": []}
 
@@ -68,14 +95,7 @@ class PointCloudTaskEnv(gymnasium.Env):
         self.task = task
         self.env = tasks.make_env(task, cfg, n_points=points, horizon=chunking)
         self.episode_length = self.env.episode_length  # policy decisions per episode
-        action_dim, state_dim = tasks.dims(task)
-        # xyz within the crop box (and 0, the padding), rgb in [0, 1]
-        low = np.concatenate([np.minimum(self.env.crop.low, 0.0), np.zeros(3)]).astype(np.float32)
-        high = np.concatenate([np.maximum(self.env.crop.high, 0.0), np.ones(3)]).astype(np.float32)
-        self.observation_space = spaces.Dict({
-            "point_cloud": spaces.Box(np.tile(low, (points, 1)), np.tile(high, (points, 1)), dtype=np.float32),
-            "agent_pos": spaces.Box(-STATE_BOUND, STATE_BOUND, (state_dim,), dtype=np.float32)})
-        self.action_space = spaces.Box(-1.0, 1.0, (action_dim,), dtype=np.float32)
+        self.observation_space, self.action_space = task_spaces(task, points, self.env.crop)
         self._flags: list[bool] = []
         self._read = None  # this episode's observe schedule (None: every step)
         self._blank = {k: np.zeros(space.shape, space.dtype) for k, space in self.observation_space.spaces.items()}

@@ -43,6 +43,13 @@ DEFAULT_IMAGE_SIZE = 128
 MAX_EPISODE_LENGTH = 500  # metaworld's own limit; stepping past it raises
 
 
+def crop_box(frame: str) -> CropBox:
+    """The crop of a point-cloud frame (`env.pc_frame`)."""
+    if frame not in FRAMES:
+        raise ValueError(f"unknown Meta-World point-cloud frame {frame!r}; allowed: {', '.join(FRAMES)}")
+    return REFERENCE_CROP if frame == "reference" else WORLD_CROP
+
+
 def v3_name(task: str) -> str:
     return f"{task}-v3"
 
@@ -81,9 +88,7 @@ class MetaWorldEnv:
         self.success_rule = success_rule or "any"
         self.n_obs_steps, self.n_action_steps = int(n_obs_steps), int(n_action_steps)  # for the 'reference' rule
         self.frame = frame or "reference"
-        if self.frame not in FRAMES:
-            raise ValueError(f"unknown Meta-World point-cloud frame {self.frame!r}; allowed: {', '.join(FRAMES)}")
-        self.crop = REFERENCE_CROP if self.frame == "reference" else WORLD_CROP
+        self.crop = crop_box(self.frame)
         self.record = record
         self.color = color or record
         self._env = ALL_V3_ENVIRONMENTS_GOAL_OBSERVABLE[f"{v3_name(task)}-goal-observable"](seed=0)

@@ -77,6 +77,21 @@ def dims(name: str) -> tuple[int, int]:
     return METAWORLD_DIMS if spec.family == "metaworld" else ADROIT_DIMS[spec.env_task]
 
 
+def crop_box(name: str, pc_frame: str = "reference"):
+    """A built-in task's crop box (`pointcloud.CropBox`), known without building the environment (its observation
+    space's bounds); Meta-World's depends on the cloud frame, Adroit has one frame. A plugin task's is its env's."""
+    spec = get(name)
+    if spec.family == "gym":
+        raise ValueError(f"a plugin task's crop is read from its environment's spaces, not known by name: {name}")
+    if spec.family == "metaworld":
+        from omp_bench.envs import metaworld
+
+        return metaworld.crop_box(pc_frame or "reference")
+    from omp_bench.envs import adroit
+
+    return adroit.crop_box(adroit.VIEWS[spec.env_task])
+
+
 def make_env(name: str, env_cfg, n_points: int, record: bool = False, color: bool = False, horizon=None):
     """Build the task's environment with the point-cloud observation (`envs.base.PointCloudEnv`).
 

@@ -9,45 +9,24 @@ The workers render only the observations that enter a window (run/window.py), to
 """
 from __future__ import annotations
 
-import functools
-import multiprocessing
-import signal
-import sys
-
 import numpy as np
 import torch
 
 from omp_bench.run import window as obs_window
+from omp_bench.run.env_worker import WorkerEnv, env_settings
 
 OBS_KEYS = ("point_cloud", "agent_pos")
 
 
-def env_settings(cfg) -> dict:
-    """The `PointCloudTaskEnv` keyword arguments of a run's config: its `env` section and its chunking."""
-    e = cfg.env
-    return {"points": e.points, "episode_length": e.episode_length, "image_size": e.image_size,
-            "success_rule": e.success_rule, "action_repeat": e.action_repeat, "pc_frame": e.pc_frame,
-            "n_obs_steps": cfg.horizon.n_obs_steps, "n_action_steps": cfg.horizon.n_action_steps}
-
-
-def _worker_env(task: str, settings: dict):
-    """Runs in a worker process, which builds its own renderer and never runs torch. A worker ignores SIGINT: a
-    terminal's Ctrl-C reaches the whole process group, and the main process alone stops the run (run.stopping)
-    and closes the workers, rather than each printing its KeyboardInterrupt's traceback. (AsyncVectorEnv calls
-    this once in the main process too, for the spaces: there SIGINT stays as it is.)"""
-    if multiprocessing.parent_process() is not None:
-        signal.signal(signal.SIGINT, signal.SIG_IGN)
-    if "torch" in sys.modules:
-        sys.modules["torch"].set_num_threads(1)
-    from omp_bench.envs import gymnasium_env
-
-    return gymnasium_env.make(task, **settings)
+def worker_factories(cfg, workers: int) -> list[WorkerEnv]:
+    """One environment factory per worker, importing no torch when a worker unpickles it (run/env_worker)."""
+    return [WorkerEnv(cfg.task, env_settings(cfg)) for _ in range(workers)]
 
 
 def make_vector_env(cfg, workers: int):
     from gymnasium.vector import AsyncVectorEnv, AutoresetMode
 
-    fns = [functools.partial(_worker_env, cfg.task, env_settings(cfg)) for _ in range(workers)]
+    fns = worker_factories(cfg, workers)
     # Spawned workers: forked ones hung at start (the parent's EGL and thread-pool state do not survive a fork).
     # A script that evaluates with workers > 1 therefore needs the usual `if __name__ == "__main__":` guard.
     # Resets are the caller's (each with its episode's seed), never automatic.
