@@ -26,6 +26,9 @@ prelim_app = typer.Typer(no_args_is_help=True, help="The paper's preliminary exp
 app.add_typer(prelim_app, name="prelim")
 experts_app = typer.Typer(no_args_is_help=True, help="Install and measure the expert policies.")
 app.add_typer(experts_app, name="experts")
+data_app = typer.Typer(no_args_is_help=True, help="Datasets in the reference zarr layout: convert, check "
+                       "(docs/data.md).")
+app.add_typer(data_app, name="data")
 bench_app = typer.Typer(no_args_is_help=True, help="Performance: training memory, inference latency, training-step "
                         "time, derivative forms (docs/results.md).")
 app.add_typer(bench_app, name="bench")
@@ -40,7 +43,9 @@ def default_run_dir(cfg) -> Path:
 @app.command()
 def train(method: str = typer.Option(..., help="Method name (omp-bench list methods), or module:Class of an "
                                       "Objective subclass."),
-          task: str = typer.Option(..., help="Task name, e.g. metaworld-reach (omp-bench list tasks)."),
+          task: Optional[str] = typer.Option(None, help="Task name, e.g. metaworld-reach (omp-bench list tasks); "
+                                             "with --dataset and --no-eval any name for the run's folder "
+                                             "(default: the dataset's)."),
           seed: int = typer.Option(0, help="Run seed (the paper uses 0, 10, 20)."),
           profile: str = typer.Option("quick", help="Protocol profile (omp-bench list profiles): paper, quick, "
                                       "smoke, or the path of a YAML file."),
@@ -50,15 +55,25 @@ def train(method: str = typer.Option(..., help="Method name (omp-bench list meth
                                                "dict -> action): data.expert, for a plugin task (docs/tasks.md)."),
           device: Optional[str] = typer.Option(None, help="cuda, cpu, cuda:1 ... (default: cuda if available)."),
           set_: Optional[List[str]] = typer.Option(None, "--set", help="Override a setting: section.key=value."),
+          no_eval: bool = typer.Option(False, "--no-eval", help="Never evaluate (eval.enabled=false): a dataset "
+                                       "without a simulator (docs/data.md)."),
           quiet: bool = typer.Option(False, help="No progress bar.")):
     """Train one run (resumes when its folder already has a checkpoint)."""
     from omp_bench.core import config
+    from omp_bench.sweep.sweeper import dataset_label
 
     overrides = config.parse_set(set_)
+    if no_eval:
+        overrides = config.deep_update(overrides, {"eval": {"enabled": False}})
     if dataset is not None:
         overrides = config.deep_update(overrides, {"data": {"dataset": str(dataset)}})
     if expert is not None:
         overrides = config.deep_update(overrides, {"data": {"expert": expert}})
+    if task is None:
+        if dataset is None or not no_eval:
+            raise UserError("give --task (omp-bench list tasks), or --dataset PATH --no-eval to train on a dataset "
+                            "without a simulator")
+        task = dataset_label(dataset)
     if device is not None:
         overrides = config.deep_update(overrides, {"train": {"device": device}})
     cfg = config.resolve(method, task, seed, profile, overrides)
@@ -69,6 +84,10 @@ def train(method: str = typer.Option(..., help="Method name (omp-bench list meth
     console.print(f"run folder [bold]{run_dir}[/]  config {cfg.config_hash()}  epochs {cfg.epochs}")
     stopping.stop_on_signals()  # SIGINT/SIGTERM: `stopped` in status.json, exit 130, the same command resumes
     status = train_mod.train_run(cfg, run_dir, show_progress=not quiet)
+    if not cfg.eval.enabled:
+        console.print(f"done: not evaluated (eval.enabled false); the trained policy is "
+                      f"{rundir.export_dir(run_dir)} (omp_bench.load_policy)", highlight=False)
+        return
     evals = rundir.evaluations(run_dir)
     _print_curve(evals)
     console.print(f"done: best success {status.get('best_success', 0):.0%} over {len(evals)} evaluations "
@@ -101,6 +120,27 @@ def show_config(method: str = typer.Option(..., help="Method name (omp-bench lis
     cfg = config.resolve(method, task, seed, profile, config.parse_set(set_))
     sys.stdout.write(yaml.safe_dump(cfg.to_dict(), sort_keys=False))
     sys.stderr.write(f"config hash {cfg.config_hash()}\n")
+
+
+@data_app.command("from-numpy")
+def data_from_numpy(npz: Path = typer.Argument(..., help="A .npz (np.savez) holding point_cloud, state, action and "
+                                               "episode_ends (optional: img, depth)."),
+                    out: Path = typer.Option(..., help="The zarr dataset to write (a new path).")):
+    """Convert plain numpy arrays into a dataset that `train --dataset` reads (docs/data.md)."""
+    from omp_bench.data import convert
+
+    sizes = convert.from_npz(npz, out)
+    console.print(f"wrote {out}: {convert.describe(sizes)}", highlight=False)
+
+
+@data_app.command("check")
+def data_check(dataset: Path = typer.Argument(..., help="A zarr dataset in the reference layout.")):
+    """Read a dataset as training does and print its sizes (the action and state sizes a run takes from it)."""
+    from omp_bench.data import convert
+    from omp_bench.data.zarr_io import read_dataset, sizes
+
+    read_dataset(dataset)  # every check training makes (zarr_io.check_layout); one line on what is wrong
+    console.print(f"{dataset}: {convert.describe(sizes(dataset))}", highlight=False)
 
 
 @app.command()
@@ -880,6 +920,10 @@ def run_sweep(suite: Optional[str] = typer.Option(None, help="Task suite (omp-be
                                                    "metaworld-hard, or the path of a YAML file."),
               tasks_: Optional[str] = typer.Option(None, "--tasks", help="Comma-separated tasks (instead of, or "
                                                    "within, --suite)."),
+              datasets: Optional[str] = typer.Option(None, "--datasets", help="Comma-separated zarr datasets "
+                                                     "without a simulator, each a task named after its file "
+                                                     "(with --no-eval; docs/data.md)."),
+              no_eval: bool = typer.Option(False, "--no-eval", help="Never evaluate (eval.enabled=false)."),
               methods_: str = typer.Option(..., "--methods", help="Comma-separated methods (a plugin as "
                                            "module:Class too), or 'all'."),
               seeds: str = typer.Option("0,10,20", help="Comma-separated run seeds."),
@@ -935,7 +979,8 @@ def run_sweep(suite: Optional[str] = typer.Option(None, help="Task suite (omp-be
     spec = sweep.SweepSpec(methods=_methods_arg(methods_), seeds=_ints(seeds), suite=suite,
                            tasks=[t.strip() for t in tasks_.split(",") if t.strip()] if tasks_ else None,
                            profile=profile, grid=grid, overrides=config.parse_set(set_), results=results,
-                           experiment=experiment)
+                           experiment=experiment, evaluate=not no_eval,
+                           datasets=[d.strip() for d in datasets.split(",") if d.strip()] if datasets else None)
     runs = sweep.plan(spec)
     sweep.check_inputs(runs, local=executor == "local")  # elsewhere the runs' machines must have the device
     actions = {r.rel: sweep.action_of(r) for r in runs}

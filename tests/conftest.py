@@ -73,6 +73,24 @@ def run_ahead():
     return _run_ahead
 
 
+def make_robot_arrays(rows=(20, 14), points=128, channels=3, action=7, state=5, seed=0) -> dict:
+    """A robot's recording as plain arrays: float64 values, episode ends as int32 (as a recorder may keep them),
+    so the converter's casts are exercised."""
+    import numpy as np
+
+    rng = np.random.default_rng(seed)
+    n = sum(rows)
+    return {"point_cloud": rng.normal(size=(n, points, channels)), "state": rng.normal(size=(n, state)),
+            "action": rng.uniform(-1, 1, size=(n, action)),
+            "episode_ends": np.cumsum(rows).astype(np.int32)}
+
+
+@pytest.fixture(scope="session")
+def robot_arrays():
+    """make_robot_arrays, for the tests of datasets without a simulator (docs/data.md)."""
+    return make_robot_arrays
+
+
 def make_tiny_unet(cond_dim: int = 2, down_dims=(16, 32), uses_r: bool = True, **kw):
     """A ConditionalUnet1D of a few thousand weights for 4-dim action chunks, seeded: the same net every call."""
     import torch

@@ -19,6 +19,8 @@ MAX_LINES = 8  # click's usage errors take a few lines with their box; our own e
 TRAIN = ["train", "--method", "omp-dde", "--task", "metaworld-reach", "--profile", "smoke"]
 RUN = ["run", "--tasks", "metaworld-reach", "--methods", "mp1", "--profile", "smoke", "--dry-run"]
 DEMOS = ["demos", "--task", "metaworld-reach", "--profile", "smoke"]
+NOSIM = ["train", "--method", "omp-dde", "--profile", "smoke", "--no-eval"]  # a dataset without a simulator
+NOSIM_RUN = ["run", "--methods", "mp1", "--profile", "smoke", "--no-eval", "--dry-run"]
 
 CASES = [
     # train: typed, bounded settings (pydantic), checked at resolution
@@ -50,6 +52,13 @@ CASES = [
     (["train", "--method", "mp1", "--task", "metaworld-nope"], "unknown task 'metaworld-nope'"),
     (["train", "--method", "mp1", "--task", "metaworld-reach", "--profile", "nope"], "unknown profile 'nope'"),
     (["train", "--method", "mp1", "--task", "metaworld-reach", "--seed", "x"], "'--seed'"),
+    # a dataset without a simulator (docs/data.md)
+    (["train", "--method", "omp-dde", "--profile", "smoke", "--dataset", "robot.zarr"], "give --task"),
+    (NOSIM + ["--dataset", "robot.zarr", "--task", "a b"], "task label 'a b' of dataset robot.zarr is not a plain"),
+    (NOSIM_RUN + ["--datasets", "xyz.zarr,missing.zarr"], "missing dataset: missing.zarr"),  # the rest: test_sweep
+    (["data", "from-numpy", "ragged.npz", "--out", "new.zarr"], "bad arrays for a dataset: its arrays have "
+                                                                 "different row counts"),  # the rest: test_convert
+    (["data", "check", "nan.zarr"], "corrupt dataset nan.zarr: data/action has NaN or inf"),
     # run: every option at planning, so --dry-run reports it
     (RUN + ["--executor", "kube"], "unknown executor 'kube'; allowed: local, ray, slurm"),
     (RUN + ["--workers", "0"], "--workers must be at least 1, not 0"),
@@ -165,6 +174,7 @@ def make_workdir(tmp_path: Path) -> Path:
     write_dataset(tmp_path / "robot.zarr", {**fine, "action": np.zeros((30, 7), np.float32)}, np.array([30]))
     write_pickled_actions(tmp_path / "pickle.zarr", fine)
     write_dataset(tmp_path / "xyz.zarr", {**fine, "point_cloud": fine["point_cloud"][..., :3]}, np.array([30]))
+    np.savez(tmp_path / "ragged.npz", **{**fine, "state": fine["state"][:29]}, episode_ends=np.array([30]))
     return tmp_path
 
 

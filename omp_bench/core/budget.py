@@ -135,9 +135,18 @@ class RunBudget:
 
 
 def evaluations(cfg) -> int:
-    """Evaluations of a run: at epoch 0, every eval_every epochs, and at the last epoch."""
+    """Evaluations of a run: at epoch 0, every eval_every epochs, and at the last epoch (none: eval.enabled
+    false)."""
+    if not cfg.eval.enabled:
+        return 0
     every, epochs = cfg.train.eval_every, cfg.epochs
     return epochs // every + 1 + (1 if epochs % every else 0)
+
+
+def checkpoints(cfg) -> int:
+    """Checkpoints of a run without evaluation (run/train.py): every checkpoint_every epochs and at the last."""
+    every, epochs = cfg.train.checkpoint_every or cfg.train.eval_every, cfg.epochs
+    return epochs // every + (1 if epochs % every else 0)
 
 
 def steps(cfg, demo_steps: int | None = None) -> int:
@@ -150,13 +159,28 @@ def steps(cfg, demo_steps: int | None = None) -> int:
     return per_epoch * cfg.epochs
 
 
+def sizes_of(cfg, task: str) -> tuple[int, int, int | None]:
+    """(action_dim, state_dim, dataset rows or None) of a run: its dataset's (data.dataset, from the arrays'
+    metadata) when given, else the task's. A simulator task's dataset has the task's sizes (preflight.dataset
+    refuses any other)."""
+    from omp_bench.envs import tasks
+
+    if cfg.data.dataset:
+        from pathlib import Path
+
+        from omp_bench.data.zarr_io import sizes
+
+        found = sizes(Path(cfg.data.dataset).expanduser())
+        return found["action"], found["state"], found["rows"]
+    return (*tasks.dims(task), None)
+
+
 def run_budget(cfg, task: str | None = None) -> RunBudget:
     """The budget of a resolved RunConfig (its method and task give the UNet's inputs); `task` stands for the
     config's own where a config is a template shared by the tasks of a family (a sweep's plan)."""
-    from omp_bench.envs import tasks
     from omp_bench.methods import registry
 
-    action_dim, state_dim = tasks.dims(task or cfg.task)
+    action_dim, state_dim, rows = sizes_of(cfg, task or cfg.task)
     params, n_tensors = policy_parameters(cfg, action_dim, state_dim, registry.get(cfg.method).uses_r)
     buffers = normaliser_values(action_dim, state_dim, cfg.network) * 4 + NORMALISER_TENSORS * TENSOR_OVERHEAD_BYTES
     fp32_copy = params * 4 + n_tensors * TENSOR_OVERHEAD_BYTES
@@ -166,8 +190,8 @@ def run_budget(cfg, task: str | None = None) -> RunBudget:
     policy = params * BYTES_PER_VALUE[cfg.train.kept_precision] + n_tensors * TENSOR_OVERHEAD_BYTES + buffers \
         + FILE_OVERHEAD_BYTES
     n_evals = evaluations(cfg)
-    kept = min(cfg.train.keep_top_k, n_evals)
-    logs = n_evals * LOG_BYTES_PER_EVALUATION + steps(cfg) // cfg.train.log_every * LOG_BYTES_PER_LINE \
+    kept = min(cfg.train.keep_top_k, n_evals if cfg.eval.enabled else checkpoints(cfg))
+    logs = n_evals * LOG_BYTES_PER_EVALUATION + steps(cfg, rows) // cfg.train.log_every * LOG_BYTES_PER_LINE \
         + 4 * FILE_OVERHEAD_BYTES
     best = 0 if kept else policy  # best.pt is a hard link to the first top-k entry
     # latest.pt is replaced through a temporary file beside it, and so is the top-k entry being written

@@ -161,6 +161,9 @@ class EvalConfig:
     # environments stepped in parallel (gymnasium AsyncVectorEnv, the policy batched across them); per-episode
     # results equal one worker's (same seeds, same successes)
     workers: Count = 1
+    # false: the run is never evaluated (a dataset without a simulator, docs/data.md): no success rate, the task a
+    # label naming its folder, the kept checkpoints the latest ones (docs/protocol.md, "Training without evaluation")
+    enabled: Flag = True
 
 
 @dataclass
@@ -221,7 +224,7 @@ class RunConfig:
         spec = tasks.registry().get(self.task)
         if spec is None and self.family == "gym" and None in (self.env.episode_length, self.data.points_stored):
             spec = tasks.get(self.task)  # a plugin task's defaults are its environment's: built once, then cached
-        if spec is None:  # an unknown task is resolve()'s one-line error
+        if spec is None:  # an unknown task is resolve()'s one-line error, or a dataset's label (docs/data.md)
             return
         if self.env.episode_length is None:
             self.env.episode_length = spec.episode_length
@@ -234,6 +237,12 @@ class RunConfig:
     def config_hash(self) -> str:
         """Identity of a run: changes whenever any setting that can change its result changes."""
         return hash_of(self.to_dict())
+
+    @property
+    def without_simulator(self) -> bool:
+        """A run of a dataset without a simulator: its task is the dataset's label (is_dataset_label)."""
+        return is_dataset_label(self.task, {"eval": {"enabled": self.eval.enabled},
+                                            "data": {"dataset": self.data.dataset}})
 
     @property
     def family(self) -> str:
@@ -259,9 +268,10 @@ NOT_HASHED = {"train": ("keep_top_k", "kept_precision", "keep_resume_state", "op
 # objective.dde_precision: every earlier OMP-DDE ran its difference passes at the step's precision (inherit).
 # train.kept_precision, train.keep_resume_state: an earlier folder kept float32 policies and its whole latest.pt.
 # data.expert: every earlier folder's demos came from its task's scripted expert (None).
+# eval.enabled: every earlier run was evaluated.
 SINCE_ADDED = {("train", "drop_last"): True, ("objective", "dde_precision"): "inherit",
                ("train", "kept_precision"): "float32", ("train", "keep_resume_state"): True,
-               ("data", "expert"): None}
+               ("data", "expert"): None, ("eval", "enabled"): True}
 # An objective setting exists only in the objectives that declare it: (section, key) -> a key its section then
 # holds too (objective.derivative: MeanFlow's family, OMP and MP1; FlowPolicy's and DP3's settings have neither).
 SINCE_ADDED_BESIDE = {("objective", "dde_precision"): "derivative"}
@@ -407,11 +417,12 @@ def resolve(method: str, task: str, seed: int, profile: str = "paper", overrides
     from omp_bench.envs import tasks
 
     spec = methods.get(method)
-    tasks.get(task)
     values: dict = {"method": method, "task": task, "seed": seed, "profile": profile}
     for layer in (spec.defaults, load_profile(profile), overrides or {}):
         check_keys(layer)
         values = deep_update(values, layer)
+    if not is_dataset_label(task, values):
+        tasks.get(task)
     cfg = build(RunConfig, values)  # first, and without torch: a bad section value is refused in a blink
     if cfg.data.expert is not None:  # importable and callable, or refused before any run starts
         from omp_bench.core.imports import load_function
@@ -423,6 +434,26 @@ def resolve(method: str, task: str, seed: int, profile: str = "paper", overrides
                         "which torch.compile's aot_autograd does not support); use jvp_mode forward or "
                         "forward-nograd, or train.compile=false")
     return cfg
+
+
+_LABEL = re.compile(r"^[A-Za-z0-9][A-Za-z0-9._+=-]*$")  # a folder name that needs no quoting in a shell
+
+
+def is_dataset_label(task: str, values: dict) -> bool:
+    """Whether `task` names the runs of a dataset trained without a simulator (data.dataset given, eval.enabled
+    false) rather than a simulator task: any plain folder name that is not a task and not of a simulator family
+    (`adroit-x` would train for train.epochs_adroit, `gym:...` is a plugin task: theirs is the task's own error).
+    Refused in one line when it would make a bad folder name."""
+    from omp_bench.envs import gym_tasks, tasks
+    from omp_bench.envs.task_spec import FAMILY_POINTS_STORED
+
+    simulator = task in tasks.registry() or tasks.family_of(task) in (*FAMILY_POINTS_STORED, gym_tasks.FAMILY)
+    if simulator or values.get("eval", {}).get("enabled", True) or not values.get("data", {}).get("dataset"):
+        return False
+    if not _LABEL.match(task):
+        raise UserError(f"task label {task!r} of dataset {values['data']['dataset']} is not a plain folder name "
+                        f"(letters, digits, . _ + = -; not starting with one of . _ + = -)")
+    return True
 
 
 def from_dict(data: dict) -> RunConfig:

@@ -126,7 +126,8 @@ def run_inputs(cfg, run_dir: Path) -> str:
     the device, the dataset. Returns the torch device."""
     folder_path(run_dir, "run folder")
     if cfg.data.dataset is not None:
-        dataset(Path(cfg.data.dataset).expanduser(), cfg.train.train_points, cfg.task, cfg.network.pc_channels)
+        dataset(Path(cfg.data.dataset).expanduser(), cfg.train.train_points,
+                None if cfg.without_simulator else cfg.task, cfg.network.pc_channels)
     return device(cfg.train.device, "train.device")  # last: it imports torch
 
 
@@ -134,7 +135,8 @@ def dataset(path: Path, train_points: int | None = None, task: str | None = None
     """A dataset given by the user (--dataset, data.dataset) holds the reference layout with finite values
     (zarr_io's checks), clouds of at least train.train_points points and `channels` channels (rgb too for
     network.use_pc_color), and the action and state sizes of `task` (a policy trained on 7-D actions cannot act
-    in a 4-D task: refused here, not at its first evaluation)."""
+    in a 4-D task: refused here, not at its first evaluation). `task` None: a run without a simulator, which
+    takes the sizes the data has."""
     from omp_bench.data.zarr_io import read_dataset
 
     arrays, _ = read_dataset(path, keys=("point_cloud", "state", "action"))
@@ -146,7 +148,7 @@ def dataset(path: Path, train_points: int | None = None, task: str | None = None
         raise UserError(f"dataset {path} has xyz clouds ({arrays['point_cloud'].shape[2]} channels), but "
                         f"network.use_pc_color=true needs xyz+rgb ({channels}); set it false or give a dataset "
                         f"with colours")
-    if task is not None:
+    if task is not None:  # None: a dataset's label (no simulator), which takes the sizes the data has
         from omp_bench.envs import tasks
 
         for key, wanted in zip(("action", "state"), tasks.dims(task)):

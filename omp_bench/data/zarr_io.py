@@ -67,6 +67,24 @@ def read_dataset(path: Path, keys=REQUIRED_KEYS) -> tuple[dict[str, np.ndarray],
     return arrays, ends
 
 
+def sizes(path: Path) -> dict[str, int]:
+    """A dataset's sizes from its arrays' metadata alone (no chunk is read): action, state, points, channels,
+    rows and episodes. Planning (a sweep's disk budget) sizes the network from these; training reads the arrays
+    themselves, checked by read_dataset, whose one-line error also answers a dataset whose metadata is wrong."""
+    try:
+        root = zarr.open_group(str(path), mode="r")
+        shapes = {k: root[f"data/{k}"].shape for k in REQUIRED_KEYS}
+        episodes = root["meta/episode_ends"].shape[0]
+        well_formed = all(len(shapes[k]) == RANKS[k] for k in REQUIRED_KEYS)
+    except Exception:
+        well_formed = False
+    if not well_formed:
+        read_dataset(path)  # raises the UserError naming what is wrong
+        raise UserError(f"corrupt dataset {path}: its arrays' metadata is not the reference layout")
+    return {"action": shapes["action"][1], "state": shapes["state"][1], "points": shapes["point_cloud"][1],
+            "channels": shapes["point_cloud"][2], "rows": shapes["action"][0], "episodes": episodes}
+
+
 def _zarr_failure(path: Path, name: str, exc: Exception) -> UserError:
     reason = str(exc).splitlines()[0][:200] if str(exc) else ""
     return UserError(f"corrupt dataset {path}: zarr cannot read {name} ({type(exc).__name__}: {reason})")
@@ -93,22 +111,28 @@ def _read_array(path: Path, name: str, array) -> np.ndarray:
         raise _zarr_failure(path, name, exc) from None
 
 
-RANKS = {"point_cloud": 3, "state": 2, "action": 2}  # rows x points x channels, rows x D, rows x A
-SHAPES = {"point_cloud": "(rows, points, 3 or 6)", "state": "(rows, state dim)", "action": "(rows, action dim)"}
+RANKS = {"point_cloud": 3, "state": 2, "action": 2, "img": 4, "depth": 3}  # rows x points x channels, rows x D, ...
+SHAPES = {"point_cloud": "(rows, points, 3 or 6)", "state": "(rows, state dim)", "action": "(rows, action dim)",
+          "img": "(rows, height, width, 3)", "depth": "(rows, height, width)"}
 FINITE = ("action", "state", "point_cloud")  # what training reads: one NaN there makes every loss NaN
 
 
-def check_layout(path: Path, arrays: dict[str, np.ndarray], ends: np.ndarray) -> None:
+def check_layout(path: Path | None, arrays: dict[str, np.ndarray], ends: np.ndarray) -> None:
     """The reference layout's invariants, each refused with one line naming the array: ranks and shapes, one row
-    count, episode_ends increasing and ending at the last row, and no NaN or inf in actions, states or points."""
+    count, episode_ends increasing and ending at the last row, and no NaN or inf in actions, states or points.
+    `path` None: arrays about to be written (data.convert), not yet a dataset."""
     def bad(message: str) -> UserError:
-        return UserError(f"corrupt dataset {path}: {message}")
+        return UserError(f"corrupt dataset {path}: {message}" if path is not None else
+                         f"bad arrays for a dataset: {message}")
 
     for key, a in arrays.items():
         if key in RANKS and a.ndim != RANKS[key]:
             raise bad(f"data/{key} has shape {a.shape}; expected {SHAPES[key]}")
         if key in FINITE and not np.issubdtype(a.dtype, np.number):
             raise bad(f"data/{key} holds {a.dtype} values, not numbers")
+    img = arrays.get("img")
+    if img is not None and img.shape[3] != 3:
+        raise bad(f"data/img has shape {img.shape}; expected {SHAPES['img']} (rgb)")
     pc = arrays.get("point_cloud")
     if pc is not None and (pc.shape[2] not in (3, 6) or pc.shape[1] < 1):
         raise bad(f"data/point_cloud has shape {pc.shape}; expected {SHAPES['point_cloud']} (xyz or xyz+rgb)")

@@ -407,17 +407,20 @@ class ProfileConfigs:
         self.entries = store.read_json_or_empty(path)
         self.changed = False
 
-    def get(self, method: str, task: str, seed: int, profile: str) -> dict:
+    def get(self, method: str, task: str, seed: int, profile: str, dataset: str | None = None) -> dict:
+        """`dataset`: the run is that dataset's, trained without a simulator (its task a label), which the
+        profile's defaults take as given: they are what the run is compared with."""
         from omp_bench.core import config
 
         layers = json.dumps([config.load_profile(profile), _code_stamp()], sort_keys=True, default=str)
-        key = f"{method} {task} {profile}"
+        key = f"{method} {task} {profile}" + (f" {dataset}" if dataset else "")
         entry = self.entries.get(key)
         from omp_bench.methods import registry
 
         # a plugin's settings live in its own code, outside the code stamp: resolved afresh
         if entry is None or entry["layers"] != layers or not registry.is_built_in(method):
-            entry = {"layers": layers, "config": config.resolve(method, task, 0, profile).to_dict()}
+            given = {"data": {"dataset": dataset}, "eval": {"enabled": False}} if dataset else None
+            entry = {"layers": layers, "config": config.resolve(method, task, 0, profile, given).to_dict()}
             self.entries[key] = entry
             self.changed = True
         return {**entry["config"], "seed": seed}
@@ -433,8 +436,12 @@ _ABSENT = object()
 def config_difference(cfg: dict, profiles: ProfileConfigs) -> dict:
     """The run's settings that differ from what its profile gives (its --set overrides, its grid variant):
     {"rows": [(setting, run value, profile value)], "note": why there is no comparison, or ""}."""
+    from omp_bench.core import config
+
     try:
-        base = profiles.get(cfg["method"], cfg["task"], int(cfg["seed"]), str(cfg["profile"]))
+        label = config.is_dataset_label(cfg["task"], cfg)
+        base = profiles.get(cfg["method"], cfg["task"], int(cfg["seed"]), str(cfg["profile"]),
+                            cfg["data"]["dataset"] if label else None)
     except (UserError, KeyError, ValueError) as exc:
         return {"rows": [], "note": f"the profile's defaults are not available here ({exc})"}
     run, default = _flatten(cfg), _flatten(base)

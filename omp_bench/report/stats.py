@@ -62,8 +62,8 @@ def complete_block(runs: list[RunScore]) -> Block | None:
     scores = np.array([[by_task[t][s] for t in members] for s in seeds], dtype=float)
     left = tuple(f"{t} seed {s}" for t in sorted(by_task) for s in sorted(by_task[t])
                  if t not in members or s not in seeds)
-    unscored = tuple(f"{r.task} seed {r.seed} (no score yet)" for r in sorted(runs, key=lambda r: (r.task, r.seed))
-                     if r.score is None)
+    unscored = tuple(f"{r.task} seed {r.seed} ({'no score yet' if r.evaluated else tables.NOT_EVALUATED})"
+                     for r in sorted(runs, key=lambda r: (r.task, r.seed)) if r.score is None)
     return Block(members, seeds, scores, left + unscored)
 
 
@@ -141,7 +141,9 @@ def aggregates(runs: list[RunScore], reps: int = DEFAULT_REPS, seed: int = 0) ->
     from rliable import library
 
     # the suite expects every task the sweep has a run of; a group, the paper's tasks of that group
-    scopes = [(SUITE, None, len({r.task for r in runs}))] + [(title, set(ts), len(ts)) for title, ts in groups()]
+    # (a run trained without evaluation has no score to expect: tables.not_evaluated_line names those)
+    scopes = [(SUITE, None, len({r.task for r in runs if r.evaluated}))] + [(title, set(ts), len(ts))
+                                                                          for title, ts in groups()]
     out = []
     for label, method_runs in by_method(runs).items():
         for title, members, expected in scopes:
@@ -268,9 +270,11 @@ def report(runs: list[RunScore], fmt: str = "markdown", score: str = "top5", rep
     from omp_bench.core import rundir
 
     if not any(r.score is not None for r in runs):
-        raise UserError(f"no run has a {score!r} score yet; nothing to aggregate")
+        why = "; every one was trained without evaluation (eval.enabled false)" if runs and not any(
+            r.evaluated for r in runs) else " yet"
+        raise UserError(f"no run has a {score!r} score{why}; nothing to aggregate")
     text = render(aggregates(runs, reps, seed), improvements(runs, reps, seed), fmt, score, reps, seed,
-                  tables.provenance_line(runs))
+                  " ".join(p for p in (tables.provenance_line(runs), tables.not_evaluated_line(runs)) if p))
     unfinished = [f"{method_label(r.method, r.variant)} {r.task} seed {r.seed}" for r in runs
                   if r.score is not None and rundir.read_status(r.path).get("state") != "done"]
     if unfinished and fmt != "csv":  # their score so far is in the aggregates: say so

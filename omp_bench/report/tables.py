@@ -4,8 +4,8 @@ Aggregation, in this order: each run's score from its eval.jsonl (`scoring`, top
 and std over seeds; per column (an Adroit task, a Meta-World difficulty group) the mean of the task means and the
 mean of the task stds (the references' convention); "Average" the task-weighted mean over all tasks present. A
 column whose tasks are not all present is marked with the count it covers, never silently averaged over fewer.
-A plugin task (gym:...) with runs gets a column of its own after the paper's, outside the Average, which stays
-the paper's suite.
+A plugin task (gym:...) with runs, and a dataset without a simulator (docs/data.md), gets a column of its own
+after the paper's, outside the Average, which stays the paper's suite.
 """
 from __future__ import annotations
 
@@ -38,7 +38,7 @@ class Column:
     key: str  # the paper CSV's prefix, e.g. mw_easy
     title: str
     tasks: tuple[str, ...]
-    in_average: bool = True  # false: a plugin task's column, beside the paper's suite and not in its Average
+    in_average: bool = True  # false: a plugin task's or a dataset's column, beside the paper's suite, not averaged
 
 
 def paper_columns() -> list[Column]:
@@ -54,8 +54,9 @@ def paper_columns() -> list[Column]:
 
 
 def columns_for(runs: list["RunScore"]) -> list[Column]:
-    """The paper's columns, then one per plugin task the runs have."""
-    plugins = sorted({r.task for r in runs if tasks.family_of(r.task) == "gym"})
+    """The paper's columns, then one per plugin task and one per dataset without a simulator the runs have (a
+    task outside the registry either way)."""
+    plugins = sorted({r.task for r in runs if r.task not in tasks.registry()})
     return paper_columns() + [Column(t, t, (t,), in_average=False) for t in plugins]
 
 
@@ -73,6 +74,7 @@ class RunScore:
     episodes: int = 0
     seed_protocol: str = "fixed"  # fresh | fixed | mixed: how its evaluations drew their episode seeds
     episodes_per_evaluation: tuple[int, ...] = ()  # the episode counts its logged evaluations ran
+    evaluated: bool = True  # false: trained with eval.enabled false, never scored (shown "not evaluated", never 0)
 
 
 def seed_protocol_of(evals: list[dict]) -> str:
@@ -95,8 +97,32 @@ def collect(results: Path, experiment: str | None = None, score: str = "top5") -
             value, successes, episodes = scoring.score_with_episodes(run_dir, evals, score)
             runs.append(RunScore(key.method, key.variant, key.task, key.seed, value, len(evals), run_dir, successes,
                                  episodes, seed_protocol_of(evals),
-                                 tuple(sorted({int(e["episodes"]) for e in evals if e.get("episodes")}))))
+                                 tuple(sorted({int(e["episodes"]) for e in evals if e.get("episodes")})),
+                                 bool(evals) or evaluates(run_dir)))
     return runs
+
+
+NOT_EVALUATED = "not evaluated"
+
+
+def evaluates(run_dir: Path) -> bool:
+    """Whether a run evaluates (eval.enabled in its config.yaml; read only for a run with no evaluation yet)."""
+    try:
+        return bool(rundir.read_config_dict(run_dir).get("eval", {}).get("enabled", True))
+    except UserError:  # an unreadable config: a run like any other, with no score yet
+        return True
+
+
+def not_evaluated_line(runs: list[RunScore], hint: bool = True) -> str:
+    """The caption's sentence on runs trained without evaluation: named, and left out of every mean. `hint`: say
+    which table lists them (not in that table itself)."""
+    unscored = sorted({r.task for r in runs if not r.evaluated})
+    if not unscored:
+        return ""
+    n = sum(not r.evaluated for r in runs)
+    return (f"{n} run{'s' if n > 1 else ''} {'were' if n > 1 else 'was'} {NOT_EVALUATED} (eval.enabled false: "
+            f"{', '.join(unscored)}) and count in no mean" + ("; `omp-bench table --per-task` lists them."
+                                                                if hint else "."))
 
 
 # -- aggregation ----------------------------------------------------------------------------------------------
@@ -114,6 +140,7 @@ class Cell:
     bold: bool = False
     protocols: tuple[str, ...] = ()  # the seed protocols of the runs it averages
     protocol_note: str = ""  # shown in the cell when a table mixes protocols
+    not_evaluated: bool = False  # it has runs, none of them evaluated (eval.enabled false): no mean, not 0
 
     @property
     def complete(self) -> bool:
@@ -155,6 +182,8 @@ def aggregate(runs: list[RunScore], columns: list[Column], seeds: tuple[int, ...
             cell.std = float(np.mean([stats[t][1] for t in present]))
             cell.missing_seeds = any(stats[t][2] != expected_seeds for t in present)
             cell.max_seeds = max(len(stats[t][2]) for t in present)
+        else:
+            cell.not_evaluated = _only_unevaluated([r for r in runs if r.task in col.tasks])
         cells[col.key] = cell
         all_present += present if col.in_average else []
     averaged = [c for c in columns if c.in_average]
@@ -166,8 +195,14 @@ def aggregate(runs: list[RunScore], columns: list[Column], seeds: tuple[int, ...
         avg.std = float(np.mean([stats[t][1] for t in all_present]))
         avg.missing_seeds = any(cells[c.key].missing_seeds for c in averaged)
         avg.max_seeds = max(len(stats[t][2]) for t in all_present)
+    else:
+        avg.not_evaluated = _only_unevaluated(runs)
     cells["average"] = avg
     return cells
+
+
+def _only_unevaluated(runs: list[RunScore]) -> bool:
+    return bool(runs) and not any(r.evaluated for r in runs)
 
 
 # -- the paper's numbers --------------------------------------------------------------------------------------
@@ -350,7 +385,7 @@ def _fmt(value: float | None, std: float | None, seeds: int = 2) -> str:
 def cell_text(cell: Cell, with_paper: bool, fmt: str) -> str:
     pm = "$\\pm$" if fmt == "latex" else "±"
     if cell.mean is None:
-        text = "-"
+        text = NOT_EVALUATED if cell.not_evaluated else "-"
     elif cell.max_seeds == 1:
         text = _fmt(cell.mean, None, 1)
     else:
@@ -408,7 +443,7 @@ def render(rows: list[Row], columns: list[Column], fmt: str, with_paper: bool, c
         adroit = [c for c in columns if c.in_average and not c.key.startswith("mw_")]
         mw = [c for c in columns if c.key.startswith("mw_")]
         plugins = [c for c in columns if not c.in_average]
-        plugin_head = f"\\multicolumn{{{len(plugins)}}}{{c}}{{Plugin tasks}} & " if plugins else ""
+        plugin_head = f"\\multicolumn{{{len(plugins)}}}{{c}}{{Other tasks}} & " if plugins else ""
         spec = "@{}" + "c" * len(headers) + "@{}"
         lines = ["\\begin{table*}[ht]", "\\centering", "\\scriptsize", f"\\begin{{tabular}}{{{spec}}}", "\\toprule",
                  "\\multirow{2}{*}{Methods} & \\multirow{2}{*}{NFE} & "
@@ -439,6 +474,8 @@ def caption_for(kind: str, runs: list[RunScore], score: str, rows: list[Row], wi
     provenance = provenance_line(runs, mark_protocols(rows))
     if provenance:
         parts.append(provenance)
+    if not_evaluated_line(runs):
+        parts.append(not_evaluated_line(runs))
     if with_paper:
         parts.append("[paper x, d]: the published value and measured minus published.")
         parts += [f"Flag: {f}." for f in flagged_averages(rows)]
@@ -566,9 +603,10 @@ def per_task_cells(runs: list[RunScore], score: str) -> tuple[list[str], list[li
     heads = [f"{METHOD_DISPLAY.get(m, m)}{' ' + v if v else ''}" for m, v in keys]
 
     def cell(task: str, key) -> str:
-        scored = [r for r in runs if (r.method, r.variant) == key and r.task == task and r.score is not None]
+        own = [r for r in runs if (r.method, r.variant) == key and r.task == task]
+        scored = [r for r in own if r.score is not None]
         if not scored:
-            return "-"
+            return NOT_EVALUATED if own and not any(r.evaluated for r in own) else "-"
         values = [100 * r.score for r in scored]
         if len(scored) > 1:
             return f"{np.mean(values):.1f} ± {np.std(values):.1f} (n={len(scored)})"
@@ -583,7 +621,7 @@ def per_task_cells(runs: list[RunScore], score: str) -> tuple[list[str], list[li
     caption = (f"Per-task success (%), `{score}` score: mean ± std over n seeds; a one-seed cell: the score "
                "[Wilson 95% interval] over the episodes behind it (pooled over the evaluations the score averages, "
                "which the selection of top-k and last-k makes dependent, so for them the interval is indicative). "
-               + provenance_line(runs))
+               + " ".join(p for p in (provenance_line(runs), not_evaluated_line(runs, hint=False)) if p))
     return ["Task"] + heads, rows, caption
 
 

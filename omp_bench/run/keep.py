@@ -8,7 +8,9 @@ The end of a run is a sequence of atomic steps, each safe to be killed after:
 
 1. the export (the final EMA policy) is written, as a whole folder swapped into place;
 2. the last evaluation's top-k entry, when it ranks, becomes a reference to the export (its weights are the same:
-   no step is trained between the last evaluation and the export), and best.pt follows it when it is that entry;
+   no step is trained between the last evaluation and the export), and best.pt follows it when it is that entry
+   (a run without evaluation: the final checkpoint's entry, and best.pt is always the last, a reference to the
+   export);
 3. latest.pt is replaced by the run's bookkeeping alone, marked finished (unless train.keep_resume_state);
 4. status.json says done.
 
@@ -100,15 +102,22 @@ def finish(run_dir: Path, final_policy, cfg, bookkeeping: dict) -> None:
     `bookkeeping`: epoch, step, last_eval, best_success."""
     run_dir = Path(run_dir)
     final_policy.export(rundir.export_dir(run_dir), cfg.to_dict(), kept_state(final_policy, cfg.train.kept_precision))
-    last_eval = bookkeeping["last_eval"]
-    top = rundir.top_checkpoint_file(run_dir, last_eval)
+    # the policy last kept: the last evaluation's, or, without evaluation, the final checkpoint's (run/train.py)
+    last_kept = bookkeeping["last_eval"] if cfg.eval.enabled else bookkeeping["epoch"]
+    top = rundir.top_checkpoint_file(run_dir, last_kept)
+    best = rundir.checkpoint_file(run_dir, "best")
     if top.exists():
-        best = rundir.checkpoint_file(run_dir, "best")
         was_best = best.exists() and os.path.samefile(best, top)
-        success = {int(r["epoch"]): r["success_rate"] for r in rundir.evaluations(run_dir)}.get(last_eval)
-        store.atomic_torch_save({POLICY_FILE: export_reference(), "epoch": last_eval, "success_rate": success}, top)
+        success = {int(r["epoch"]): r["success_rate"] for r in rundir.evaluations(run_dir)}.get(last_kept)
+        store.atomic_torch_save({POLICY_FILE: export_reference(), "epoch": last_kept, "success_rate": success}, top)
         if was_best:
             store.atomic_link(top, best)
+    if not cfg.eval.enabled:  # no score to choose by: best is the last (docs/protocol.md)
+        if top.exists():
+            store.atomic_link(top, best)
+        else:
+            store.atomic_torch_save({POLICY_FILE: export_reference(), "epoch": last_kept, "success_rate": None},
+                                    best)
     if not cfg.train.keep_resume_state:
         store.atomic_torch_save({FINISHED: True, POLICY_FILE: export_reference(), **bookkeeping},
                                 rundir.checkpoint_file(run_dir, "last"))

@@ -128,6 +128,9 @@ def reevaluate(run_dir: Path, episodes: int = 100, checkpoint: str = "best", dev
         raise UserError(f"--workers must be at least 1, not {workers}")
     run_dir = Path(run_dir)
     cfg = rundir.read_config(run_dir)  # refuses a folder without config.yaml
+    if cfg.without_simulator:
+        raise UserError(f"run folder {run_dir} was trained on dataset {cfg.data.dataset} without a simulator "
+                        f"(its task {cfg.task!r} is a label): there is no environment to evaluate it in")
     import torch  # after the checks above: a bad option is refused without loading torch and the simulator
 
     from omp_bench.model.conv import resolve_conv_impl

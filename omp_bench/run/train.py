@@ -3,7 +3,8 @@
 Reads top to bottom. Evaluation "at epoch e" happens after e completed epochs, for e = 0, eval_every, ..., epochs.
 The latest checkpoint is written right after each evaluation line, and records the last evaluated epoch, so a
 restarted run drops any evaluation line written after that checkpoint and continues without repeating or losing
-an evaluation.
+an evaluation. A run with eval.enabled false (a dataset without a simulator) evaluates never: it checkpoints every
+checkpoint_every epochs and at its last, keeping the EMA policies of its latest keep_top_k checkpoints.
 """
 from __future__ import annotations
 
@@ -155,7 +156,8 @@ def _train(cfg: RunConfig, run_dir: Path, device: str, show_progress: bool, on_e
                                                                "method": methods.get(cfg.method).provenance()})
     if "device_choice" in environment:  # train.device auto: say where it trains, a silent CPU run costs days
         print(f"train.device {environment['device_choice']}", file=sys.stderr, flush=True)
-    rundir.write_status(run_dir, state="running", config_hash=cfg.config_hash(), error=None)
+    rundir.write_status(run_dir, state="running", config_hash=cfg.config_hash(), error=None,
+                        evaluated=cfg.eval.enabled)  # false: tables and status say "not evaluated", never 0%
     say = on_event or (lambda **kw: None)
 
     data_path = dataset_for_run(cfg)
@@ -195,13 +197,14 @@ def _train(cfg: RunConfig, run_dir: Path, device: str, show_progress: bool, on_e
         for log in (eval_log, train_log):
             log.unlink(missing_ok=True)
 
-    evaluator = Evaluator(cfg, device)
+    evaluates = cfg.eval.enabled  # false: a dataset without a simulator (docs/data.md)
+    evaluator = Evaluator(cfg, device) if evaluates else None
     ckpt_every = cfg.train.checkpoint_every or cfg.train.eval_every
-    progress = _progress(show_progress, epochs, epoch, cfg)
+    progress = _progress(show_progress, epochs, epoch, cfg, evaluates)
     last_success = None
     try:
         while True:
-            if (epoch % cfg.train.eval_every == 0 or epoch == epochs) and epoch > last_eval:
+            if evaluates and (epoch % cfg.train.eval_every == 0 or epoch == epochs) and epoch > last_eval:
                 ema_policy = ema.sync(policy)
                 seeds, seed_protocol = evaluation_seeds(cfg, epoch)
                 rec = {"epoch": epoch, "step": step, "time": round(time.time(), 1), "seed_protocol": seed_protocol,
@@ -221,8 +224,11 @@ def _train(cfg: RunConfig, run_dir: Path, device: str, show_progress: bool, on_e
                     saved = epoch
                 say(kind="eval", epoch=epoch, success=rec["success_rate"], videos=rec.get("videos", []))
                 progress.evaluated(epoch, rec)
-            elif epoch % ckpt_every == 0 and epoch > 0:
+            elif (epoch % ckpt_every == 0 or (epoch == epochs and not evaluates)) and 0 < epoch != saved:
                 with stopping.held():
+                    if not evaluates:  # no score to rank by: the top k are the latest k (docs/protocol.md)
+                        topk.offer(run_dir, cfg.train.keep_top_k, epoch, None,
+                                   keep.kept_state(ema.sync(policy), cfg.train.kept_precision))
                     save_checkpoint(latest, policy, ema, optimizer, scheduler, gen, epoch, step,
                                     last_eval, best)
                     saved = epoch
@@ -250,7 +256,8 @@ def _train(cfg: RunConfig, run_dir: Path, device: str, show_progress: bool, on_e
             say(kind="epoch", epoch=epoch, loss=metrics.get("loss"))
     finally:
         progress.close()
-        evaluator.close()
+        if evaluator is not None:
+            evaluator.close()
     keep.finish(run_dir, ema.sync(policy), cfg, {"epoch": epoch, "step": step, "last_eval": last_eval,
                                                  "best_success": best})
     rundir.write_status(run_dir, state="done", epoch=epoch, epochs=epochs, best_success=best)
@@ -268,12 +275,13 @@ class _progress:
 
     LINES = 10  # about this many epoch lines per run in a log, besides one per evaluation
 
-    def __init__(self, enabled: bool, epochs: int, start: int, cfg):
+    def __init__(self, enabled: bool, epochs: int, start: int, cfg, evaluates: bool = True):
         import sys
 
         self.bar = None
         self.lines = enabled and not sys.stdout.isatty()
         self.name = f"{cfg.method} {cfg.task} seed {cfg.seed}"
+        self.unscored = "-" if evaluates else "not evaluated"
         self.epochs, self.epoch = epochs, start
         self.every = max(1, epochs // self.LINES)
         if not enabled or self.lines:
@@ -293,7 +301,7 @@ class _progress:
     def advance(self, loss, success, step_s):
         self.epoch += 1
         if self.bar:
-            s = "-" if success is None else f"{success:.0%}"
+            s = self.unscored if success is None else f"{success:.0%}"
             self.bar.update(self.task, advance=1, info=f"loss {loss:.4f} | success {s} | {step_s:.2f}s/step")
         elif self.lines and (self.epoch % self.every == 0 or self.epoch == self.epochs):
             self._say(f"epoch {self.epoch}/{self.epochs} loss {loss:.4f} {step_s:.2f}s/step")

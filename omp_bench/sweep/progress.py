@@ -27,6 +27,7 @@ STATES = ("queued", "running", "done", "failed", "stopped", "conflict")
 STYLE = {"queued": "dim", "running": "cyan", "done": "green", "failed": "red", "stopped": "yellow",
          "conflict": "magenta"}
 MAX_ROWS = 20  # rows of running / failed runs shown; the counts cover the rest
+NOT_EVALUATED = "not evaluated"  # a run's success where it has none (eval.enabled false): never "0%" or "-"
 
 
 @dataclass
@@ -43,6 +44,10 @@ class RunState:
     job: str | None = None  # the Slurm job (array task) that runs it, from RUN/scheduler.json
     log: str | None = None  # that job's output file
     queue: str | None = None  # the job's state in Slurm's queue, with the reason it waits ("PENDING (Priority)")
+    evaluated: bool = True  # false: trained with eval.enabled false, so no success rate (never shown as 0%)
+
+    def success_text(self, value: float | None) -> str:
+        return NOT_EVALUATED if not self.evaluated else _pct(value)
 
 
 def _pid_alive(pid: int) -> bool:
@@ -79,7 +84,7 @@ def _read_status(run_dir: Path, rel: str, epochs: int | None, now: float | None)
     best = status.get("best_success")
     rs = RunState(rel, state if state in STATES else "failed", status.get("epoch"), status.get("epochs", epochs),
                   status.get("last_success"), None if best is None or best < 0 else best, status.get("error"),
-                  path.stat().st_mtime if path.exists() else None)
+                  path.stat().st_mtime if path.exists() else None, evaluated=status.get("evaluated", True))
     started, start_epoch = status.get("started"), status.get("start_epoch", 0)
     if rs.state == "running" and started and rs.epoch is not None and rs.epoch > (start_epoch or 0):
         rs.rate = (rs.epoch - (start_epoch or 0)) / max(1e-6, now - started)
@@ -153,7 +158,7 @@ def render(by_experiment: dict[str, list[RunState]], show_all: bool = False, now
             if s.state == "failed" and s.log:
                 error += f" (log: {s.log})"
             detail.add_row(*([exp] if several else []), s.rel, f"[{STYLE[s.state]}]{s.state}[/]", epoch,
-                           _pct(s.last_success), _pct(s.best_success), age, *job, escape(error))
+                           s.success_text(s.last_success), s.success_text(s.best_success), age, *job, escape(error))
     if hidden:
         detail.caption = f"{hidden} more not shown (omp-bench status --all lists every run)"
     queued = [s.queue.split()[0] for states in by_experiment.values() for s in states if s.queue]
@@ -246,7 +251,7 @@ class LiveProgress:
             self.ended += 1
             if self.live is None and d in self.states:
                 s = self.states[d]
-                extra = f" ({s.error})" if s.error else f" (best {_pct(s.best_success)})"
+                extra = f" ({s.error})" if s.error else f" (best {s.success_text(s.best_success)})"
                 self.console.print(f"[{self.ended}/{self.todo}] {s.state} {s.rel}{extra}", highlight=False,
                                    soft_wrap=True, markup=False)  # one line per event in a log: never wrapped
                 self.last_line = time.time()

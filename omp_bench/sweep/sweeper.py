@@ -89,12 +89,14 @@ class SweepSpec:
     overrides: dict = field(default_factory=dict)  # --set
     results: Path = DEFAULT_RESULTS
     experiment: str | None = None
+    evaluate: bool = True  # false: --no-eval (eval.enabled false for every run)
+    datasets: list[str] | None = None  # --datasets: zarr datasets without a simulator, each a task (its label)
 
     def experiment_name(self) -> str:
         if self.experiment:
             return self.experiment
         # a suite, grid or profile may be given as the path of a YAML file: its stem names the experiment
-        base = Path(self.suite).stem if self.suite else "tasks"
+        base = Path(self.suite).stem if self.suite else "datasets" if self.datasets else "tasks"
         return "-".join([base] + ([Path(self.grid).stem] if self.grid else []) +
                         ([Path(self.profile).stem] if self.profile != "paper" else []))
 
@@ -142,8 +144,9 @@ def plan(spec: SweepSpec) -> list[PlannedRun]:
         raise UserError(f"seed {negative[0]}: seeds must be >= 0")
     for m in spec.methods:
         methods_mod.get(m)
-    task_names = _tasks_of(spec)
-    for t in task_names:
+    task_overrides = dataset_tasks(spec) if spec.datasets else {t: {} for t in _tasks_of(spec)}
+    task_names = list(task_overrides)
+    for t in task_names if not spec.datasets else []:
         tasks_mod.get(t)
     experiment = spec.experiment_name()
     if not _SAFE_NAME.match(experiment):
@@ -161,12 +164,15 @@ def plan(spec: SweepSpec) -> list[PlannedRun]:
     root = preflight.folder_path(Path(spec.results) / experiment, "--results")
     seeds = list(dict.fromkeys(int(s) for s in spec.seeds))  # a repeated seed or method is one run, not two
     runs = []
+    common = spec.overrides if spec.evaluate else config.deep_update(spec.overrides, {"eval": {"enabled": False}})
     for method in dict.fromkeys(spec.methods):
         for vname, vover in variants.items():
-            overrides = config.deep_update(spec.overrides, vover)
+            overrides = config.deep_update(common, vover)
             for task in task_names:
                 try:
-                    template, as_dict = _template(method, task, spec.profile, overrides)
+                    template, as_dict = _template(method, task, spec.profile,
+                                                  config.deep_update(overrides, task_overrides[task]),
+                                                  label=bool(spec.datasets))
                 except UserError as exc:
                     if not vname:
                         raise
@@ -183,12 +189,35 @@ def check_inputs(runs: list[PlannedRun], local: bool) -> None:
     """At planning: every dataset the runs are given (data.dataset) is valid, and, when they run here (`local`),
     the device each asks for exists on this machine (a CUDA device where there is none is refused). Torch is
     imported only when a run asks for a device other than cpu or auto."""
-    for path, points, task, channels in sorted({(r.template.data.dataset, r.template.train.train_points, r.task,
+    for path, points, task, channels in sorted({(r.template.data.dataset, r.template.train.train_points,
+                                                 None if r.cfg.without_simulator else r.task,
                                                  r.template.network.pc_channels)
                                                 for r in runs if r.template.data.dataset}, key=str):
         preflight.dataset(Path(path).expanduser(), points, task, channels)
     for device in sorted({r.template.train.device for r in runs} - {"cpu", "auto"}) if local else []:
         preflight.device(device, "train.device")
+
+
+def dataset_label(path: Path | str) -> str:
+    """The task name of a dataset without a simulator: its file name without the extension (robot.zarr: robot)."""
+    return Path(str(path).rstrip("/")).stem
+
+
+def dataset_tasks(spec: SweepSpec) -> dict[str, dict]:
+    """--datasets: label -> the overrides of its runs (data.dataset). They go with --no-eval alone: a dataset has
+    no simulator to evaluate in, and a suite or --tasks would name simulator tasks beside them."""
+    if spec.suite is not None or spec.tasks:
+        raise UserError("give --datasets or --suite/--tasks, not both (a dataset is a task of its own)")
+    if spec.evaluate:
+        raise UserError("--datasets needs --no-eval: a dataset without a simulator has nothing to evaluate in")
+    out: dict[str, dict] = {}
+    for path in spec.datasets:
+        label = dataset_label(path)
+        if label in out:
+            raise UserError(f"datasets {out[label]['data']['dataset']} and {path} would both be task {label!r} "
+                            f"(each is named after its file); rename one")
+        out[label] = {"data": {"dataset": str(path)}}
+    return out
 
 
 def _tasks_of(spec: SweepSpec) -> list[str]:
@@ -215,13 +244,14 @@ def _tasks_of(spec: SweepSpec) -> list[str]:
 _TEMPLATES: dict[str, tuple[RunConfig, dict]] = {}
 
 
-def _template(method: str, task: str, profile: str, overrides: dict) -> tuple[RunConfig, dict]:
-    """The resolved config for (method, the task's family and defaults, profile, overrides), and its to_dict()."""
+def _template(method: str, task: str, profile: str, overrides: dict, label: bool = False) -> tuple[RunConfig, dict]:
+    """The resolved config for (method, the task's family and defaults, profile, overrides), and its to_dict().
+    `label`: the task names a dataset without a simulator (its overrides name the dataset)."""
     from omp_bench.envs import tasks as tasks_mod
     from omp_bench.methods import registry as methods_mod
 
-    spec = tasks_mod.get(task)
-    task_class = [spec.family, spec.episode_length, spec.points_stored]  # pen's shorter episode has its own
+    spec = None if label else tasks_mod.get(task)
+    task_class = [spec.family, spec.episode_length, spec.points_stored] if spec else ["dataset"]  # pen's own too
     fingerprint = _code_fingerprint()
     key_blob = json.dumps([method, task_class, profile, _profile_stamp(profile), overrides], sort_keys=True,
                           default=str)
@@ -295,7 +325,9 @@ def write_ledger(exp_dir: Path, runs: list[PlannedRun], conflicts: dict[str, str
     entries = {r.rel: {"method": r.method, "variant": r.variant, "task": r.task, "seed": r.seed,
                        "config_hash": r.hash, "epochs": r.epochs, "conflict": conflicts.get(r.rel)} for r in runs}
     invocation = {"time": time.time(), "suite": spec.suite, "tasks": spec.tasks, "methods": spec.methods,
-                  "seeds": spec.seeds, "profile": spec.profile, "grid": spec.grid, "overrides": spec.overrides}
+                  "seeds": spec.seeds, "profile": spec.profile, "grid": spec.grid, "overrides": spec.overrides,
+                  **({"datasets": spec.datasets} if spec.datasets else {}),
+                  **({} if spec.evaluate else {"evaluate": False})}
     rundir.add_to_ledger(exp_dir, entries, invocation)
 
 

@@ -120,3 +120,19 @@ def test_train_threads_left_to_the_cores_hashes_as_the_one_thread_every_earlier_
     one = resolve("omp-dde", "metaworld-drawer-close", 0, "smoke", {"train": {"threads": 1}})
     two = resolve("omp-dde", "metaworld-drawer-close", 0, "smoke", {"train": {"threads": 2}})
     assert default.config_hash() == one.config_hash() != two.config_hash()
+
+
+def test_a_task_is_a_datasets_label_only_without_evaluation_and_with_a_dataset():
+    """A dataset without a simulator names its runs' task (docs/data.md); any other unknown task stays the
+    unknown-task error, and so does a label that looks like a simulator task (it would train adroit's epochs)."""
+    nosim = {"data": {"dataset": "robot.zarr"}, "eval": {"enabled": False}}
+    cfg = resolve("omp-dde", "my-arm", 0, "smoke", nosim)
+    assert (cfg.task, cfg.without_simulator, cfg.epochs, cfg.env.episode_length) == ("my-arm", True, 2, 100)
+    evaluated = resolve("omp-dde", "metaworld-reach", 0, "smoke")
+    assert not evaluated.without_simulator
+    assert resolve("omp-dde", "metaworld-reach", 0, "smoke", {"eval": {"enabled": False}}).config_hash() \
+        != evaluated.config_hash()  # eval.enabled false is in the hash (true, every earlier run's, is not)
+    for task, overrides in (("my-arm", {"eval": {"enabled": False}}), ("my-arm", {"data": nosim["data"]}),
+                            ("adroit-arm", nosim)):
+        with pytest.raises(UserError, match=f"unknown task '{task}'"):
+            resolve("omp-dde", task, 0, "smoke", overrides)

@@ -145,3 +145,29 @@ def test_a_table_of_runs_that_recorded_their_nfe_imports_no_torch(tmp_path):
             "print(out.splitlines()[1].split(',')[2], 'torch' in sys.modules)")
     res = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
     assert res.stdout.split() == ["7", "False"], res.stderr[-2000:]
+
+
+def test_a_run_trained_without_evaluation_says_so_and_counts_in_no_mean(tmp_path):
+    """eval.enabled false: no evaluation line, so no score; the cells say "not evaluated" where such runs alone
+    fill them, and a mean over evaluated runs is theirs alone (never pulled down as if it were 0%)."""
+    make_run(tmp_path, "mp1", "metaworld-reach", 0, [0.8])
+    unevaluated = make_run(tmp_path, "mp1", "metaworld-reach", 10, [])
+    make_run(tmp_path, "mp1", "adroit-door", 0, [])  # the Door column: not evaluated at all
+    for d in (unevaluated, tmp_path / "exp" / "mp1" / "adroit-door" / "seed0"):
+        text = (d / "config.yaml").read_text()
+        (d / "config.yaml").write_text(text.replace("enabled: true", "enabled: false"))
+    runs = tables.collect(tmp_path, "exp")
+    assert sorted((r.task, r.seed, r.evaluated) for r in runs) == [
+        ("adroit-door", 0, False), ("metaworld-reach", 0, True), ("metaworld-reach", 10, False)]
+    rows, cols = tables.build_rows("main", runs, with_paper=False)
+    (row,) = rows
+    assert row.cells["mw_easy"].mean == pytest.approx(80.0) and row.cells["average"].mean == pytest.approx(80.0)
+    assert row.cells["door"].mean is None and row.cells["door"].not_evaluated
+    assert not row.cells["hammer"].not_evaluated  # no run at all: "-"
+    caption = tables.caption_for("main", runs, "top5", rows, False)
+    text = tables.render(rows, cols, "markdown", False, caption)
+    assert "| not evaluated |" in text and "| - |" in text
+    assert "2 runs were not evaluated (eval.enabled false: adroit-door, metaworld-reach)" in text
+    head, body, _ = tables.per_task_cells(runs, "top5")
+    cells = dict((r[0], r[1]) for r in body)
+    assert cells["adroit-door"] == "not evaluated" and cells["metaworld-reach"].startswith("80.0 [")

@@ -91,6 +91,12 @@ def test_grids_shipped_with_the_project():
     ({"seeds": []}, "at least one seed"),
     ({"experiment": "../elsewhere"}, "not a plain folder name"),
     ({"overrides": {"train": {"epochz": 1}}}, "epochz"),
+    # datasets without a simulator (docs/data.md)
+    ({"tasks": None, "datasets": ["robot.zarr"]}, "--datasets needs --no-eval"),
+    ({"datasets": ["robot.zarr"], "evaluate": False}, "give --datasets or --suite/--tasks, not both"),
+    ({"tasks": None, "datasets": ["robot.zarr", "other/robot.zarr"], "evaluate": False},
+     "datasets robot.zarr and other/robot.zarr would both be task 'robot'"),
+    ({"tasks": None, "datasets": ["my robot.zarr"], "evaluate": False}, "task label 'my robot' of dataset"),
 ])
 def test_bad_sweeps_are_user_errors(tmp_path, kw, needle):
     with pytest.raises(UserError) as err:
@@ -454,3 +460,24 @@ def test_plain_progress_lines_in_a_log(capsys):
     assert sum("epoch" in ln and "loss 0.5000" in ln for ln in lines) == 10  # every 2nd of 20 epochs
     assert sum("eval at epoch" in ln and "success 25% over 4 episodes" in ln for ln in lines) == 2
     assert "starting epoch 0/20" in lines[0]
+
+
+def test_a_sweep_over_datasets_plans_one_unevaluated_task_per_dataset(tmp_path, robot_arrays):
+    """--datasets a.zarr,b.zarr --no-eval: each dataset a task named after its file, its runs' configs naming it
+    and never evaluating; planning sizes the network (the disk budget) from each dataset's own arrays."""
+    from omp_bench.core import budget
+    from omp_bench.data import convert
+
+    convert.from_numpy(tmp_path / "arm.zarr", **robot_arrays(action=7, state=5))
+    convert.from_numpy(tmp_path / "hand.zarr", **robot_arrays(action=24, state=30))
+    runs = sweep.plan(spec(tmp_path, tasks=None, datasets=[str(tmp_path / "arm.zarr"), str(tmp_path / "hand.zarr")],
+                           evaluate=False, experiment=None))
+    assert [(r.method, r.task, r.seed) for r in runs] == [(m, t, s) for m in ("omp-dde", "mp1")
+                                                         for t in ("arm", "hand") for s in (0, 10)]
+    assert all(r.dir == tmp_path / "runs" / "datasets-smoke" / r.method / r.task / f"seed{r.seed}" for r in runs)
+    assert {(r.task, r.cfg.data.dataset, r.cfg.eval.enabled) for r in runs} == {
+        ("arm", str(tmp_path / "arm.zarr"), False), ("hand", str(tmp_path / "hand.zarr"), False)}
+    assert all(r.hash == r.cfg.config_hash() for r in runs)
+    sweep.check_inputs(runs, local=True)
+    arm, hand = (budget.run_budget(r.template, r.task) for r in runs[:4:2])
+    assert hand.parameters > arm.parameters and arm.evaluations == 0
