@@ -196,7 +196,7 @@ def aggregate(runs: list[RunScore], columns: list[Column], seeds: tuple[int, ...
         avg.missing_seeds = any(cells[c.key].missing_seeds for c in averaged)
         avg.max_seeds = max(len(stats[t][2]) for t in all_present)
     else:
-        avg.not_evaluated = _only_unevaluated(runs)
+        avg.not_evaluated = _only_unevaluated([r for r in runs if any(r.task in c.tasks for c in averaged)])
     cells["average"] = avg
     return cells
 
