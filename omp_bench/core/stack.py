@@ -27,11 +27,12 @@ def device_name(device: str) -> str:
 
 
 def stack(device: str, autocast: str | None = None, requested: str | None = None,
-          dde_precision: str | None = None, conv_impl: str | None = None) -> dict:
+          dde_precision: str | None = None, conv_impl: str | None = None, task: str | None = None) -> dict:
     """`autocast`: the dtype a run's forward passes are autocast to (train.amp: "bf16"), None when they are not.
     `requested`: the device setting `device` was resolved from; for `auto`, what it chose and why is recorded.
     `dde_precision`: an OMP-DDE run's objective.dde_precision (its difference passes), None for a JVP or others.
-    `conv_impl`: the network's resolved convolution form, which decides the convolutions' precision."""
+    `conv_impl`: the network's resolved convolution form, which decides the convolutions' precision.
+    `task`: a plugin task (gym:...) adds `task_source`, the module and distribution its environment comes from."""
     import torch
 
     from omp_bench.core.precision import effective
@@ -40,6 +41,11 @@ def stack(device: str, autocast: str | None = None, requested: str | None = None
     record = {"versions": versions(), "device": str(device), "device_name": device_name(device),
               "torch_threads": torch.get_num_threads(), "platform": platform.platform(),
               "precision": {**effective(device, conv_impl), "autocast": autocast, "dde_precision": dde_precision}}
+    if task is not None:
+        from omp_bench.envs import gym_tasks
+
+        if gym_tasks.is_plugin(task):
+            record["task_source"] = gym_tasks.source(task)
     if requested is not None:
         record["device_requested"] = str(requested)
         if requested == "auto":

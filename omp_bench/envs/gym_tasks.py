@@ -16,7 +16,6 @@ callable (data.expert = module:function, observation dict -> action), which data
 """
 from __future__ import annotations
 
-import importlib
 import re
 from dataclasses import dataclass
 from functools import lru_cache
@@ -24,7 +23,7 @@ from functools import lru_cache
 import numpy as np
 
 from omp_bench.core.errors import UserError
-from omp_bench.core.imports import first_line
+from omp_bench.core.imports import first_line, import_module
 from omp_bench.envs.base import Step
 from omp_bench.envs.task_spec import DEFAULT_EPISODE_LENGTH, TaskSpec
 
@@ -71,7 +70,7 @@ def parse(name: str) -> tuple[str | None, str]:
 
 def _import(name: str, module: str) -> None:
     try:
-        importlib.import_module(module)
+        import_module(module)  # the working directory importable too, as for method plugins
     except Exception as exc:  # the user's module: any failure while importing it is theirs to see, in one line
         raise UserError(f"task {name!r}: cannot import module {module!r} ({first_line(exc)})") from None
 
@@ -188,6 +187,21 @@ def spec(name: str) -> GymTaskSpec:
                            state_dim=int(env.observation_space["agent_pos"].shape[0]))
     finally:
         env.close()
+
+
+def source(name: str) -> dict:
+    """Where a plugin task's code comes from, for environment.json and the tables' captions: the module of its
+    gymnasium entry point and the installed distribution that holds it, with its version (None: on the path)."""
+    import gymnasium
+    from importlib.metadata import packages_distributions, version
+
+    module, env_id = parse(name)
+    _registered(name, module, env_id)
+    entry = gymnasium.spec(env_id).entry_point
+    where = entry.split(":")[0] if isinstance(entry, str) else getattr(entry, "__module__", str(entry))
+    dists = packages_distributions().get(where.split(".")[0], [])
+    return {"task": name, "module": where, "distribution": dists[0] if dists else None,
+            "version": version(dists[0]) if dists else None}
 
 
 def resample(cloud: np.ndarray, n_points: int) -> np.ndarray:

@@ -489,8 +489,9 @@ def provenance_line(runs: list[RunScore], protocol: str | None = None) -> str:
     seed sentence of a table that marks its cells' own protocols (mark_protocols) instead of runs_protocol_line."""
     seeds = runs_protocol_line(runs) if protocol is None else protocol
     environments = _environments(runs)
-    return " ".join(p for p in (seeds, _episodes_line(runs), simulator_line(environments),
-                                _environment_line(environments)) if p)
+    built_in = not runs or any(tasks.family_of(r.task) != "gym" for r in runs)  # plugin tasks alone: no Meta-World
+    return " ".join(p for p in (seeds, _episodes_line(runs), simulator_line(environments) if built_in else "",
+                                plugin_line(environments), _environment_line(environments)) if p)
 
 
 def _span(values: set[int]) -> str:
@@ -530,6 +531,17 @@ def simulator_line(environments: list[dict]) -> str:
     recorded = [e.get("versions", {}) for e in environments]
     stacks = {_simulator(v) for v in recorded if v.get("metaworld") and v.get("mujoco")} or {_simulator(versions())}
     return f"{' | '.join(sorted(stacks))}; the published numbers: v2 on mujoco-py."
+
+
+def plugin_line(environments: list[dict]) -> str:
+    """Where the plugin tasks' environments come from (environment.json's task_source): module, distribution."""
+    sources = {}
+    for e in environments:
+        src = e.get("task_source")
+        if src:
+            where = f"{src['distribution']} {src['version']}" if src.get("distribution") else "no installed package"
+            sources[src["task"]] = f"{src['task']} from {src['module']} ({where})"
+    return ("Plugin tasks: " + " | ".join(sorted(sources.values())) + ".") if sources else ""
 
 
 def _simulator(v: dict) -> str:

@@ -158,7 +158,7 @@ def reevaluate(run_dir: Path, episodes: int = 100, checkpoint: str = "best", dev
     common = {"config_hash": cfg.config_hash(), "task": cfg.task, "method": cfg.method, "seed": cfg.seed,
               "episodes": len(seeds), "seeds": seeds, "seconds": round(time.time() - t0, 2),
               "workers": evaluator.workers, "seed_offset": SEED_OFFSET, "environment": envinfo.stack(
-                  device, conv_impl=resolve_conv_impl(cfg.network.conv_impl, device))}
+                  device, conv_impl=resolve_conv_impl(cfg.network.conv_impl, device), task=cfg.task)}
     if checkpoint == TOP:
         result = {"checkpoint": TOP, "checkpoints": rows, **common, **top_result(rows),
                   "logged_top5": scoring.score(rundir.evaluations(run_dir), "top5")}

@@ -151,7 +151,7 @@ def _train(cfg: RunConfig, run_dir: Path, device: str, show_progress: bool, on_e
     environment = envinfo.stack(device, autocast="bf16" if cfg.train.amp else None, requested=cfg.train.device,
                                 dde_precision=cfg.objective.get("dde_precision")
                                 if cfg.objective.get("derivative") == "dde" else None,
-                                conv_impl=resolve_conv_impl(cfg.network.conv_impl, device))
+                                conv_impl=resolve_conv_impl(cfg.network.conv_impl, device), task=cfg.task)
     store.atomic_write_json(rundir.environment_file(run_dir), {**environment, "rendering": rendering,
                                                                "method": methods.get(cfg.method).provenance()})
     if "device_choice" in environment:  # train.device auto: say where it trains, a silent CPU run costs days

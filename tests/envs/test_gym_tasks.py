@@ -44,6 +44,9 @@ def test_plugin_task_trains_evaluates_reevaluates_and_tables(cli, tmp_path):
     assert header.split(" | ")[-2] == TASK  # its own column, after the paper's and before their Average
     cells = [c.strip() for c in row.strip("|").split("|")]
     assert cells[0] == "OMP-DDE" and cells[-2].endswith("(n=1)") and cells[-1] == "-"
+    source = f"Plugin tasks: {TASK} from pointmass_task (no installed package)."
+    assert source in table.stdout and "Meta-World v3" not in table.stdout  # how the number was obtained
+    assert json.loads((run_dir / "environment.json").read_text())["task_source"]["module"] == "pointmass_task"
 
 
 def test_contract_is_checked_when_the_task_is_resolved(cli):
@@ -175,6 +178,16 @@ def test_an_entry_point_registers_the_environment(tmp_path, monkeypatch):
     assert gym_tasks.entry_point_tasks() == {"gym:EntryPointMass-v0": "pointmass"}  # `omp-bench list tasks` rows
     spec = tasks.get("gym:EntryPointMass-v0")
     assert (spec.episode_length, spec.points_stored, tasks.dims(spec.name)) == (25, 32, (2, 2))
+
+
+def test_the_source_of_a_task_names_its_distribution():
+    from omp_bench.envs import gym_tasks
+
+    from importlib.metadata import version
+
+    assert gym_tasks.source("gym:CartPole-v1") == {"task": "gym:CartPole-v1", "module":
+                                                   "gymnasium.envs.classic_control.cartpole",
+                                                   "distribution": "gymnasium", "version": version("gymnasium")}
 
 
 def test_a_namespaced_env_id_round_trips_through_its_run_folder():
