@@ -1112,6 +1112,25 @@ def eval_cmd(run: Path = typer.Option(..., "--run", help="Run folder."),
         console.print(f"videos: {run}/reeval-{checkpoint}*-seed*.mp4 ({video} per checkpoint)", highlight=False)
 
 
+@app.command("export")
+def export_cmd(run: Path = typer.Argument(..., help="Run folder (one whose training finished: it has export/)."),
+               onnx: bool = typer.Option(False, "--onnx", help="Write export/policy.onnx: the sampler as an ONNX "
+                                         "graph (the noise an input), checked against torch with onnxruntime.")):
+    """Export a finished run's policy in another format (train already writes export/model.safetensors)."""
+    if not onnx:
+        raise UserError("omp-bench export writes one format: --onnx (train already writes export/model.safetensors)")
+    rundir.require_export(run)  # refused before torch loads
+    from omp_bench.model import onnx_export
+
+    with console.status(f"exporting {run} to ONNX and checking it against torch ..."):
+        record = onnx_export.export_run(run)
+    console.print(f"wrote {rundir.export_dir(run) / rundir.EXPORT_ONNX} ({record['bytes'] / 1e6:.1f} MB, "
+                  f"{record['method']}, NFE {record['nfe']}): onnxruntime matches torch to max |error| "
+                  f"{record['max_abs_error']:.2e} (tolerance {record['tolerance']:g}) on {record['windows']} "
+                  f"observation windows of {record['dataset']}; "
+                  f"{rundir.export_dir(run) / rundir.EXPORT_ONNX_CHECK}", highlight=False)
+
+
 app.command("eval", hidden=True)(eval_cmd)  # its name before it matched its module and its reeval-*.json
 
 

@@ -108,6 +108,31 @@ def tiny_unet():
     return make_tiny_unet
 
 
+def make_trained_looking_policy(method: str, overrides: dict | None = None):
+    """A smoke-size policy (metaworld-reach's sizes) with fitted normalisers and weights moved away from any fresh
+    initialisation: (cfg, policy in eval mode). `overrides`: config sections, e.g. {"objective": {...}}."""
+    import torch
+
+    from omp_bench.core.config import resolve
+    from omp_bench.model.policy import build_policy
+
+    cfg = resolve(method, "metaworld-reach", 0, "smoke", overrides)
+    policy = build_policy(cfg, action_dim=4, state_dim=9, device="cpu")
+    gen = torch.Generator().manual_seed(1)
+    policy.fit_normalizers(torch.rand(50, 4, generator=gen) * 2 - 1, torch.rand(50, 9, generator=gen),
+                           torch.rand(50, 32, 3, generator=gen))
+    with torch.no_grad():
+        for p in policy.parameters():
+            p.add_(0.05 * torch.randn(p.shape, generator=gen))
+    return cfg, policy.eval()
+
+
+@pytest.fixture(scope="session")
+def trained_looking_policy():
+    """make_trained_looking_policy, for the tests of exporting and loading a policy."""
+    return make_trained_looking_policy
+
+
 @pytest.fixture
 def tmpfs():
     """mount(folder, size_mib) -> folder, a real tmpfs of that size, for the tests of a full disk (mounted again:

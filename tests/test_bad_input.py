@@ -86,6 +86,11 @@ CASES = [
     (["demos", "--task", "adroit-nope"], "unknown task 'adroit-nope'"),
     # reeval (and its old name, eval)
     (["reeval", "--run", "missing"], "not a run folder (no config.yaml): missing"),
+    # export --onnx: a folder that is not a finished run
+    (["export", "--onnx", "missing"], "no run folder missing"),
+    (["export", "--onnx", "adir"], "run folder adir has no export/model.safetensors: a run exports its policy when "
+                                   "training finishes"),
+    (["export", "adir"], "omp-bench export writes one format: --onnx"),
     (["reeval", "--run", "missing", "--checkpoint", "middle"], "unknown checkpoint 'middle'"),
     (["eval", "--run", "missing", "--episodes", "0"], "'--episodes'"),
     (["reeval", "--run", "missing", "--workers", "0"], "--workers must be at least 1, not 0"),

@@ -12,7 +12,8 @@
         checkpoints/top/     epoch<e>.pt: the EMA policies of the train.keep_top_k best evaluations (run/keep.py:
                              what is kept, at which precision, and the end of a run)
         videos/              epoch<e>-seed<s>.mp4: rollouts of training evaluations (eval.video_episodes)
-        export/              model.safetensors + config.yaml: the final EMA policy, loadable without the run
+        export/              model.safetensors + config.yaml: the final EMA policy, loadable without the run;
+                             policy.onnx + onnx.json after `omp-bench export --onnx` (its sampler, checked)
         reeval-<ckpt>.json   a fixed checkpoint re-evaluated on fresh seeds (`omp-bench reeval`); top5: each of the
                              top-5 checkpoints, and reeval-<ckpt>-seed<s>.mp4 beside it with --video
         error.log            the traceback of a failed run
@@ -44,6 +45,8 @@ TOP = "top"  # checkpoints/top/: the top-k evaluations' EMA policies
 VIDEOS = "videos"
 EXPORT = "export"
 EXPORT_WEIGHTS = "model.safetensors"
+EXPORT_ONNX = "policy.onnx"  # the sampler as an ONNX graph (model/onnx_export.py)
+EXPORT_ONNX_CHECK = "onnx.json"  # how it was checked against torch
 ERROR_LOG = "error.log"
 TENSORBOARD = "tensorboard"
 LOCK = ".worker.lock"
@@ -131,6 +134,17 @@ def checkpoint_file(run_dir: Path, which: str) -> Path:
 
 def export_dir(run_dir: Path) -> Path:
     return Path(run_dir) / EXPORT
+
+
+def require_export(run_dir: Path) -> Path:
+    """The export folder of a run that has finished training, or a one-line error saying what is missing."""
+    run_dir = Path(run_dir)
+    if not run_dir.is_dir():
+        raise UserError(f"no run folder {run_dir}")
+    if not (export_dir(run_dir) / EXPORT_WEIGHTS).exists():
+        raise UserError(f"run folder {run_dir} has no {EXPORT}/{EXPORT_WEIGHTS}: a run exports its policy when "
+                        "training finishes (omp-bench status)")
+    return export_dir(run_dir)
 
 
 def reeval_file(run_dir: Path, checkpoint: str) -> Path:

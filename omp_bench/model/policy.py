@@ -123,7 +123,8 @@ def build_policy(cfg, action_dim: int, state_dim: int, device) -> Policy:
 def load_policy(export_dir: Path, device: str = "cpu") -> Policy:
     """The policy a run exported (RUN/export: model.safetensors + config.yaml), rebuilt for any method and ready to
     act: `from omp_bench import load_policy; policy = load_policy(run_dir / "export")`. The normalisers' statistics
-    are in the weights, and their sizes give the action and state dimensions, so no dataset is needed."""
+    are in the weights, and their sizes give the action and state dimensions, so no dataset is needed; `.config`
+    holds the run's resolved settings. examples/deploy.py runs one on an environment."""
     from safetensors import SafetensorError
     from safetensors.torch import load_file
 
@@ -144,4 +145,5 @@ def load_policy(export_dir: Path, device: str = "cpu") -> Policy:
     cfg = from_dict(rundir.stored_config(load_yaml_safe(config)))  # an export written by an earlier version too
     policy = build_policy(cfg, state["norm.action.scale"].shape[0], state["norm.agent_pos.scale"].shape[0], device)
     policy.load_state_dict(state)
+    policy.config = cfg  # the run's resolved settings (its task, env.points, ...): what a deployment loop reads
     return policy.eval()

@@ -5,23 +5,8 @@ import sys
 import pytest
 import torch
 
-from omp_bench.core.config import resolve
 from omp_bench.core.errors import UserError
 from omp_bench.methods import registry as methods
-from omp_bench.model.policy import build_policy
-
-
-def trained_looking_policy(method: str):
-    """A smoke-size policy with fitted normalisers and weights moved away from any fresh initialisation."""
-    cfg = resolve(method, "metaworld-reach", 0, "smoke")
-    policy = build_policy(cfg, action_dim=4, state_dim=9, device="cpu")
-    gen = torch.Generator().manual_seed(1)
-    policy.fit_normalizers(torch.rand(50, 4, generator=gen) * 2 - 1, torch.rand(50, 9, generator=gen),
-                           torch.rand(50, 32, 3, generator=gen))
-    with torch.no_grad():
-        for p in policy.parameters():
-            p.add_(0.05 * torch.randn(p.shape, generator=gen))
-    return cfg, policy.eval()
 
 
 def actions(policy, seed: int = 7) -> torch.Tensor:
@@ -32,7 +17,7 @@ def actions(policy, seed: int = 7) -> torch.Tensor:
 
 
 @pytest.mark.parametrize("method", methods.names())
-def test_export_then_load_gives_the_same_actions_for_the_same_noise(tmp_path, method):
+def test_export_then_load_gives_the_same_actions_for_the_same_noise(tmp_path, method, trained_looking_policy):
     from omp_bench import load_policy
 
     cfg, policy = trained_looking_policy(method)
@@ -44,7 +29,7 @@ def test_export_then_load_gives_the_same_actions_for_the_same_noise(tmp_path, me
     assert not torch.equal(actions(other), actions(policy))
 
 
-def test_an_export_written_before_a_rename_and_an_added_setting_still_loads(tmp_path):
+def test_an_export_written_before_a_rename_and_an_added_setting_still_loads(tmp_path, trained_looking_policy):
     """An MP1 export from before objective.adaptive_gamma became adaptive_p, and before train.drop_last existed,
     loads (through the same upgrade as run folders) and acts as it did."""
     from omp_bench import load_policy

@@ -1,0 +1,88 @@
+"""The ONNX sampler (model/onnx_export.py) equals the torch policy to 1e-4 for every method, and a trained run goes
+through `omp-bench export --onnx` and examples/deploy.py on a real environment, on torch and on onnxruntime."""
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+import torch
+
+from omp_bench.core import config, rundir
+from omp_bench.model import onnx_export
+
+ROOT = Path(__file__).resolve().parents[2]
+# one UNet forward each; DP3 with 2 DDIM steps stands for the multi-step sampler (its 10 cost 5x the export time)
+METHODS = {"omp-jvp": None, "omp-dde": None, "mp1": None, "flowpolicy": None,
+           "dp3": {"objective": {"inference_steps": 2}}}
+
+
+def window(batch: int, points: int, seed: int) -> tuple[dict, torch.Tensor]:
+    """A random observation window of metaworld-reach's sizes (6-channel clouds, as the environment gives) and
+    noise."""
+    gen = torch.Generator().manual_seed(seed)
+    obs = {"point_cloud": torch.rand(batch, 2, points, 6, generator=gen),
+           "agent_pos": torch.rand(batch, 2, 9, generator=gen)}
+    return obs, torch.randn(batch, 4, 4, generator=gen)
+
+
+@pytest.mark.parametrize("method", METHODS)
+def test_the_onnx_sampler_equals_torch_to_1e4(method, trained_looking_policy):
+    cfg, policy = trained_looking_policy(method, METHODS[method])
+    sess = onnx_export.session(onnx_export.to_onnx(policy, cfg, window(2, 64, 0)[0]))
+    for batch, points, seed in ((1, 64, 1), (3, 48, 2)):  # batch and points other than the traced ones
+        obs, noise = window(batch, points, seed)
+        assert onnx_export.max_error(policy, sess, obs, noise) <= onnx_export.TOLERANCE
+        out = onnx_export.run_session(sess, obs, noise)
+        assert out["action"].shape == (batch, policy.n_action_steps, 4)  # the executed steps of the chunk
+        expected = policy.predict_action(obs, noise=noise)["action"].numpy()
+        assert abs(out["action"] - expected).max() <= onnx_export.TOLERANCE
+    _, other = trained_looking_policy(method, METHODS[method])
+    with torch.no_grad():  # the check can fail: the same graph against a policy with other weights
+        for p in other.parameters():
+            p.mul_(1.1)
+    assert onnx_export.max_error(other, sess, *window(2, 64, 3)) > onnx_export.TOLERANCE
+
+
+# a finished smoke run: one epoch, one 12-step evaluation episode
+RUN_SETTINGS = {"env": {"episode_length": 12}, "eval": {"episodes": 1}, "train": {"epochs": 1}}
+
+
+@pytest.fixture(scope="module")
+def trained_run(tmp_path_factory, smoke_dataset):
+    from omp_bench.run import train
+
+    cfg = config.resolve("omp-dde", "metaworld-drawer-close", 0, "smoke",
+                         config.deep_update(RUN_SETTINGS, {"data": {"dataset": str(smoke_dataset)}}))
+    run_dir = tmp_path_factory.mktemp("onnx") / "run"
+    assert train.train_run(cfg, run_dir, show_progress=False)["state"] == "done"
+    return run_dir
+
+
+def deploy(export: Path, *args) -> dict:
+    result = subprocess.run([sys.executable, str(ROOT / "examples" / "deploy.py"), str(export), *args],
+                            capture_output=True, text=True, timeout=300)
+    assert result.returncode == 0, result.stderr
+    assert "calls/s" in result.stdout
+    return json.loads(result.stdout.strip().splitlines()[-1])
+
+
+@pytest.mark.slow
+def test_a_trained_run_exports_to_onnx_and_deploys_on_torch_and_onnxruntime(trained_run, cli):
+    result = cli("export", "--onnx", trained_run)
+    assert result.returncode == 0, result.stderr
+    assert "onnxruntime matches torch to max |error|" in " ".join(result.stdout.split())
+    export = rundir.export_dir(trained_run)
+    record = json.loads((export / rundir.EXPORT_ONNX_CHECK).read_text())
+    assert record["max_abs_error"] <= onnx_export.TOLERANCE and record["windows"] == onnx_export.CHECK_WINDOWS
+    assert record["method"] == "omp-dde" and record["nfe"] == 1
+    assert (export / rundir.EXPORT_ONNX).stat().st_size == record["bytes"]
+
+    on_torch, on_onnx = deploy(export), deploy(export, "--onnx")
+    for run in (on_torch, on_onnx):  # 12 steps of the 12-step episode: 4 calls of the smoke profile's 3 actions
+        assert run["steps"] == 12 and run["calls"] == 4 and run["calls_per_s"] > 0
+    assert (on_torch["runtime"], on_onnx["runtime"]) == ("torch", "onnxruntime")
+    # the same seeded noise and episode: the two runtimes act alike
+    assert abs(on_torch["mean_abs_action"] - on_onnx["mean_abs_action"]) < 1e-4
