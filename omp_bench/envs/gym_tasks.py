@@ -164,6 +164,17 @@ def contract_violation(observation_space, action_space) -> str | None:
     return None
 
 
+def observation_violation(obs, observation_space, where: str) -> str | None:
+    """What an observation from `where` (reset, step) breaks of its own space's keys and shapes (None: nothing)."""
+    if not isinstance(obs, dict):
+        return f"its {where} returns a {type(obs).__name__} observation, not a dict"
+    for key in ("point_cloud", "agent_pos"):
+        shape, wanted = np.shape(obs.get(key)), observation_space[key].shape
+        if shape != wanted:
+            return f"its {where} returns {key} of shape {shape}; its space says {wanted}"
+    return None
+
+
 @lru_cache(maxsize=None)
 def spec(name: str) -> GymTaskSpec:
     """Resolve a plugin task: build its environment once, check the contract (spaces, and `success` in the info
@@ -173,9 +184,12 @@ def spec(name: str) -> GymTaskSpec:
     try:
         problem = contract_violation(env.observation_space, env.action_space)
         if problem is None:
-            env.reset(seed=0)
-            _, _, _, _, info = env.step(np.zeros(env.action_space.shape, dtype=env.action_space.dtype))
-            if "success" not in info:
+            obs, _ = env.reset(seed=0)
+            problem = observation_violation(obs, env.observation_space, "reset")
+        if problem is None:
+            obs, _, _, _, info = env.step(np.zeros(env.action_space.shape, dtype=env.action_space.dtype))
+            problem = observation_violation(obs, env.observation_space, "step")
+            if problem is None and "success" not in info:
                 problem = f"its step info has no 'success' (it has: {', '.join(info) or 'nothing'})"
         if problem:
             raise UserError(f"task {name!r} is not an omp-bench task: {problem}")

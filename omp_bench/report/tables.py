@@ -489,7 +489,8 @@ def provenance_line(runs: list[RunScore], protocol: str | None = None) -> str:
     seed sentence of a table that marks its cells' own protocols (mark_protocols) instead of runs_protocol_line."""
     seeds = runs_protocol_line(runs) if protocol is None else protocol
     environments = _environments(runs)
-    built_in = not runs or any(tasks.family_of(r.task) != "gym" for r in runs)  # plugin tasks alone: no Meta-World
+    # plugin tasks or simulator-free datasets alone: no Meta-World to name
+    built_in = not runs or any(r.task in tasks.registry() for r in runs)
     return " ".join(p for p in (seeds, _episodes_line(runs), simulator_line(environments) if built_in else "",
                                 plugin_line(environments), _environment_line(environments)) if p)
 

@@ -20,13 +20,20 @@ def _env_with_plugin_path() -> dict:
     return {**os.environ, "PYTHONPATH": os.pathsep.join([str(HERE), os.environ.get("PYTHONPATH", "")])}
 
 
-def test_plugin_task_trains_evaluates_reevaluates_and_tables(cli, tmp_path):
+def test_plugin_task_trains_evaluates_reevaluates_and_tables(cli, tmp_path, plugin_on_path):
+    from omp_bench.core.config import resolve
+    from omp_bench.data.demos import DemoSettings, ensure
+
+    overrides = {"data": {"expert": EXPERT}, "env": {"episode_length": 30}}
+    # the expert's demos made here, where torch is loaded already: the sweep finds them in the shared cache
+    demos = ensure(DemoSettings.from_run(resolve("omp-dde", TASK, 0, "smoke", overrides)))
     env = _env_with_plugin_path()
     results = tmp_path / "results"
     ran = cli("run", "--tasks", TASK, "--methods", "omp-dde", "--seeds", "0", "--profile", "smoke",
               "--set", f"data.expert={EXPERT}", "--set", "env.episode_length=30", "--results", results,
               "--experiment", "plug", env=env, timeout=300)
     assert ran.returncode == 0, ran.stdout + ran.stderr
+    assert sorted(demos.parent.glob(f"{TASK}-*.zarr")) == [demos]  # the same demo key in both: none made again
     run_dir = results / "plug" / "omp-dde" / TASK / "seed0"
     status = json.loads((run_dir / "status.json").read_text())
     assert status["state"] == "done"
@@ -76,7 +83,7 @@ def test_unresolvable_names_are_one_line(plugin_on_path, name, message):
 def test_spaces_that_break_the_contract_are_named():
     from gymnasium import spaces
 
-    from omp_bench.envs.gym_tasks import contract_violation
+    from omp_bench.envs.gym_tasks import contract_violation, observation_violation
 
     cloud = spaces.Box(-1, 1, (16, 6))
     state = spaces.Box(-1, 1, (3,))
@@ -88,6 +95,9 @@ def test_spaces_that_break_the_contract_are_named():
     assert "(points, 6)" in contract_violation(spaces.Dict({"point_cloud": spaces.Box(-1, 1, (16, 3)),
                                                             "agent_pos": state}), action)
     assert "Box of shape (action dim,)" in contract_violation(good, spaces.Discrete(3))
+    assert observation_violation({"point_cloud": np.zeros((16, 6)), "agent_pos": np.zeros(3)}, good, "reset") is None
+    assert observation_violation({"point_cloud": np.zeros((15, 6)), "agent_pos": np.zeros(3)}, good, "step") == \
+        "its step returns point_cloud of shape (15, 6); its space says (16, 6)"
 
 
 def test_a_plugin_task_needs_a_source_of_demos(plugin_on_path):
