@@ -202,7 +202,9 @@ def assert_same_training(run: "Path", reference: "Path", atol: float = 0.0) -> N
     wrong = _differences(*latest, "latest.pt", atol) + _differences(*exports, "export", atol)
     wrong += [d for name, pair in zip(("eval.jsonl", "train.jsonl"), logs) for d in _differences(*pair, name, atol)]
     assert not wrong, wrong[:10]
-    assert logs[0][0] and logs[1][0], "no evaluation or training line to compare"
+    assert logs[1][0], "no training line to compare"
+    evaluates = rundir.read_config_dict(run)["eval"].get("enabled", True)  # false: no evaluation line to have
+    assert logs[0][0] or not evaluates, "no evaluation line to compare"
 
 
 @pytest.fixture(scope="session")

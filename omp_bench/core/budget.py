@@ -193,12 +193,14 @@ def run_budget(cfg, task: str | None = None) -> RunBudget:
     kept = min(cfg.train.keep_top_k, n_evals if cfg.eval.enabled else checkpoints(cfg))
     logs = n_evals * LOG_BYTES_PER_EVALUATION + steps(cfg, rows) // cfg.train.log_every * LOG_BYTES_PER_LINE \
         + 4 * FILE_OVERHEAD_BYTES
-    best = 0 if kept else policy  # best.pt is a hard link to the first top-k entry
+    # best.pt is a hard link to the first top-k entry; without evaluation, to the last one or a reference to the
+    # export (run/keep.py finish)
+    best = 0 if kept or not cfg.eval.enabled else policy
     # latest.pt is replaced through a temporary file beside it, and so is the top-k entry being written
     running = 2 * latest + (kept + 1) * policy + best + logs
     end_latest = latest if cfg.train.keep_resume_state else FILE_OVERHEAD_BYTES
     final = kept * policy + (0 if kept else policy) + best + end_latest + logs
-    final_worst = final + (policy if kept else 0)
+    final_worst = final + (policy if kept and cfg.eval.enabled else 0)  # unevaluated: the last is always kept
     on_gpu = latest + PROCESS_HOST_BYTES_GPU
     # on the CPU the policy, its gradients, the moments and the EMA copies live in host memory beside the checkpoint
     on_cpu = latest + PROCESS_HOST_BYTES_CPU + (2 + ADAM_MOMENTS + EMA_HOST_COPIES) * fp32_copy

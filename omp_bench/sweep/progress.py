@@ -251,7 +251,8 @@ class LiveProgress:
             self.ended += 1
             if self.live is None and d in self.states:
                 s = self.states[d]
-                extra = f" ({s.error})" if s.error else f" (best {s.success_text(s.best_success)})"
+                extra = f" ({s.error})" if s.error else f" (best {_pct(s.best_success)})" if s.evaluated \
+                    else f" ({NOT_EVALUATED})"
                 self.console.print(f"[{self.ended}/{self.todo}] {s.state} {s.rel}{extra}", highlight=False,
                                    soft_wrap=True, markup=False)  # one line per event in a log: never wrapped
                 self.last_line = time.time()

@@ -13,6 +13,8 @@ from omp_bench.run import keep
 pytestmark = pytest.mark.slow
 
 SMOKE = ["--profile", "smoke", "--set", "eval.episodes=1"]  # eval.episodes: set, and never used
+# the arm's run: 3 epochs checkpointed every 2; its whole latest.pt kept, for a resumed run to be compared with
+ARM_TRAIN = {"train.epochs": 3, "train.checkpoint_every": 2, "train.keep_resume_state": "true"}
 
 
 @pytest.fixture(scope="module")
@@ -27,14 +29,13 @@ def robots(tmp_path_factory, robot_arrays):
 @pytest.fixture(scope="module")
 def commands(robots, cli):
     """The module's two commands, started together (the machine's second core would wait otherwise):
-    `train --dataset arm.zarr --no-eval` with no --task, 3 epochs checkpointed every 2, in the default folder;
+    `train --dataset arm.zarr --no-eval` with no --task (ARM_TRAIN), in the default folder;
     `run --datasets arm.zarr,gripper.zarr --no-eval`, one smoke run of each through the sweep."""
     from concurrent.futures import ThreadPoolExecutor
 
     pool = ThreadPoolExecutor(2)
     train = pool.submit(cli, "train", "--method", "omp-dde", "--dataset", robots / "arm.zarr", "--no-eval", *SMOKE,
-                        "--set", "train.epochs=3", "--set", "train.checkpoint_every=2", "--quiet", cwd=robots,
-                        timeout=300)
+                        *(f"--set={k}={v}" for k, v in ARM_TRAIN.items()), "--quiet", cwd=robots, timeout=300)
     sweep = pool.submit(cli, "run", "--datasets", f"{robots / 'arm.zarr'},{robots / 'gripper.zarr'}", "--no-eval",
                         "--methods", "omp-dde", "--seeds", "0", *SMOKE, "--results", robots / "sweep", cwd=robots,
                         timeout=300)
@@ -69,7 +70,7 @@ def test_train_without_evaluation_takes_the_datas_sizes_checkpoints_and_exports(
     assert (best["epoch"], best["success_rate"], best[keep.POLICY_FILE]) == (3, None, keep.export_reference())
     epoch2 = torch.load(rundir.top_checkpoints(run_dir)[2], weights_only=True)
     assert epoch2["success_rate"] is None and "norm.action.scale" in epoch2["policy"]
-    assert keep.is_finished(run_dir)
+    assert "optimizer" in torch.load(rundir.checkpoint_file(run_dir, "last"), weights_only=True)  # kept (ARM_TRAIN)
 
     policy = load_policy(rundir.export_dir(run_dir))
     assert (policy.action_dim, policy.norm["agent_pos"].scale.shape[0]) == (7, 5)
@@ -95,7 +96,7 @@ def swept(robots, commands):
 def test_a_sweep_over_two_datasets_trains_each_with_its_own_sizes(swept):
     results, out = swept
     text = " ".join(out.split())
-    assert "2 done, 0 failed" in text and "best not evaluated" in text and "0%" not in text
+    assert "2 done, 0 failed" in text and "done omp-dde/arm/seed0 (not evaluated)" in text and "0%" not in text
     for label, sizes in (("arm", (7, 5)), ("gripper", (2, 3))):
         run_dir = results / "datasets-smoke" / "omp-dde" / label / "seed0"
         assert rundir.read_status(run_dir)["state"] == "done"
@@ -125,3 +126,33 @@ def test_tables_and_status_say_not_evaluated_instead_of_zero(swept):
     console.print(progress.render(progress.collect(results), show_all=True))
     rows = [line for line in console.export_text().splitlines() if "seed0" in line]
     assert len(rows) == 2 and all(line.count("not evaluated") == 2 and "%" not in line for line in rows)
+
+
+class Stop(BaseException):
+    """A kill, as the run sees it (not an Exception, which the run records as `failed`)."""
+
+
+def test_a_run_without_evaluation_stopped_between_checkpoints_resumes_from_the_last(robots, trained, tmp_path,
+                                                                                    same_training):
+    """Killed after epoch 3's training, before its checkpoint (the last was epoch 2's): the rerun resumes there
+    and ends as the uninterrupted run (`train`'s, the same config) did, bit for bit, with the same checkpoints."""
+    from omp_bench.core.config import parse_set, resolve
+    from omp_bench.run import train
+
+    reference = trained[0]
+    overrides = parse_set(["eval.enabled=false", "eval.episodes=1", f"data.dataset={robots / 'arm.zarr'}",
+                           *(f"{k}={v}" for k, v in ARM_TRAIN.items())])
+    cfg = resolve("omp-dde", "arm", 0, "smoke", overrides)
+    assert cfg.config_hash() == rundir.config_hash_of(reference)
+    run = tmp_path / "run"
+
+    def stop(kind, **kw):
+        if kind == "epoch" and kw["epoch"] == 3:
+            raise Stop
+
+    with pytest.raises(Stop):
+        train.train_run(cfg, run, show_progress=False, on_event=stop)
+    assert rundir.read_status(run)["checkpoint_epoch"] == 2 and sorted(rundir.top_checkpoints(run)) == [2]
+    assert train.train_run(cfg, run, show_progress=False)["state"] == "done"
+    same_training(run, reference)
+    assert sorted(rundir.top_checkpoints(run)) == sorted(rundir.top_checkpoints(reference)) == [2, 3]
