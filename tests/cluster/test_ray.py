@@ -102,3 +102,22 @@ def test_ray_cluster_by_address_worker_killed_then_resumed_with_a_gpu_request(tm
     assert status_of(run)["state"] == "done"
     assert eval_epochs(run) == list(range(0, epochs + 1, every))  # each evaluation exactly once
     assert "resuming at epoch" in (run / "worker.log").read_text()
+
+
+def test_a_plugin_method_from_the_working_directory_trains_in_a_ray_task(tmp_path, ray_head, smoke_dataset):
+    """A method named module:Class, found only in the sweep's working directory, is imported again by the run's
+    worker under Ray, whose processes neither start there nor inherit our environment: omp-bench put the folder
+    in PYTHONPATH, which it sends with the task (executors.RUN_ENV)."""
+    plugin_dir = Path(__file__).parents[1] / "methods" / "plugin"
+    results = tmp_path / "runs"
+    args = ["run", "--tasks", TASK, "--methods", "omp_toy_flow:ToyFlow", "--seeds", 0, "--profile", "smoke",
+            "--set", "train.epochs=1", "--set", "eval.episodes=1", "--set", f"data.dataset={smoke_dataset}",
+            "--set", "env.episode_length=10", "--results", results, "--experiment", "plugin",
+            "--executor", "ray", "--ray-address", ray_head, "--gpus", 0]
+    env = {k: v for k, v in os.environ.items() if k != "PYTHONPATH"}
+    res = subprocess.run([str(Path(sys.executable).parent / "omp-bench"), *map(str, args)], capture_output=True,
+                         text=True, timeout=600, cwd=plugin_dir, env=env)
+    assert res.returncode == 0, res.stdout + res.stderr
+    done = results / "plugin" / "omp_toy_flow:ToyFlow" / TASK / "seed0"
+    assert status_of(done)["state"] == "done" and status_of(done)["nfe"] == 2
+    assert eval_epochs(done) == [0, 1]

@@ -139,3 +139,23 @@ def test_a_partition_slurm_refuses_is_a_one_line_error(tmp_path, slurm):
     assert bad.returncode == 2, bad.stdout + bad.stderr
     assert "error: sbatch refused the job array of 1 runs:" in bad.stderr and "Traceback" not in bad.stderr
     assert "invalid partition" in bad.stderr.lower(), bad.stderr
+
+
+def test_a_plugin_method_from_the_working_directory_trains_in_a_slurm_job(tmp_path, slurm, smoke_dataset):
+    """A method named module:Class, found only in the sweep's working directory (the console script does not put
+    it on sys.path; omp-bench does, and exports it in PYTHONPATH), is imported again inside the Slurm job, which
+    starts there with the sweep's environment."""
+    import sys
+
+    plugin_dir = Path(__file__).parents[1] / "methods" / "plugin"
+    results = tmp_path / "runs"
+    args = ["run", "--tasks", TASK, "--methods", "omp_toy_flow:ToyFlow", "--seeds", 0, "--profile", "smoke",
+            "--set", "train.epochs=1", "--set", "eval.episodes=1", "--set", f"data.dataset={smoke_dataset}",
+            "--set", "env.episode_length=10", "--results", results, "--experiment", "plugin",
+            "--executor", "slurm", "--gpus", 0, "--cpus", 1, "--time", 5, "--partition", slurm]
+    res = subprocess.run([str(Path(sys.executable).parent / "omp-bench"), *map(str, args)], capture_output=True,
+                         text=True, timeout=600, cwd=plugin_dir)
+    assert res.returncode == 0, res.stdout + res.stderr
+    done = results / "plugin" / "omp_toy_flow:ToyFlow" / TASK / "seed0"
+    assert status_of(done)["state"] == "done" and status_of(done)["nfe"] == 2 and "slurm_job" in status_of(done)
+    assert eval_epochs(done) == [0, 1]

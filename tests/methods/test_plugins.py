@@ -127,6 +127,38 @@ def test_entry_points_that_cannot_be_used_are_listed_with_why(monkeypatch, tmp_p
         registry.refresh()
 
 
+CHANGING_PLUGIN = """from pydantic.dataclasses import dataclass
+from omp_toy_flow import ToyFlow
+
+@dataclass
+class Settings:
+    sample_steps: int = {steps}
+
+class Flow(ToyFlow):
+    Settings = Settings
+"""
+
+
+def test_a_plugins_changed_defaults_reach_the_next_plan(monkeypatch, tmp_path):
+    """The sweep keeps resolved configs on disk keyed by omp-bench's own code, which a plugin's is not: a default
+    changed in the plugin must be planned, not an earlier plan's memo."""
+    from omp_bench.sweep import sweeper
+
+    monkeypatch.syspath_prepend(str(PLUGIN_DIR))
+    monkeypatch.syspath_prepend(str(tmp_path))
+    spec = sweeper.SweepSpec(methods=["omp_changing_flow:Flow"], seeds=[0], tasks=["metaworld-reach"],
+                             profile="smoke", results=tmp_path / "runs")
+    planned = []
+    for steps in (2, 3):
+        (tmp_path / "omp_changing_flow.py").write_text(CHANGING_PLUGIN.format(steps=steps))
+        sys.modules.pop("omp_changing_flow", None)
+        registry.refresh()
+        sweeper._TEMPLATES.clear()  # what a fresh process starts with
+        planned.append(sweeper.plan(spec)[0].template.objective["sample_steps"])
+    registry.refresh()
+    assert planned == [2, 3]
+
+
 def test_a_refused_plugin_stops_the_sweep_before_anything_is_written(cli, tmp_path):
     env = {**os.environ, "PYTHONPATH": str(PLUGIN_DIR)}
     res = cli("run", "--tasks", "metaworld-reach", "--methods", "omp-dde,omp_toy_flow:WrongShape", "--seeds", "0",
