@@ -3,7 +3,8 @@
     <results>/<experiment>/sweep.json                     the ledger: every run planned into the experiment
     <results>/<experiment>/<method>[/<variant>]/<task>/seed<k>/
         config.yaml          {"config_hash": ..., "config": RunConfig.to_dict()}; the hash is the first line
-        status.json          state (running, done, failed, stopped), epoch, best_success, error, nfe, pid, ...
+        status.json          state (running, done, failed, stopped; unsubmitted: the scheduler refused it), epoch,
+                             best_success, error, nfe, pid, ...
         environment.json     the software stack and device the run used
         eval.jsonl           one line per evaluation (epoch, success_rate, seeds, per_episode, ...)
         train.jsonl          one line per `train.log_every` steps (loss, lr, seconds_per_step, ...)
@@ -36,6 +37,7 @@ from omp_bench.core.errors import UserError, unknown
 DEFAULT_RESULTS = Path("results/runs")  # relative to where the command runs
 CONFIG = "config.yaml"
 STATUS = "status.json"
+UNSUBMITTED = "unsubmitted"  # status.json's state when the scheduler refused the run's submission (with the reason)
 ENVIRONMENT = "environment.json"
 EVAL_LOG = "eval.jsonl"
 TRAIN_LOG = "train.jsonl"

@@ -14,7 +14,10 @@ submitit and ray are optional: imported only when chosen, with a clear UserError
 """
 from __future__ import annotations
 
+import contextlib
+import io
 import os
+import re
 import signal
 import subprocess
 import sys
@@ -152,6 +155,60 @@ def require_slurm_client() -> None:
                         f"login node, or use --cluster local to try the Slurm path without Slurm")
 
 
+def slurm_partitions() -> tuple[dict[str, set[str]], str | None] | None:
+    """partition -> the generic resources its nodes offer (sinfo's %G: "gpu:a100:4(S:0-1)", "(null)"), and the
+    default partition (sinfo marks it with a *); None when the cluster cannot be asked (no sinfo, no controller)."""
+    import shutil
+
+    if shutil.which("sinfo") is None:
+        return None
+    try:
+        proc = subprocess.run(["sinfo", "-h", "-o", "%P|%G"], capture_output=True, text=True, timeout=30)
+    except (OSError, subprocess.SubprocessError):
+        return None
+    if proc.returncode != 0:
+        return None
+    gres: dict[str, set[str]] = {}
+    default = None
+    for line in proc.stdout.splitlines():
+        name, sep, offered = line.strip().partition("|")
+        if not sep or not name:
+            continue
+        if name.endswith("*"):
+            name = default = name[:-1]
+        gres.setdefault(name, set()).add(offered.strip())
+    return (gres, default) if gres else None
+
+
+def offers_gpus(gres: str) -> bool:
+    """Whether one of sinfo's gres lists ("gpu:a100:4(S:0-1),mps:100", "(null)") holds GPUs."""
+    return re.search(r"(^|,)gpu(:|\(|,|$)", gres) is not None
+
+
+def require_gpus_offered(gpus: int, partition: str | None, defaulted: bool = False) -> None:
+    """A GPU request that the partition it goes to cannot meet, refused before anything is written or submitted
+    (sbatch would refuse the whole array with "Invalid generic resource (gres) specification"). Only where the
+    cluster can be asked and knows the partition: otherwise sbatch's own answer stands."""
+    if gpus < 1:
+        return
+    asked = slurm_partitions()
+    if asked is None:
+        return
+    gres, default = asked
+    targets = partition.split(",") if partition else [default] if default else list(gres)
+    if not all(t in gres for t in targets):
+        return  # a partition Slurm does not know: sbatch's error names it
+    if any(offers_gpus(g) for t in targets for g in gres[t]):
+        return
+    elsewhere = sorted(p for p, offered in gres.items() if p not in targets and any(map(offers_gpus, offered)))
+    where = (f"partition {partition}" if partition else f"partition {default} (the default)" if default
+             else "no partition")
+    offered = ", ".join(sorted({g for t in targets for g in gres[t]}))
+    raise UserError(f"--gpus {gpus}{' (the default)' if defaulted else ''}: {where} offers no GPUs (sinfo -o %G: "
+                    f"{offered}); --gpus 0 for CPU nodes"
+                    + (f", or --partition {' / '.join(elsewhere)} for GPU nodes" if elsewhere else ""))
+
+
 class SubmititExecutor(Executor):
     """One Slurm job array (submitit) over the runs; `workers` caps how many run at once (array parallelism).
 
@@ -165,13 +222,16 @@ class SubmititExecutor(Executor):
     max_in_flight = None  # all the runs in one job array: its %N parallelism (`workers`) throttles them on Slurm
 
     def __init__(self, folder: Path, workers: int | None = None, partition: str | None = None,
-                 time_min: int = 24 * 60, gpus: int = 1, cpus: int = 2, mem_gb: int | None = None,
+                 time_min: int = 24 * 60, gpus: int | None = None, cpus: int = 2, mem_gb: int | None = None,
                  cluster: str | None = None, tensorboard: bool = False, name: str = "omp-bench",
                  options: dict[str, str] | None = None, max_requeues: int = 20):
         submitit = _import("submitit", "slurm")
         if cluster in (None, "slurm"):
             require_slurm_client()  # else submitit would quietly fall back to running everything locally
             cluster = "slurm"
+            require_gpus_offered(1 if gpus is None else gpus, partition or (options or {}).get("partition"),
+                                 defaulted=gpus is None)
+        gpus = 1 if gpus is None else gpus  # a run trains on one GPU unless told it has none
         # each time limit costs one requeue: allow many, a long run in a short partition needs them
         self.executor = submitit.AutoExecutor(folder=str(folder), cluster=cluster,
                                               slurm_max_num_timeout=int(max_requeues))
@@ -199,8 +259,10 @@ class SubmititExecutor(Executor):
         if not run_dirs:
             return []
         try:
-            jobs = self.executor.map_array(RunJob(), [str(d) for d in run_dirs],
-                                           [self.tensorboard] * len(run_dirs))
+            # submitit prints a refusing sbatch's stderr as well as raising it: the one line below says it
+            with contextlib.redirect_stderr(io.StringIO()):
+                jobs = self.executor.map_array(RunJob(), [str(d) for d in run_dirs],
+                                               [self.tensorboard] * len(run_dirs))
         except Exception as exc:  # sbatch refused (no reachable controller, a bad partition or option)
             lines = [ln for ln in str(exc).splitlines() if ln.strip()]
             reason = next((ln for ln in reversed(lines) if "error" in ln.lower() or "fatal" in ln.lower()),
@@ -399,6 +461,6 @@ def make(name: str, *, workers: int | None = None, folder: Path | None = None, t
         if folder is None:
             raise ValueError("the slurm executor needs a folder for submitit's logs")
         return SubmititExecutor(folder, workers, partition=partition, time_min=time_min or 24 * 60,
-                                gpus=1 if gpus is None else gpus, cpus=cpus or 2, mem_gb=mem_gb, cluster=cluster,
+                                gpus=gpus, cpus=cpus or 2, mem_gb=mem_gb, cluster=cluster,
                                 tensorboard=tensorboard, options=parse_slurm_options(slurm_options))
     return RayExecutor(address, workers, gpus, cpus=cpus or 1, temp_dir=temp_dir, tensorboard=tensorboard)

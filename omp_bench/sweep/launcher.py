@@ -16,6 +16,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from omp_bench.core import rundir
+from omp_bench.core.errors import UserError
 from omp_bench.run import worker
 from omp_bench.sweep import sweeper
 from omp_bench.sweep.handles import RunHandle, cancel_all
@@ -74,8 +75,18 @@ class InFlight:
         limit = self.executor.max_in_flight
         room = len(self.waiting) if limit is None else max(0, limit - len(self.live))
         batch = [self.waiting.popleft() for _ in range(min(room, len(self.waiting)))]
-        if batch:
-            self.live += self.executor.submit(batch)
+        if not batch:
+            return
+        submitting(batch)
+        try:
+            handles = self.executor.submit(batch)
+        except UserError as exc:  # the backend refused (sbatch: a bad partition, option or resource request)
+            unsubmitted = batch + list(self.waiting)
+            self.waiting.clear()
+            record_unsubmitted(unsubmitted, str(exc))
+            raise UserError(f"{exc}; {len(unsubmitted)} runs left unsubmitted (the same command submits them "
+                            f"again)") from None
+        self.live += handles
 
     def reap(self) -> list[RunHandle]:
         """The handles that ended since the last call; they leave `live`."""
@@ -96,6 +107,28 @@ class InFlight:
         stopped = {h.run_dir: h.exit_code() for h in self.live if h.run_dir in self.started}
         self.live = []
         return stopped
+
+
+def submitting(run_dirs: list[Path]) -> None:
+    """A run left `unsubmitted` by an earlier refusal is about to be submitted again: it waits in the queue now.
+    Written before the backend starts it, so it can not overwrite what its worker writes."""
+    for run_dir in run_dirs:
+        if rundir.read_status(run_dir).get("state") == rundir.UNSUBMITTED:
+            rundir.write_status(run_dir, state="queued", error=None)
+
+
+def record_unsubmitted(run_dirs: list[Path], reason: str) -> None:
+    """A submission the backend refused: each run says so in its status.json, with the reason (not `queued`: no
+    queue holds it), and the same command submits it again. A run whose folder a worker holds (an earlier
+    submission's job) is left to that worker."""
+    for run_dir in run_dirs:
+        lock = rundir.try_lock(run_dir)
+        if lock is None:
+            continue
+        try:
+            rundir.record_outcome(run_dir, state=rundir.UNSUBMITTED, error=reason, refused=time.time())
+        finally:
+            lock.close()
 
 
 def drive(flight: InFlight, callback: Callback, states: dict[Path, str]) -> None:

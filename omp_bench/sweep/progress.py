@@ -1,8 +1,9 @@
 """Where a sweep stands, read from its run folders' status.json files: the live view of `omp-bench run` and the
 table of `omp-bench status` are the same function of the same files.
 
-A run is queued (no status yet), running, done, failed (with its error), stopped (interrupted; a rerun resumes it)
-or conflict (its folder holds another config; the sweep refused it). A `running` status left by a worker that no
+A run is queued (no status yet), running, done, failed (with its error), stopped (interrupted; a rerun resumes it),
+conflict (its folder holds another config; the sweep refused it) or unsubmitted (the scheduler refused its
+submission, with the reason; a rerun submits it again). A `running` status left by a worker that no
 longer exists (killed, or its machine rebooted) reads as stopped when the worker ran on this host; on another host
 the age of its last update tells. The ETA divides the epochs left by the current throughput (the epochs per second
 of the running runs since their workers started).
@@ -23,9 +24,11 @@ from rich.table import Table
 from omp_bench.core import rundir
 from omp_bench.sweep.executors import slurm_queue
 
-STATES = ("queued", "running", "done", "failed", "stopped", "conflict")
+STATES = ("queued", "running", "done", "failed", "stopped", "conflict", rundir.UNSUBMITTED)
 STYLE = {"queued": "dim", "running": "cyan", "done": "green", "failed": "red", "stopped": "yellow",
-         "conflict": "magenta"}
+         "conflict": "magenta", rundir.UNSUBMITTED: "red"}
+UNFINISHED = ("queued", "running", "stopped", rundir.UNSUBMITTED)  # what the ETA counts as left to train
+SHOWN = ("running", "failed", "stopped", "conflict", rundir.UNSUBMITTED)  # the runs listed without --all
 MAX_ROWS = 20  # rows of running / failed runs shown; the counts cover the rest
 NOT_EVALUATED = "not evaluated"  # a run's success where it has none (eval.enabled false): never "0%" or "-"
 
@@ -96,8 +99,7 @@ def eta_seconds(states: list[RunState]) -> float | None:
     rate = sum(s.rate for s in states if s.rate)
     if not rate:
         return None
-    left = sum(max(0, (s.epochs or 0) - (s.epoch or 0)) for s in states if s.state in ("queued", "running",
-                                                                                       "stopped"))
+    left = sum(max(0, (s.epochs or 0) - (s.epoch or 0)) for s in states if s.state in UNFINISHED)
     return left / rate
 
 
@@ -128,7 +130,10 @@ def render(by_experiment: dict[str, list[RunState]], show_all: bool = False, now
     now = time.time() if now is None else now
     summary = Table(title="runs")
     summary.add_column("experiment", no_wrap=True)
-    for st in STATES:
+    every = [s for states in by_experiment.values() for s in states]
+    # unsubmitted is rare: its column only when a run is
+    columns = [st for st in STATES if st != rundir.UNSUBMITTED or any(s.state == st for s in every)]
+    for st in columns:
         summary.add_column(st, justify="right", style=STYLE[st])
     summary.add_column("total", justify="right")
     summary.add_column("ETA", justify="right", no_wrap=True)
@@ -141,11 +146,11 @@ def render(by_experiment: dict[str, list[RunState]], show_all: bool = False, now
     shown = hidden = 0
     for exp, states in by_experiment.items():
         c = counts(states)
-        unfinished = c["queued"] + c["running"] + c["stopped"]
+        unfinished = sum(c[st] for st in UNFINISHED)
         eta = _duration(eta_seconds(states)) if unfinished else "0m00s"
-        summary.add_row(exp, *(str(c[st]) for st in STATES), str(len(states)), eta)
+        summary.add_row(exp, *(str(c[st]) for st in columns), str(len(states)), eta)
         for s in states:
-            if not show_all and s.state not in ("running", "failed", "stopped", "conflict"):
+            if not show_all and s.state not in SHOWN:
                 continue
             if shown >= MAX_ROWS and not show_all:
                 hidden += 1
@@ -153,7 +158,7 @@ def render(by_experiment: dict[str, list[RunState]], show_all: bool = False, now
             shown += 1
             epoch = "-" if s.epoch is None else f"{s.epoch}/{s.epochs if s.epochs is not None else '?'}"
             age = _duration(now - s.updated) + " ago" if s.updated else "-"
-            job = [f"{s.job} {s.queue or 'ended'}" if s.job else "-"] if jobs else []
+            job = [_job_cell(s)] if jobs else []
             error = s.error or ""
             if s.state == "failed" and s.log:
                 error += f" (log: {s.log})"
@@ -165,6 +170,12 @@ def render(by_experiment: dict[str, list[RunState]], show_all: bool = False, now
     if queued:
         summary.caption = "Slurm queue: " + ", ".join(f"{queued.count(q)} {q.lower()}" for q in sorted(set(queued)))
     return Group(summary, detail) if shown else Group(summary)
+
+
+def _job_cell(s: RunState) -> str:
+    if s.state == rundir.UNSUBMITTED:
+        return "not submitted"  # a job named in scheduler.json is an earlier submission's
+    return f"{s.job} {s.queue or 'ended'}" if s.job else "-"
 
 
 def collect(results: Path, experiment: str | None = None) -> dict[str, list[RunState]]:

@@ -45,14 +45,26 @@ def omp_bench(*args, check=True, timeout=600, **kw) -> subprocess.CompletedProce
     return proc
 
 
-def wait_until(predicate, timeout: float, what: str, every: float = 1.0):
+def poll(predicate, timeout: float, every: float = 1.0):
+    """predicate()'s first true value, asked every `every` s; None once `timeout` s passed without one. The
+    cluster tests wait for events (a run's state, a job's, a file) this way, never for a fixed time: the deadline
+    is only there to end a wait that will never be met, so it is far beyond what a loaded machine needs."""
     deadline = time.time() + timeout
-    while time.time() < deadline:
+    while True:
         value = predicate()
         if value:
             return value
+        if time.time() >= deadline:
+            return None
         time.sleep(every)
-    pytest.fail(f"timed out after {timeout:.0f} s waiting for {what}")
+
+
+def wait_until(predicate, timeout: float, what: str, every: float = 1.0):
+    """poll(), failing the test when the deadline passes."""
+    value = poll(predicate, timeout, every)
+    if not value:
+        pytest.fail(f"timed out after {timeout:.0f} s waiting for {what}")
+    return value
 
 
 def status_of(run_dir: Path) -> dict:

@@ -2,18 +2,18 @@
 (on 127.0.0.1, 2 CPUs and one declared GPU: there is no GPU here, so the GPU is tested as the resource request
 and the CUDA_VISIBLE_DEVICES Ray hands the run, which trains on the CPU it names: given a GPU, `auto` would refuse
 to fall back to the CPU)."""
+import contextlib
 import os
 import signal
 import socket
 import subprocess
 import sys
 import tempfile
-import time
 from pathlib import Path
 
 import pytest
 
-from conftest import eval_epochs, omp_bench, status_of, wait_until
+from conftest import eval_epochs, omp_bench, poll, status_of, wait_until
 
 TASK = "metaworld-drawer-close"
 
@@ -51,29 +51,47 @@ def ray_head():
                             stdout=open(Path(temp) / "head.log", "w"), stderr=subprocess.STDOUT,
                             start_new_session=True)
     address = f"127.0.0.1:{port}"
+    log = Path(temp) / "head.log"
     try:
-        def up():
-            probe = subprocess.run([sys.executable, "-c", f"import ray; ray.init(address='{address}', "
-                                    "log_to_driver=False); print(ray.cluster_resources()['CPU'])"],
-                                   capture_output=True, text=True, timeout=60)
+        def started() -> bool:  # `ray start --block` says so once its address is written, then blocks
+            if head.poll() is not None:
+                pytest.fail(f"ray start exited with {head.returncode}:\n{log.read_text()[-3000:]}")
+            return "will now block forever" in log.read_text()
+
+        def up() -> bool:  # and a driver sees the head's 2 CPUs
+            try:
+                probe = subprocess.run([sys.executable, "-c", f"import ray; ray.init(address='{address}', "
+                                        "log_to_driver=False); print(ray.cluster_resources()['CPU'])"],
+                                       capture_output=True, text=True, timeout=300)
+            except subprocess.TimeoutExpired:  # a loaded machine: ask again until the deadline
+                return False
             return probe.returncode == 0 and probe.stdout.strip().endswith("2.0")
-        wait_until(up, 90, "the Ray head", every=2)
+        # deadlines far beyond the idle machine's seconds: on a loaded one the head starts as slowly as it must
+        wait_until(started, 300, "the Ray head to start (its log)", every=0.5)
+        wait_until(up, 300, "a driver to see the Ray head's CPUs")
         yield address
     finally:
-        os.killpg(head.pid, signal.SIGTERM)
-        try:
-            head.wait(timeout=30)
-        except subprocess.TimeoutExpired:
-            os.killpg(head.pid, signal.SIGKILL)
-        time.sleep(1)
-        for pid in _processes_mentioning(temp):  # anything of this head's session still alive
-            try:
-                os.kill(pid, signal.SIGKILL)
-            except ProcessLookupError:
-                pass
+        _stop_group(head)
+        if not poll(lambda: not _processes_mentioning(temp), 60, every=0.2):  # the head's session gone
+            for pid in _processes_mentioning(temp):
+                with contextlib.suppress(ProcessLookupError):
+                    os.kill(pid, signal.SIGKILL)
         subprocess.run(["rm", "-rf", temp])
 
 
+def _stop_group(head: subprocess.Popen) -> None:
+    """SIGTERM to the head's session, SIGKILL if it is still there after a generous grace; waits for it."""
+    with contextlib.suppress(ProcessLookupError):
+        os.killpg(head.pid, signal.SIGTERM)
+    try:
+        head.wait(timeout=60)
+    except subprocess.TimeoutExpired:
+        with contextlib.suppress(ProcessLookupError):
+            os.killpg(head.pid, signal.SIGKILL)
+        head.wait()
+
+
+@pytest.mark.timeout(1800)  # the fixture's start counts too: minutes at most on a loaded machine, seconds idle
 def test_ray_cluster_by_address_worker_killed_then_resumed_with_a_gpu_request(tmp_path, ray_head):
     results = tmp_path / "runs"
     epochs, every = 30, 10
@@ -87,9 +105,9 @@ def test_ray_cluster_by_address_worker_killed_then_resumed_with_a_gpu_request(tm
                              stderr=subprocess.STDOUT, text=True)
     try:
         wait_until(lambda: status_of(run).get("state") == "running" and (status_of(run).get("epoch") or 0) >= 5,
-                   240, "the run to pass epoch 5")
+                   600, "the run to pass epoch 5")
         os.kill(int(status_of(run)["pid"]), signal.SIGKILL)  # the worker itself, by its own PID
-        out, _ = sweep.communicate(timeout=120)
+        out, _ = sweep.communicate(timeout=600)  # it ends once it sees its worker's end
     finally:
         if sweep.poll() is None:
             sweep.kill()

@@ -34,6 +34,7 @@ def in_queue(job: str) -> bool:
     return bool(out.strip())
 
 
+@pytest.mark.timeout(1800)  # a minute or two idle; the deadlines below leave a loaded machine the time it needs
 def test_array_with_a_failing_run_no_wait_status_and_rerun(tmp_path, slurm):
     results = tmp_path / "runs"
     broken = run_dir(results, "arr", 2)
@@ -52,7 +53,7 @@ def test_array_with_a_failing_run_no_wait_status_and_rerun(tmp_path, slurm):
     seen = omp_bench("status", "--results", results, "--experiment", "arr", "--all").stdout
     assert "slurm job" in seen and array in seen and ("PENDING" in seen or "RUNNING" in seen), seen
 
-    wait_until(lambda: not in_queue(array), 300, "the array to leave the queue", every=2)
+    wait_until(lambda: not in_queue(array), 1200, "the array to leave the queue", every=2)
     assert [status_of(d)["state"] for d in dirs] == ["done", "done", "failed"]
     assert [eval_epochs(d) for d in dirs[:2]] == [[0, 1], [0, 1]]
     assert all(status_of(d)["slurm_job"] == j for d, j in zip(dirs, jobs))
@@ -105,11 +106,11 @@ def test_time_limit_and_scontrol_requeue_resume_with_every_evaluation_once(tmp_p
             sweeps[exp] = start_sweep(args, tmp_path / f"{exp}.log")
         timed, requeued = run_dir(results, "limit", 0), run_dir(results, "requeue", 0)
         wait_until(lambda: status_of(requeued).get("state") == "running" and
-                   (status_of(requeued).get("epoch") or 0) >= 4, 300, "the run to pass epoch 4")
+                   (status_of(requeued).get("epoch") or 0) >= 4, 900, "the run to pass epoch 4")
         t0 = time.time()
         subprocess.run(["scontrol", "requeue", job_of(requeued)], check=True)
         wait_until(lambda: (status_of(requeued).get("restarts") or 0) >= 1 and
-                   status_of(requeued).get("state") == "running", 120, "the run to start again after the requeue")
+                   status_of(requeued).get("state") == "running", 600, "the run to start again after the requeue")
         back_after = time.time() - t0
         for exp, sweep in sweeps.items():
             assert sweep.wait(timeout=1500) == 0, (tmp_path / f"{exp}.log").read_text()
@@ -133,12 +134,71 @@ def test_time_limit_and_scontrol_requeue_resume_with_every_evaluation_once(tmp_p
           f"(time limit), {status_of(requeued)['restarts']} (scontrol requeue)")
 
 
-def test_a_partition_slurm_refuses_is_a_one_line_error(tmp_path, slurm):
-    bad = omp_bench(*sweep_args(tmp_path / "runs", "bad", "0", "--set", "train.epochs=1", "--partition", "nosuch"),
-                    check=False)
-    assert bad.returncode == 2, bad.stdout + bad.stderr
-    assert "error: sbatch refused the job array of 1 runs:" in bad.stderr and "Traceback" not in bad.stderr
-    assert "invalid partition" in bad.stderr.lower(), bad.stderr
+def one_line_error(proc: subprocess.CompletedProcess) -> str:
+    """The exit-2 refusal of a command: its one line on stderr (no traceback)."""
+    assert proc.returncode == 2, proc.stdout + proc.stderr
+    lines = [ln for ln in proc.stderr.splitlines() if ln.strip()]
+    assert len(lines) == 1 and "Traceback" not in proc.stderr, proc.stderr
+    return lines[0]
+
+
+def test_a_gpu_request_no_partition_offers_is_refused_before_anything_is_written(tmp_path, slurm):
+    """The one-node cluster has no GPUs: a sweep that asks one per run (the default) is refused in one line with
+    the fix, before a folder is written or anything is submitted. Before: sbatch refused the array ("Invalid
+    generic resource (gres) specification") after every run folder had been written, and `status` then showed the
+    runs as queued."""
+    args = sweep_args(tmp_path / "runs", "gpu", "0,1", "--set", "train.epochs=1", "--no-wait")
+    at = args.index("--gpus")
+    del args[at:at + 2]  # the default: one GPU per run
+    line = one_line_error(omp_bench(*args, check=False))
+    assert "--gpus 1 (the default): partition debug (the default) offers no GPUs" in line, line
+    assert "--gpus 0 for CPU nodes" in line, line
+    assert not (tmp_path / "runs").exists()
+    line = one_line_error(omp_bench(*args, "--gpus", 1, "--partition", slurm, check=False))
+    assert line.endswith(f"--gpus 1: partition {slurm} offers no GPUs (sinfo -o %G: (null)); --gpus 0 for CPU "
+                         f"nodes"), line
+
+
+def test_a_submission_sbatch_refuses_leaves_its_runs_unsubmitted_and_the_same_command_submits_them(tmp_path,
+                                                                                                    slurm):
+    """sbatch refuses the array (a partition the cluster does not have yet): one line, exit 2, and both runs say
+    `unsubmitted` with sbatch's reason, in status.json and in `omp-bench status`. Once the partition exists, the
+    same command submits them. Before: the runs had no status and `status` showed them as queued."""
+    results = tmp_path / "runs"
+    partition = "later"
+    args = sweep_args(results, "refused", "0,1", "--set", "train.epochs=1", "--partition", partition,
+                      "--slurm-option", "begin=now+1hour",  # submitted, the jobs wait: nothing needs to run
+                      "--no-wait")
+    line = one_line_error(omp_bench(*args, check=False))
+    assert line.startswith("error: sbatch refused the job array of 2 runs:"), line
+    assert "invalid partition" in line.lower() and "2 runs left unsubmitted" in line, line
+    dirs = [run_dir(results, "refused", k) for k in range(2)]
+    assert [status_of(d).get("state") for d in dirs] == ["unsubmitted"] * 2, [status_of(d) for d in dirs]
+    assert all("invalid partition" in status_of(d)["error"].lower() for d in dirs)
+    seen = omp_bench("status", "--results", results, "--experiment", "refused").stdout
+    flat = "".join(ch for ch in seen if ch not in "│ \n")  # the table wraps long cells over several lines
+    assert all(f"seed{k}unsubmitted" in flat for k in range(2)), seen
+    assert flat.count("sbatchrefusedthejobarrayof2runs") == 2, seen
+
+    subprocess.run(["scontrol", "create", f"PartitionName={partition}", "Nodes=ALL", "State=UP"], check=True)
+    array = None
+    try:
+        out = omp_bench(*args).stdout
+        assert "2 to run" in out and "submitted 2 jobs" in out, out
+        jobs = [job_of(d) for d in dirs]
+        array = jobs[0].split("_")[0]
+        assert f"Partition={partition}" in scontrol(array), scontrol(array)
+        assert [status_of(d).get("state") for d in dirs] == ["queued"] * 2, [status_of(d) for d in dirs]
+        assert all(status_of(d).get("error") is None for d in dirs)
+        seen = omp_bench("status", "--results", results, "--experiment", "refused", "--all").stdout
+        flat = "".join(ch for ch in seen if ch not in "│ \n")
+        assert "unsubmitted" not in seen and all(f"seed{k}queued" in flat for k in range(2)), seen
+        assert all(f"{job}PENDING" in flat for job in jobs), seen
+    finally:
+        if array is not None:
+            subprocess.run(["scancel", array], check=False)
+            wait_until(lambda: not in_queue(array), 300, "the cancelled array to leave the queue")
+        subprocess.run(["scontrol", "delete", f"PartitionName={partition}"], check=False)
 
 
 def test_a_plugin_method_from_the_working_directory_trains_in_a_slurm_job(tmp_path, slurm, smoke_dataset):
