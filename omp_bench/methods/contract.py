@@ -29,7 +29,8 @@ def check(name: str, target: str, origin: str, cls) -> None:
     try:
         _check(cls)
     except Broken as exc:
-        raise UserError(f"method {name!r} ({target}, {origin}) breaks the objective contract: {exc}") from None
+        where = origin if name == target else f"{target}, {origin}"
+        raise UserError(f"method {name!r} ({where}) breaks the objective contract: {exc}") from None
 
 
 def _check(cls) -> None:
@@ -50,8 +51,8 @@ def _check(cls) -> None:
     nfe = _call("nfe", lambda: objective.nfe)
     if isinstance(nfe, bool) or not isinstance(nfe, numbers.Integral) or nfe < 1:
         raise Broken(f"nfe must be a positive int (network calls per action chunk), not {nfe!r}")
-    with torch.random.fork_rng(devices=[]):
-        torch.manual_seed(0)
+    with torch.random.fork_rng(devices=[]):  # the CPU's stream, restored after; the tiny problem is on the CPU
+        torch.default_generator.manual_seed(0)  # not torch.manual_seed, which would reseed CUDA's too
         net, calls = _tiny_unet(cls.uses_r)
         x = torch.rand(BATCH, HORIZON, ACTION_DIM) * 2 - 1  # a normalised action chunk, in [-1, 1]
         cond = torch.randn(BATCH, COND_DIM)

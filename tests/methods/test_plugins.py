@@ -98,14 +98,19 @@ def test_an_objective_that_breaks_the_contract_is_refused_in_one_line(installed,
     assert method not in registry._PLUGINS
 
 
-def test_the_contract_accepts_every_built_in_objective_and_leaves_the_random_stream_alone():
+def test_the_contract_accepts_every_built_in_objective_and_leaves_the_random_streams_alone(monkeypatch):
+    """The check runs in the process that trains (a worker resolves its method): the CPU's stream is restored,
+    and a GPU's is never reseeded (fork_rng(devices=[]) would not restore it)."""
     import torch
 
+    reseeded = []
+    monkeypatch.setattr(torch.cuda, "manual_seed_all", lambda seed: reseeded.append(seed))
     torch.manual_seed(123)
+    reseeded.clear()
     state = torch.get_rng_state()
     for name, spec in registry.REGISTRY.items():
         contract.check(name, spec.objective, spec.origin, spec.objective_class())
-    assert torch.equal(torch.get_rng_state(), state)
+    assert torch.equal(torch.get_rng_state(), state) and reseeded == []
 
 
 def test_entry_points_that_cannot_be_used_are_listed_with_why(monkeypatch, tmp_path):
