@@ -4,9 +4,9 @@ starts, instead of a traceback in a worker's log an hour into a sweep.
 An objective is an `Objective` subclass (omp_bench/methods/objective.py) whose `Settings` build from their
 defaults, whose `nfe` is a positive int, whose `loss(net, x, cond)` returns a finite 0-dim tensor with a gradient
 and a mapping of logged terms, and whose `sample(net, noise, cond)` returns a finite tensor of the noise's shape
-in exactly `nfe` network calls. The check runs both on a tiny real UNet (a few thousand weights, a batch of 4) in a
-few milliseconds, under a forked RNG, so a run's random stream is the same whether its method was checked in its
-process or not.
+in exactly `nfe` network calls. The check runs both on a tiny real UNet on the CPU (a few thousand weights, a batch
+of 4; about 20 ms of CPU on one thread for tests/methods/plugin's ToyFlow, after torch is imported), under a forked
+CPU RNG, so a run's random stream is the same whether its method was checked in its process or not.
 """
 from __future__ import annotations
 
@@ -45,8 +45,9 @@ def _check(cls) -> None:
                      f"(an Objective needs nfe, loss and sample)")
     try:
         settings = cls.make_settings({})
-    except UserError as exc:
-        raise Broken(f"its Settings do not build from their defaults: {exc}") from None
+    except Exception as exc:  # a pydantic bound (a UserError already), or a field without a default
+        raise Broken(f"its Settings do not build from their defaults: "
+                     f"{exc if isinstance(exc, UserError) else first_line(exc)}") from None
     objective = _call("building it", lambda: cls(settings))
     nfe = _call("nfe", lambda: objective.nfe)
     if isinstance(nfe, bool) or not isinstance(nfe, numbers.Integral) or nfe < 1:

@@ -82,6 +82,7 @@ def test_list_methods_says_where_each_comes_from_and_config_shows_a_plugins_sett
     ("omp_toy_flow:VectorLoss", "loss must be a 0-dim tensor (a scalar), not a tensor of shape (4,)"),
     ("omp_toy_flow:NanLoss", "loss is not finite (nan) on a random batch"),
     ("omp_toy_flow:WrongNfe", "sample called the network 2 times where nfe says 1"),
+    ("omp_toy_flow:NoDefault", "its Settings do not build from their defaults: TypeError: "),
     ("omp_toy_flow:NotAnObjective", "is not a subclass of omp_bench.methods.objective.Objective"),
     ("omp_toy_flow:Missing", "module 'omp_toy_flow' has no 'Missing'"),
     ("omp_no_such_plugin:Flow", "cannot import module 'omp_no_such_plugin': no module named 'omp_no_such_plugin'"),

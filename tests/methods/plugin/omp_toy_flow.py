@@ -6,6 +6,8 @@ declare `toy-flow` through a `.dist-info` entry point, as an installed distribut
 """
 from __future__ import annotations
 
+import dataclasses
+
 import torch
 import torch.nn.functional as F
 from pydantic.dataclasses import dataclass
@@ -78,6 +80,15 @@ class WrongNfe(ToyFlow):
     @property
     def nfe(self) -> int:
         return 1  # sample makes sample_steps = 2 calls
+
+
+@dataclasses.dataclass
+class NoDefaultSettings:
+    sample_steps: int  # no default: the Settings cannot be built from their defaults
+
+
+class NoDefault(ToyFlow):
+    Settings = NoDefaultSettings
 
 
 class NotAnObjective:
