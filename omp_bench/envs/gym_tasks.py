@@ -10,7 +10,7 @@ shape (D,); the action space a Box of shape (A,) bounded by [-1, 1]; a step's in
 runs env.episode_length policy steps (default: the env's max_episode_steps, else 200); an environment that
 terminates earlier holds its last observation and success flag to the end. The episode's success follows
 env.success_rule: `any` (success at any step, the default) or `end` (the last step's flag). Clouds are brought to
-the points a run asks for as the built-in tasks' are: farthest point sampling, zero rows where there are fewer.
+the points a run asks for in farthest-point order, repeating points where there are fewer (`resample`).
 A plugin task has no scripted expert: its demos are a zarr dataset (data.dataset) or the episodes of an expert
 callable (data.expert = module:function, observation dict -> action), which data/demos.py rolls out.
 """
@@ -219,15 +219,16 @@ def source(name: str) -> dict:
 
 
 def resample(cloud: np.ndarray, n_points: int) -> np.ndarray:
-    """(P, 6) -> (n_points, 6) float32 as the built-in tasks make theirs: FPS on xyz down to n_points (in
-    selection order, so a prefix is itself an FPS), zero rows appended where P < n_points."""
-    from omp_bench.envs.pointcloud import farthest_point_sample
+    """(P, 6) -> (n_points, 6) float32 in farthest-point order, so that a prefix is itself an FPS (how a stored
+    cloud serves train.train_points): FPS down to n_points, or all P points in FPS order, repeated from the first
+    until n_points. Repeating, not the built-in tasks' zero rows: PointNet max-pools over the points, so a repeat
+    leaves the encoder's feature as it was, and a run stores, trains on and evaluates the same cloud whatever
+    point counts its profile sets; a zero row would add a point at the origin where the counts differ."""
+    import fpsample
 
     cloud = np.asarray(cloud, dtype=np.float32)
-    idx = farthest_point_sample(cloud[:, :3], n_points)
-    out = np.zeros((n_points, 6), dtype=np.float32)
-    out[:len(idx)] = cloud[idx]
-    return out
+    order = fpsample.fps_sampling(np.ascontiguousarray(cloud[:, :3]), min(n_points, len(cloud)), start_idx=0)
+    return cloud[np.resize(order.astype(np.int64), n_points)]
 
 
 class GymTaskEnv:

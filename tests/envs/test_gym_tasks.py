@@ -139,7 +139,8 @@ def test_expert_demos_and_the_success_rule(plugin_on_path):
     try:
         episode = collect_episode(env, seed=3, min_success=1, expert=load_expert(EXPERT, env.action_dim))
         assert episode["point_cloud"].shape == (40, 48, 6) and episode["action"].shape == (40, 2)
-        assert not episode["point_cloud"][:, 32:].any()  # 32 points of the env's own, then zero rows
+        clouds = episode["point_cloud"]  # the env's 32 points in FPS order, then repeated from the first
+        assert np.array_equal(clouds[:, 32:], clouds[:, :16]) and len(np.unique(clouds[0], axis=0)) == 32
         assert env.episode_success([True, False]) == 1.0 and env.spec.name == TASK
         env.success_rule = "end"
         assert env.episode_success([True, False]) == 0.0
@@ -148,6 +149,28 @@ def test_expert_demos_and_the_success_rule(plugin_on_path):
             load_expert("pointmass_task:three_d_expert", 2)(env.reset(0))
     finally:
         env.close()
+
+
+def test_a_resampled_cloud_keeps_the_encoders_feature():
+    """Whatever point counts a profile sets, the max-pooled PointNet feature of a plugin task's cloud is the same."""
+    import torch
+
+    from omp_bench.envs.gym_tasks import resample
+    from omp_bench.model.pointnet import PointNet
+
+    cloud = np.random.default_rng(0).uniform(1, 2, (32, 6)).astype(np.float32)  # a scene away from the origin
+    torch.manual_seed(0)
+    encoder = PointNet(3, (16, 32), 8).eval()
+
+    def feature(points: np.ndarray) -> torch.Tensor:
+        with torch.no_grad():
+            return encoder(torch.from_numpy(points[None, :, :3]))
+
+    features = [feature(resample(cloud, n)) for n in (32, 48, 128)]
+    assert all(torch.allclose(f, features[0], rtol=0, atol=1e-6) for f in features)
+    zero_rows = np.vstack([cloud, np.zeros((16, 6), np.float32)])  # what the built-in tasks' padding would give
+    assert not torch.allclose(feature(zero_rows), features[0], rtol=0, atol=1e-3)
+    assert np.array_equal(resample(cloud, 8), resample(cloud, 32)[:8])  # a prefix is itself an FPS
 
 
 def test_an_early_termination_holds_its_last_step_to_the_end(plugin_on_path):
@@ -222,3 +245,15 @@ def test_the_gymnasium_face_and_the_picture_of_a_plugin_task(plugin_on_path, tmp
     finally:
         env.close()
     assert show(TASK, tmp_path / "pc.png", points=48).stat().st_size > 0
+
+
+def test_demos_of_the_scripted_experts_keep_their_cache_key():
+    """data.expert joined the demo settings after datasets were cached: at None it leaves the key as it was."""
+    import hashlib
+
+    from omp_bench.data.demos import DemoSettings
+
+    scripted = DemoSettings(task="metaworld-reach")
+    before = {k: v for k, v in scripted.__dict__.items() if k != "expert"}  # the settings as they were
+    assert scripted.key() == hashlib.sha256(json.dumps(before, sort_keys=True).encode()).hexdigest()[:10]
+    assert DemoSettings(task="metaworld-reach", expert="mylab.experts:reach").key() != scripted.key()
