@@ -34,6 +34,8 @@ bench_app = typer.Typer(no_args_is_help=True, help="Performance: training memory
 app.add_typer(bench_app, name="bench")
 console = Console()
 RESULTS = rundir.DEFAULT_RESULTS
+LOGGER_HELP = ("Also log to an experiment tracker, fed from train.jsonl and eval.jsonl (repeatable): tensorboard "
+               "(RUN/tensorboard) or wandb (RUN/wandb, offline unless WANDB_MODE says otherwise).")
 
 
 def default_run_dir(cfg) -> Path:
@@ -57,10 +59,14 @@ def train(method: str = typer.Option(..., help="Method name (omp-bench list meth
           set_: Optional[List[str]] = typer.Option(None, "--set", help="Override a setting: section.key=value."),
           no_eval: bool = typer.Option(False, "--no-eval", help="Never evaluate (eval.enabled=false): a dataset "
                                        "without a simulator (docs/data.md)."),
+          logger: Optional[List[str]] = typer.Option(None, "--logger", help=LOGGER_HELP),
           quiet: bool = typer.Option(False, help="No progress bar.")):
     """Train one run (resumes when its folder already has a checkpoint)."""
     from omp_bench.core import config
+    from omp_bench.run import loggers
     from omp_bench.sweep.sweeper import dataset_label
+
+    names = loggers.check(logger)
 
     overrides = config.parse_set(set_)
     if no_eval:
@@ -83,7 +89,8 @@ def train(method: str = typer.Option(..., help="Method name (omp-bench list meth
 
     console.print(f"run folder [bold]{run_dir}[/]  config {cfg.config_hash()}  epochs {cfg.epochs}")
     stopping.stop_on_signals()  # SIGINT/SIGTERM: `stopped` in status.json, exit 130, the same command resumes
-    status = train_mod.train_run(cfg, run_dir, show_progress=not quiet)
+    with loggers.opened(names, run_dir) as on_event:
+        status = train_mod.train_run(cfg, run_dir, show_progress=not quiet, on_event=on_event)
     if not cfg.eval.enabled:
         console.print(f"done: not evaluated (eval.enabled false); the trained policy is "
                       f"{rundir.export_dir(run_dir)} (omp_bench.load_policy)", highlight=False)
@@ -958,7 +965,8 @@ def run_sweep(suite: Optional[str] = typer.Option(None, help="Task suite (omp-be
                                                         "here)."),
               no_wait: bool = typer.Option(False, "--no-wait", help="Slurm: submit and return; follow with "
                                            "omp-bench status."),
-              tensorboard: bool = typer.Option(False, help="Also log loss and success to RUN/tensorboard.")):
+              logger: Optional[List[str]] = typer.Option(None, "--logger", help=LOGGER_HELP),
+              tensorboard: bool = typer.Option(False, help="The same as --logger tensorboard.")):
     """Run a sweep: suite x methods x seeds (x grid). Finished runs are skipped, unfinished ones resume."""
     import time
 
@@ -972,10 +980,9 @@ def run_sweep(suite: Optional[str] = typer.Option(None, help="Task suite (omp-be
                     mem_gb=mem)
     if no_wait and executor != "slurm":
         raise UserError(f"--no-wait applies to --executor slurm only, not {executor!r}")
-    if tensorboard:
-        from omp_bench.run.worker import require_tensorboard
+    from omp_bench.run import loggers
 
-        require_tensorboard()
+    names = loggers.check([*(logger or []), *(["tensorboard"] if tensorboard else [])])
     spec = sweep.SweepSpec(methods=_methods_arg(methods_), seeds=_ints(seeds), suite=suite,
                            tasks=[t.strip() for t in tasks_.split(",") if t.strip()] if tasks_ else None,
                            profile=profile, grid=grid, overrides=config.parse_set(set_), results=results,
@@ -996,7 +1003,7 @@ def run_sweep(suite: Optional[str] = typer.Option(None, help="Task suite (omp-be
         _print_budget(costs, mem_gb if executor == "slurm" else None, mem is None)
         return
     exe = executors.make(executor, workers=workers, folder=results / spec.experiment_name() / ".submitit",
-                         tensorboard=tensorboard, partition=partition, time_min=time_min, gpus=gpus,
+                         loggers=tuple(names), partition=partition, time_min=time_min, gpus=gpus,
                          cpus=cpus, cluster=cluster, address=ray_address, slurm_options=slurm_option,
                          mem_gb=mem_gb)
     console.print(f"{line}; executor {executor}", highlight=False)

@@ -18,7 +18,9 @@
         reeval-<ckpt>.json   a fixed checkpoint re-evaluated on fresh seeds (`omp-bench reeval`); top5: each of the
                              top-5 checkpoints, and reeval-<ckpt>-seed<s>.mp4 beside it with --video
         error.log            the traceback of a failed run
-        tensorboard/         scalars, when the worker ran with --tensorboard
+        tensorboard/         TensorBoard events, with --logger tensorboard (run/loggers.py)
+        wandb/               offline-run-*/: the Weights & Biases run, with --logger wandb
+        logger-<name>.json   how far that logger got (last train step and epoch sent; the wandb run id)
         .worker.lock         held by the worker that is writing the folder
 
 Everything here is plain files and YAML/JSON, so reading results (report/, `omp-bench status`) imports no torch.
@@ -51,6 +53,7 @@ EXPORT_ONNX = "policy.onnx"  # the sampler as an ONNX graph (model/onnx_export.p
 EXPORT_ONNX_CHECK = "onnx.json"  # how it was checked against torch
 ERROR_LOG = "error.log"
 TENSORBOARD = "tensorboard"
+WANDB = "wandb"
 LOCK = ".worker.lock"
 SCHEDULER = "scheduler.json"  # the cluster job that runs the folder (Slurm job id, its log), written at submission
 LEDGER = "sweep.json"
@@ -182,6 +185,14 @@ def error_log(run_dir: Path) -> Path:
 
 def tensorboard_dir(run_dir: Path) -> Path:
     return Path(run_dir) / TENSORBOARD
+
+
+def wandb_dir(run_dir: Path) -> Path:
+    return Path(run_dir) / WANDB
+
+
+def logger_state_file(run_dir: Path, logger: str) -> Path:
+    return Path(run_dir) / f"logger-{logger}.json"
 
 
 def is_run_dir(run_dir: Path) -> bool:

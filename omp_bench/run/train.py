@@ -152,8 +152,8 @@ def _train(cfg: RunConfig, run_dir: Path, device: str, show_progress: bool, on_e
                                 dde_precision=cfg.objective.get("dde_precision")
                                 if cfg.objective.get("derivative") == "dde" else None,
                                 conv_impl=resolve_conv_impl(cfg.network.conv_impl, device), task=cfg.task)
-    store.atomic_write_json(rundir.environment_file(run_dir), {**environment, "rendering": rendering,
-                                                               "method": methods.get(cfg.method).provenance()})
+    environment = {**environment, "rendering": rendering, "method": methods.get(cfg.method).provenance()}
+    store.atomic_write_json(rundir.environment_file(run_dir), environment)
     if "device_choice" in environment:  # train.device auto: say where it trains, a silent CPU run costs days
         print(f"train.device {environment['device_choice']}", file=sys.stderr, flush=True)
     rundir.write_status(run_dir, state="running", config_hash=cfg.config_hash(), error=None,
@@ -196,6 +196,7 @@ def _train(cfg: RunConfig, run_dir: Path, device: str, show_progress: bool, on_e
     else:  # an attempt killed before its first checkpoint may have logged: start its logs afresh too
         for log in (eval_log, train_log):
             log.unlink(missing_ok=True)
+    say(kind="start", config=cfg.to_dict(), environment=environment, step=step)  # the loggers (run/loggers.py)
 
     evaluates = cfg.eval.enabled  # false: a dataset without a simulator (docs/data.md)
     evaluator = Evaluator(cfg, device) if evaluates else None
@@ -222,7 +223,7 @@ def _train(cfg: RunConfig, run_dir: Path, device: str, show_progress: bool, on_e
                     save_checkpoint(latest, policy, ema, optimizer, scheduler, gen, epoch, step,
                                     last_eval, best)
                     saved = epoch
-                say(kind="eval", epoch=epoch, success=rec["success_rate"], videos=rec.get("videos", []))
+                say(kind="eval", epoch=epoch, success=rec["success_rate"], videos=rec.get("videos", []), record=rec)
                 progress.evaluated(epoch, rec)
             elif (epoch % ckpt_every == 0 or (epoch == epochs and not evaluates)) and 0 < epoch != saved:
                 with stopping.held():
@@ -247,9 +248,10 @@ def _train(cfg: RunConfig, run_dir: Path, device: str, show_progress: bool, on_e
                 steps_since_log += 1
                 if step % cfg.train.log_every == 0:
                     now = time.time()
-                    store.append_jsonl(train_log, {
-                        "step": step, "epoch": epoch, "lr": scheduler.get_last_lr()[0], **metrics,
-                        "seconds_per_step": round((now - t_log) / steps_since_log, 4)})  # wall time
+                    line = {"step": step, "epoch": epoch, "lr": scheduler.get_last_lr()[0], **metrics,
+                            "seconds_per_step": round((now - t_log) / steps_since_log, 4)}  # wall time
+                    store.append_jsonl(train_log, line)
+                    say(kind="train", record=line)
                     t_log, steps_since_log = now, 0
             epoch += 1
             progress.advance(metrics.get("loss"), last_success, (time.time() - t0) / steps_per_epoch)

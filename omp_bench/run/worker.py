@@ -1,4 +1,4 @@
-"""One sweep run in its own process: `python -m omp_bench.worker RUN_DIR [--tensorboard]`.
+"""One sweep run in its own process: `python -m omp_bench.worker RUN_DIR [--logger NAME ...]`.
 
 The resolved config is read from RUN_DIR/config.yaml (written by the sweep), so a worker needs nothing but the
 folder: the same entry point serves the local pool, a Slurm job and a Ray task. The run resumes from its latest
@@ -21,7 +21,8 @@ import traceback
 from pathlib import Path
 
 from omp_bench.core import rundir, store
-from omp_bench.run import stopping, video
+from omp_bench.run import loggers as trackers
+from omp_bench.run import stopping
 
 EXIT_DONE, EXIT_FAILED, EXIT_BUSY, EXIT_STOPPED = 0, 1, 75, stopping.EXIT_STOPPED
 FINAL_STATES = ("done", "failed", "stopped")
@@ -50,46 +51,6 @@ def outcome(run_dir: Path, code: int | None, stopping: bool = False) -> str:
     return state
 
 
-class TensorBoardEvents:
-    """train_run's events -> TensorBoard scalars (loss per epoch, success per evaluation) in RUN_DIR/tensorboard."""
-
-    def __init__(self, run_dir: Path):
-        require_tensorboard()
-        from torch.utils.tensorboard import SummaryWriter
-
-        self.writer = SummaryWriter(log_dir=str(rundir.tensorboard_dir(run_dir)))
-
-    def __call__(self, kind: str, **kw) -> None:
-        if kind == "epoch" and kw.get("loss") is not None:
-            self.writer.add_scalar("train/loss", kw["loss"], kw["epoch"])
-        elif kind == "eval":
-            self.writer.add_scalar("eval/success_rate", kw["success"], kw["epoch"])
-            for path in kw.get("videos", []):  # eval.video_episodes: the MP4s read back as (1, T, C, H, W)
-                self.writer.add_video(f"eval/{Path(path).stem.split('-', 1)[1]}", _video_tensor(path), kw["epoch"],
-                                      fps=video.FPS)
-            self.writer.flush()
-
-    def close(self) -> None:
-        self.writer.close()
-
-
-def _video_tensor(path: str):
-    """An MP4 -> the (1, T, C, H, W) uint8 tensor SummaryWriter.add_video takes."""
-    import imageio.v3 as iio
-    import torch
-
-    return torch.from_numpy(iio.imread(path)).permute(0, 3, 1, 2)[None]
-
-
-def require_tensorboard() -> None:
-    import importlib.util
-
-    from omp_bench.core.errors import UserError
-
-    if importlib.util.find_spec("tensorboard") is None:
-        raise UserError("--tensorboard needs the tensorboard package: pip install 'omp-bench[tensorboard]'")
-
-
 def scheduler_fields() -> dict:
     """What the scheduler gave this worker, for status.json: the GPUs it may use, and under Slurm the job (array
     task) and how often it was requeued (SLURM_RESTART_COUNT is unset on the first start)."""
@@ -102,14 +63,14 @@ def scheduler_fields() -> dict:
     return fields
 
 
-def run_job(run_dir: str | Path, tensorboard: bool = False) -> int:
-    """Train the run in RUN_DIR in this process and record its outcome; returns the exit code."""
+def run_job(run_dir: str | Path, loggers: tuple[str, ...] | bool = ()) -> int:
+    """Train the run in RUN_DIR in this process and record its outcome; returns the exit code. `loggers`: the
+    --logger names (True, from a job submitted before there were several: TensorBoard)."""
     os.environ.setdefault("MUJOCO_GL", "egl")  # train_run then renders on the run's own GPU (envs.egl_device)
     run_dir = Path(run_dir)
     lock = rundir.try_lock(run_dir)
     if lock is None:
         return EXIT_BUSY
-    events = None
     try:
         with stopping.recorded(run_dir):  # a stop before train_run began, too (its imports take seconds)
             start_epoch = rundir.read_status(run_dir).get("epoch") or 0  # for the ETA: epochs done before this one
@@ -122,8 +83,8 @@ def run_job(run_dir: str | Path, tensorboard: bool = False) -> int:
             from omp_bench.run import train
 
             cfg = rundir.read_config(run_dir)
-            events = TensorBoardEvents(run_dir) if tensorboard else None
-            train.train_run(cfg, run_dir, show_progress=True, on_event=events)  # plain lines in a log: no terminal
+            with trackers.opened(logger_names(loggers), run_dir) as on_event:
+                train.train_run(cfg, run_dir, show_progress=True, on_event=on_event)  # plain lines in a log
         return EXIT_DONE
     except stopping.Stopped:
         return EXIT_STOPPED
@@ -140,20 +101,31 @@ def run_job(run_dir: str | Path, tensorboard: bool = False) -> int:
             print(f"{traceback.format_exc()}run failed: {error}", flush=True)  # the job's log
         return EXIT_FAILED
     finally:
-        if events is not None:
-            events.close()
         lock.close()
 
 
+def logger_names(loggers: tuple[str, ...] | list[str] | bool) -> list[str]:
+    if isinstance(loggers, bool):
+        return ["tensorboard"] if loggers else []
+    return list(loggers)
+
+
+def parse_args(argv: list[str] | None = None) -> tuple[str, tuple[str, ...]]:
+    """RUN_DIR and the --logger names (--tensorboard, from before there were several: --logger tensorboard)."""
+    import argparse
+
+    parser = argparse.ArgumentParser(prog="python -m omp_bench.run.worker")
+    parser.add_argument("run_dir")
+    parser.add_argument("--logger", action="append", default=[], help="tensorboard or wandb (repeatable)")
+    parser.add_argument("--tensorboard", action="store_true", help="--logger tensorboard")
+    args = parser.parse_args(argv)  # bad arguments: its usage line and exit code 2
+    return args.run_dir, tuple(args.logger + ["tensorboard"] * args.tensorboard)
+
+
 def main(argv: list[str] | None = None) -> int:
-    args = list(sys.argv[1:] if argv is None else argv)
-    tensorboard = "--tensorboard" in args
-    args = [a for a in args if a != "--tensorboard"]
-    if len(args) != 1:
-        print("usage: python -m omp_bench.worker RUN_DIR [--tensorboard]", file=sys.stderr)
-        return 2
+    run_dir, loggers = parse_args(argv)
     stopping.stop_on_signals()
-    return run_job(args[0], tensorboard)
+    return run_job(run_dir, loggers)
 
 
 if __name__ == "__main__":

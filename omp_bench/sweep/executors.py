@@ -46,8 +46,9 @@ class Executor:
         pass
 
 
-def worker_command(run_dir: Path, tensorboard: bool) -> list[str]:
-    return [sys.executable, "-m", "omp_bench.run.worker", str(run_dir)] + (["--tensorboard"] if tensorboard else [])
+def worker_command(run_dir: Path, loggers: tuple[str, ...] = ()) -> list[str]:
+    return [sys.executable, "-m", "omp_bench.run.worker", str(run_dir),
+            *(arg for name in loggers for arg in ("--logger", name))]
 
 
 def default_stop_signals() -> None:
@@ -90,13 +91,13 @@ class LocalExecutor(Executor):
 
     poll_interval = 0.5
 
-    def __init__(self, workers: int | None = None, gpus: list[str] | None = None, tensorboard: bool = False,
+    def __init__(self, workers: int | None = None, gpus: list[str] | None = None, loggers: tuple[str, ...] = (),
                  command=None):
         if workers is not None and workers < 1:
             raise UserError(f"--workers must be at least 1, not {workers}")
         self.gpus = visible_gpus() if gpus is None else list(gpus)
         self.workers = workers or max(1, len(self.gpus))
-        self.command = command or (lambda run_dir: worker_command(run_dir, tensorboard))  # run_dir -> argv
+        self.command = command or (lambda run_dir: worker_command(run_dir, loggers))  # run_dir -> argv
         self.live: list[ProcessHandle] = []  # what this executor started and has not seen end, for the GPUs
 
     def submit(self, run_dirs: list[Path]) -> list[ProcessHandle]:
@@ -223,7 +224,7 @@ class SubmititExecutor(Executor):
 
     def __init__(self, folder: Path, workers: int | None = None, partition: str | None = None,
                  time_min: int = 24 * 60, gpus: int | None = None, cpus: int = 2, mem_gb: int | None = None,
-                 cluster: str | None = None, tensorboard: bool = False, name: str = "omp-bench",
+                 cluster: str | None = None, loggers: tuple[str, ...] = (), name: str = "omp-bench",
                  options: dict[str, str] | None = None, max_requeues: int = 20):
         submitit = _import("submitit", "slurm")
         if cluster in (None, "slurm"):
@@ -248,7 +249,7 @@ class SubmititExecutor(Executor):
         self.executor.update_parameters(**params)  # the slurm_ ones apply on Slurm only
         if self.executor.cluster != "slurm":
             self.poll_interval = 0.5
-        self.tensorboard = tensorboard
+        self.loggers = tuple(loggers)
         # asked by every handle whose job has a result: one squeue per poll, not one per job
         self.queue = SlurmQueueView(max_age_s=1.0) if self.executor.cluster == "slurm" else None
 
@@ -262,7 +263,7 @@ class SubmititExecutor(Executor):
             # submitit prints a refusing sbatch's stderr as well as raising it: the one line below says it
             with contextlib.redirect_stderr(io.StringIO()):
                 jobs = self.executor.map_array(RunJob(), [str(d) for d in run_dirs],
-                                               [self.tensorboard] * len(run_dirs))
+                                               [self.loggers] * len(run_dirs))
         except Exception as exc:  # sbatch refused (no reachable controller, a bad partition or option)
             lines = [ln for ln in str(exc).splitlines() if ln.strip()]
             reason = next((ln for ln in reversed(lines) if "error" in ln.lower() or "fatal" in ln.lower()),
@@ -325,7 +326,7 @@ def slurm_queue(job_ids: list[str]) -> dict[str, tuple[str, str]]:
 
 
 # -- Ray ------------------------------------------------------------------------------------------------------
-def _ray_task(run_dir: str, tensorboard: bool, cores_given: int) -> int:
+def _ray_task(run_dir: str, loggers: tuple[str, ...], cores_given: int) -> int:
     """Inside a Ray worker: run omp_bench.worker as a child process (Ray's workers are long-lived and shared, a
     run wants a fresh process), on the GPU Ray assigned; a cancelled task stops its child."""
     import ray
@@ -334,7 +335,7 @@ def _ray_task(run_dir: str, tensorboard: bool, cores_given: int) -> int:
     env = worker_env(",".join(gpu_ids) if gpu_ids else None, cores_given)
     env["OMP_BENCH_DEMOS_READ_ONLY"] = "1"  # the sweep made the demos before it submitted (data.demos)
     with open(Path(run_dir) / "worker.log", "ab") as log:
-        proc = subprocess.Popen(worker_command(Path(run_dir), tensorboard), env=env, stdout=log,
+        proc = subprocess.Popen(worker_command(Path(run_dir), loggers), env=env, stdout=log,
                                 stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL, start_new_session=True,
                                 preexec_fn=default_stop_signals)
     try:
@@ -374,7 +375,7 @@ class RayExecutor(Executor):
     prepares_datasets = True  # the tasks only read the demos the sweep made before submitting
 
     def __init__(self, address: str | None = None, workers: int | None = None, gpus: float | None = None,
-                 cpus: float = 1, temp_dir: str | None = None, tensorboard: bool = False):
+                 cpus: float = 1, temp_dir: str | None = None, loggers: tuple[str, ...] = ()):
         ray = _import("ray", "ray")
         self.ray = ray
         self.started_here = not ray.is_initialized()
@@ -400,11 +401,11 @@ class RayExecutor(Executor):
         self.workers = workers or max(1, int(ray.cluster_resources().get("CPU", 1) // cpus))
         self.resources = {"num_cpus": cpus, "num_gpus": gpus}  # what each run asks the cluster for
         self.remote = ray.remote(**self.resources, max_retries=0)(_ray_task)
-        self.tensorboard = tensorboard
+        self.loggers = tuple(loggers)
 
     def submit(self, run_dirs: list[Path]) -> list[RayHandle]:
         given = max(1, int(self.resources["num_cpus"]))  # --cpus: the cores each task asked the cluster for
-        return [RayHandle(Path(d), self.remote.remote(str(d), self.tensorboard, given), self.ray) for d in run_dirs]
+        return [RayHandle(Path(d), self.remote.remote(str(d), self.loggers, given), self.ray) for d in run_dirs]
 
     def close(self) -> None:
         if self.started_here and self.ray.is_initialized():
@@ -448,7 +449,7 @@ def check(name: str, workers: int | None = None, *, time_min: int | None = None,
         raise UserError(f"--executor {name} needs the {module} package: pip install 'omp-bench[{name}]'")
 
 
-def make(name: str, *, workers: int | None = None, folder: Path | None = None, tensorboard: bool = False,
+def make(name: str, *, workers: int | None = None, folder: Path | None = None, loggers: tuple[str, ...] = (),
          partition: str | None = None, time_min: int | None = None, gpus: int | None = None,
          cpus: int | None = None, cluster: str | None = None, address: str | None = None,
          temp_dir: str | None = None, slurm_options: list[str] | None = None, mem_gb: int | None = None) -> Executor:
@@ -456,11 +457,11 @@ def make(name: str, *, workers: int | None = None, folder: Path | None = None, t
     CLI passes core.budget's estimate unless --mem says otherwise)."""
     check(name, workers, time_min=time_min, cpus=cpus, gpus=gpus, slurm_options=slurm_options)
     if name == "local":
-        return LocalExecutor(workers, tensorboard=tensorboard)
+        return LocalExecutor(workers, loggers=loggers)
     if name == "slurm":
         if folder is None:
             raise ValueError("the slurm executor needs a folder for submitit's logs")
         return SubmititExecutor(folder, workers, partition=partition, time_min=time_min or 24 * 60,
                                 gpus=gpus, cpus=cpus or 2, mem_gb=mem_gb, cluster=cluster,
-                                tensorboard=tensorboard, options=parse_slurm_options(slurm_options))
-    return RayExecutor(address, workers, gpus, cpus=cpus or 1, temp_dir=temp_dir, tensorboard=tensorboard)
+                                loggers=loggers, options=parse_slurm_options(slurm_options))
+    return RayExecutor(address, workers, gpus, cpus=cpus or 1, temp_dir=temp_dir, loggers=loggers)

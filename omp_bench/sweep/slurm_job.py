@@ -18,13 +18,13 @@ from omp_bench.run import worker
 
 
 class RunJob(submitit.helpers.Checkpointable):
-    def __call__(self, run_dir: str, tensorboard: bool = False) -> int:
+    def __call__(self, run_dir: str, loggers: tuple[str, ...] | bool = ()) -> int:  # bool: a job from before
         os.environ[READ_ONLY_ENV] = "1"  # the sweep made the demos before it submitted
         os.environ.setdefault("OMP_NUM_THREADS", "1")  # for what the run starts; its own threads follow:
         os.environ.setdefault(cores.CORES_ENV, os.environ.get("SLURM_CPUS_PER_TASK") or str(cores.machine()))  # --cpus
-        return worker.run_job(run_dir, tensorboard)
+        return worker.run_job(run_dir, loggers)
 
-    def checkpoint(self, run_dir: str, tensorboard: bool = False):
+    def checkpoint(self, run_dir: str, loggers: tuple[str, ...] | bool = ()):
         """submitit's USR2 (time limit coming, or preemption): the run's own checkpoints are on disk already, so
         only say so in its status, then let submitit requeue this same call (None: do not requeue)."""
         status = rundir.read_status(run_dir)
@@ -33,4 +33,4 @@ class RunJob(submitit.helpers.Checkpointable):
         epoch = status.get("epoch")
         rundir.write_status(run_dir, state="stopped", finished=time.time(),
                            error=f"requeued by Slurm (time limit or preemption) at epoch {epoch}; resumes")
-        return super().checkpoint(run_dir, tensorboard)
+        return super().checkpoint(run_dir, loggers)

@@ -159,10 +159,10 @@ def test_settings_that_only_change_what_is_kept_leave_the_config_hash_alone():
 
 
 def test_a_video_goes_to_tensorboard_as_one_t_c_h_w_clip(tmp_path):
-    from omp_bench.run.worker import _video_tensor
+    from omp_bench.run.loggers import video_tensor
 
     frames = [np.full((video.FRAME_SIZE, video.FRAME_SIZE, 3), (40 * i, 200, 10), np.uint8) for i in range(5)]
     path = video.write_mp4(frames, tmp_path / "clip.mp4")
-    clip = _video_tensor(str(path))
+    clip = video_tensor(str(path))
     assert tuple(clip.shape) == (1, 5, 3, video.FRAME_SIZE, video.FRAME_SIZE) and clip.dtype == torch.uint8
     assert abs(int(clip[0, 4, 0].float().mean()) - 160) < 12 and int(clip[0, 4, 1].float().mean()) > 180

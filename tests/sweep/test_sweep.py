@@ -218,17 +218,6 @@ def test_live_view_redraws_in_a_terminal_and_prints_lines_in_a_log(tmp_path):
     assert log.getvalue().strip() == f"[1/3] done {runs[1].rel} (best 50%)"
 
 
-def test_tensorboard_logging_writes_event_files(tmp_path):
-    pytest.importorskip("tensorboard")
-    from omp_bench.run.worker import TensorBoardEvents
-
-    events = TensorBoardEvents(tmp_path)
-    events("epoch", epoch=1, loss=0.5)
-    events("eval", epoch=1, success=0.25)
-    events.close()
-    assert list((tmp_path / "tensorboard").glob("events.out.tfevents.*"))
-
-
 def test_tensorboard_without_the_package_is_a_clear_error(tmp_path):
     """The CLI in an interpreter where tensorboard cannot be imported (None in sys.modules is Python's own "not
     importable": find_spec says None, import raises), so the test runs where the dev extras installed it."""
@@ -355,12 +344,26 @@ def test_failed_runs_are_recorded_and_do_not_stop_the_sweep(cli, tmp_path, smoke
     results = tmp_path / "runs"
     res = cli("run", "--tasks", "metaworld-drawer-close", "--methods", "mp1", "--seeds", "0,1", "--profile", "smoke",
               "--set", "train.lr=1e6", "--set", "train.epochs=1", "--set", "eval.episodes=1", "--workers", "1",
-              "--results", str(results), "--experiment", "broken", timeout=300)
+              "--results", str(results), "--experiment", "broken", "--logger", "tensorboard", timeout=300)
     assert res.returncode == 1, res.stdout + res.stderr
     st = statuses(results / "broken")
     assert len(st) == 2 and all(s["state"] == "failed" and "NonFiniteStep" in s["error"] for s in st.values()), st
     assert "Traceback" in (results / "broken/mp1/metaworld-drawer-close/seed1/error.log").read_text()
     assert "0 done, 2 failed" in " ".join(res.stdout.split())
+    # --logger reached each worker: its TensorBoard file holds the evaluation at epoch 0, before the failing step
+    for run_dir in (results / "broken/mp1/metaworld-drawer-close").iterdir():
+        assert store.read_json_or_empty(rundir.logger_state_file(run_dir, "tensorboard")) == {"step": -1, "epoch": 0}
+        assert list(rundir.tensorboard_dir(run_dir).glob("events.out.tfevents.*"))
+
+
+def test_the_worker_reads_back_the_loggers_its_command_names(tmp_path):
+    from omp_bench.run import worker
+
+    argv = executors.worker_command(tmp_path, ("tensorboard", "wandb"))
+    assert argv[1:3] == ["-m", "omp_bench.run.worker"]
+    assert worker.parse_args(argv[3:]) == (str(tmp_path), ("tensorboard", "wandb"))
+    assert worker.parse_args([str(tmp_path), "--tensorboard"]) == (str(tmp_path), ("tensorboard",))  # as before
+    assert worker.parse_args([str(tmp_path)]) == (str(tmp_path), ())
 
 
 @pytest.mark.slow
