@@ -20,6 +20,7 @@ def _env_with_plugin_path() -> dict:
     return {**os.environ, "PYTHONPATH": os.pathsep.join([str(HERE), os.environ.get("PYTHONPATH", "")])}
 
 
+@pytest.mark.slow
 def test_plugin_task_trains_evaluates_reevaluates_and_tables(cli, tmp_path, plugin_on_path):
     from omp_bench.core.config import resolve
     from omp_bench.data.demos import DemoSettings, ensure
