@@ -1031,9 +1031,10 @@ def _print_budget(costs, mem_gb: int | None, mem_default: bool) -> None:
     if not costs.runs:
         return
     console.print(
-        f"disk per run (the largest, {big.parameters / 1e6:.1f} M parameters): at the end {size(big.final_bytes)} "
-        f"({size(big.final_worst_bytes)} when its last evaluation is not among its top {big.kept_policies}), "
-        f"up to {size(big.running_bytes)} while it runs (latest.pt {size(big.latest_bytes)}, rewritten through a "
+        f"disk per run (the largest, {big.parameters / 1e6:.1f} M parameters): at the end {size(big.final_bytes)}"
+        + (f" ({size(big.final_worst_bytes)} when its last evaluation is not among its top {big.kept_policies})"
+           if big.final_worst_bytes != big.final_bytes else "")  # a run without evaluation keeps its last
+        + f", up to {size(big.running_bytes)} while it runs (latest.pt {size(big.latest_bytes)}, rewritten through a "
         f"copy)", highlight=False)
     console.print(
         f"disk for the sweep: {size(costs.final_bytes)} at the end ({size(costs.final_worst_bytes)} at most) for "
