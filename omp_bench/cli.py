@@ -155,13 +155,14 @@ def demos(task: Optional[str] = typer.Option(None, help="One task, e.g. metaworl
           suite: Optional[str] = typer.Option(None, help="Every task of a suite, e.g. paper."),
           profile: str = typer.Option("paper", help="Profile whose demo settings are used (as `train` would)."),
           episodes: Optional[int] = typer.Option(None, help="Accepted episodes per task (default: the profile's)."),
-          workers: int = typer.Option(2, min=1, help="Tasks generated in parallel processes."),
+          workers: Optional[int] = typer.Option(None, min=1, help="Parallel processes rolling out episodes (of one "
+                                                "task or several); default: this machine's cores."),
           set_: Optional[List[str]] = typer.Option(None, "--set", help="Override a setting: section.key=value."),
           out: Optional[Path] = typer.Option(None, help="With --task: write here instead of the cache.")):
     """Generate (or find cached) expert demonstrations in the reference zarr layout."""
     import time
 
-    from omp_bench.core import config
+    from omp_bench.core import config, cores
     from omp_bench.sweep import suites
     from omp_bench.data import demos as demos_mod
 
@@ -178,11 +179,11 @@ def demos(task: Optional[str] = typer.Option(None, help="One task, e.g. metaworl
     settings = [demos_mod.DemoSettings.from_run(config.resolve("omp-dde", t, 0, profile, overrides)) for t in names]
     t0 = time.time()
     if out is not None:
-        info = demos_mod.generate(settings[0], out)
+        info = demos_mod.generate(settings[0], out, workers=workers or cores.given())
         console.print(f"dataset: [bold]{out}[/] (seeds {info['episode_seeds']})")
         return
     paths = demos_mod.ensure_many(settings, workers=workers)
-    table = Table(title=f"expert demonstrations ({time.time() - t0:.0f} s, {workers} workers)")
+    table = Table(title=f"expert demonstrations ({time.time() - t0:.0f} s, {workers or cores.given()} workers)")
     table.add_column("task")
     table.add_column("dataset")
     for s_, p in zip(settings, paths):
@@ -355,18 +356,35 @@ def profile_train_step(method: str = typer.Option("omp-dde", help="Method."),
     chosen = [p.strip() for p in profiles.split(",") if p.strip()]
     for prof in chosen:
         load_profile(prof)
-    from omp_bench.bench import profiling  # torch: after the checks
+    from omp_bench.bench import profiling, step_rate  # torch: after the checks
 
+    import torch
+
+    torch.set_num_threads(profiling.header("cpu")["threads"])  # the steps' thread count (OMP_BENCH_THREADS)
+    with console.status(f"{step_rate.MATMUL_SIZE} x {step_rate.MATMUL_SIZE} matmul ..."):
+        peak = step_rate.matmul_gflops()
     rows = []
     for prof in chosen:
         for impl in ("torch", "unfold"):
             with console.status(f"{prof} {impl} ..."):
                 rows.append(asdict(profiling.measure_train_step(method, "metaworld-reach", prof, impl, batch,
-                                                                points, steps)))
+                                                                points, steps, peak_gflops=peak)))
+    for row in rows:
+        row["of_peak"] = row["gflops_per_s"] / peak
     head = profiling.header("cpu", batch=batch)
-    head.update(method=method, points=points)
+    head.update(method=method, points=points, matmul=f"{peak:.1f} GFLOP/s ({step_rate.MATMUL_SIZE}^2 fp32, "
+                                                     f"{torch.get_num_threads()} thread(s))")
     md = profiling.markdown(head, rows, [("network", "network"), ("conv_impl", "conv"), ("params_m", "params (M)"),
-                                         ("step_seconds", "step (s)"), ("encoder_share", "encoder share")])
+                                         ("step_seconds", "step (s)"), ("encoder_share", "encoder share"),
+                                         ("gflop", "GFLOP / step"), ("gflops_per_s", "GFLOP/s"),
+                                         ("of_peak", "of matmul rate")])
+    for row in rows:
+        if row["top_ops"]:
+            md += (f"\nWhere the time of a {row['network']} {row['conv_impl']} step goes ({row['of_peak']:.0%} of the "
+                   f"matmul rate; torch.profiler, self CPU time of one step):\n\n")
+            md += profiling.markdown({"step (s)": f"{row['step_seconds']:.3f}"}, row["top_ops"],
+                                     [("op", "op"), ("calls", "calls"), ("self_ms", "self ms"), ("share", "share"),
+                                      ("gflops_per_s", "op GFLOP/s")])
     atomic_write_text(out, md)
     print(md)
 
@@ -485,6 +503,18 @@ def bench_dde_precision(down_dims: str = typer.Option("512,1024,2048", help="UNe
     print(md)
 
 
+def _check_rollout_bench(method: str, task: str, profile: str, out: Path) -> None:
+    """The arguments of a benchmark that rolls out a policy, checked before torch and the simulators load."""
+    from omp_bench.core.config import load_profile
+    from omp_bench.envs import tasks
+    from omp_bench.methods import registry as methods_registry
+
+    methods_registry.get(method)
+    tasks.get(task)
+    load_profile(profile)
+    preflight.file_path(out, "--out")
+
+
 @bench_app.command("eval-workers")
 def bench_eval_workers(method: str = typer.Option("omp-dde", help="Method whose (untrained) policy acts."),
                        task: str = typer.Option("metaworld-reach", help="Task whose episodes are rolled out."),
@@ -496,15 +526,9 @@ def bench_eval_workers(method: str = typer.Option("omp-dde", help="Method whose 
                        out: Path = typer.Option(Path("results/bench/eval_workers.md"), help="Markdown output.")):
     """One evaluation on N parallel environments (gymnasium AsyncVectorEnv) against one, interleaved, with the
     paired wall-time ratio and whether the per-episode results agree."""
-    from omp_bench.core.config import load_profile
     from omp_bench.core.store import atomic_write_text
-    from omp_bench.envs import tasks
-    from omp_bench.methods import registry as methods_registry
 
-    methods_registry.get(method)
-    tasks.get(task)
-    load_profile(profile)
-    preflight.file_path(out, "--out")
+    _check_rollout_bench(method, task, profile, out)
     from dataclasses import asdict
 
     from omp_bench.bench import eval_workers, interleaved, profiling  # torch and the simulators: after the checks
@@ -516,6 +540,69 @@ def bench_eval_workers(method: str = typer.Option("omp-dde", help="Method whose 
     head.update(method=method, task=task, profile=profile, episodes=episodes, episode_length=length, rounds=rounds,
                 load=f"{load_before} before, {interleaved.load_average()} after",
                 same_per_episode_results="yes" if same else "NO")
+    md = profiling.markdown(head, [asdict(r) for r in rows], interleaved.COLUMNS)
+    atomic_write_text(out, md)
+    print(md)
+
+
+@bench_app.command("eval-step")
+def bench_eval_step(method: str = typer.Option("omp-dde", help="Method whose (untrained) policy acts."),
+                    task: str = typer.Option("metaworld-reach", help="Task whose episodes are rolled out."),
+                    profile: str = typer.Option("quick", help="Profile whose network and env settings are used."),
+                    episodes: int = typer.Option(2, min=1, help="Seeded episodes timed (after one untimed)."),
+                    length: Optional[int] = typer.Option(None, min=1, help="Steps per episode (default: the "
+                                                                           "profile's)."),
+                    fps_rounds: int = typer.Option(5, min=1, help="Interleaved rounds of the FPS comparison."),
+                    out: Path = typer.Option(Path("results/bench/eval_step.md"), help="Markdown output.")):
+    """Where an evaluation decision's time goes (physics, render, read-back, crop, FPS, policy), beside the bare
+    physics step, and fpsample's exact FPS variants against today's on the clouds the rollout sampled."""
+    from omp_bench.core.store import atomic_write_text
+
+    _check_rollout_bench(method, task, profile, out)
+    from omp_bench.bench import eval_step, interleaved, profiling  # torch and the simulators: after the checks
+
+    load_before = interleaved.load_average()
+    with console.status(f"{episodes} episodes of {task} ..."):
+        stages, totals, clouds = eval_step.measure_eval_step(method, task, profile, episodes, length)
+    with console.status(f"{fps_rounds} rounds of FPS variants ..."):
+        fps_rows, same, compared = eval_step.compare_fps(clouds, fps_rounds)
+    md = eval_step.markdown(stages, totals, fps_rows, same, compared, {
+        **profiling.header("cpu", batch=1), "method": method, "task": task, "profile": profile,
+        "episodes": episodes, "load": f"{load_before} before, {interleaved.load_average()} after"})
+    atomic_write_text(out, md)
+    print(md)
+
+
+@bench_app.command("demos")
+def bench_demos(task: str = typer.Option("metaworld-drawer-close", help="Task whose dataset is built."),
+                profile: str = typer.Option("quick", help="Profile whose demo settings are used."),
+                episodes: Optional[int] = typer.Option(None, min=1, help="Accepted episodes (default: the "
+                                                                         "profile's)."),
+                workers: int = typer.Option(2, min=2, help="Processes to compare with the serial build."),
+                rounds: int = typer.Option(3, min=1, help="Interleaved rounds (one build of each)."),
+                out: Path = typer.Option(Path("results/bench/demos.md"), help="Markdown output.")):
+    """One task's expert dataset built on N processes against serially, interleaved, with the paired ratios
+    (wall, and CPU time including the workers') and whether every build has the same content hash."""
+    from dataclasses import asdict
+
+    from omp_bench.core import config
+    from omp_bench.core.store import atomic_write_text
+    from omp_bench.data import demos as demos_mod
+
+    overrides = {"data": {"demos": episodes}} if episodes else {}
+    settings = demos_mod.DemoSettings.from_run(config.resolve("omp-dde", task, 0, profile, overrides))
+    preflight.file_path(out, "--out")
+    from omp_bench.bench import demo_build, interleaved, profiling
+
+    load_before = interleaved.load_average()
+    with console.status(f"{rounds} interleaved rounds of {settings.episodes} episodes, serial and {workers} "
+                        f"processes ..."):
+        rows, hashes = demo_build.compare_demo_build(settings, workers, rounds)
+    head = profiling.header("cpu")
+    head.update(task=task, profile=profile, episodes=settings.episodes, points=settings.points, rounds=rounds,
+                load=f"{load_before} before, {interleaved.load_average()} after",
+                same_dataset_hash="yes" if len(hashes) == 1 else f"NO ({len(hashes)} different)",
+                content_hash=sorted(hashes)[0][:16])
     md = profiling.markdown(head, [asdict(r) for r in rows], interleaved.COLUMNS)
     atomic_write_text(out, md)
     print(md)

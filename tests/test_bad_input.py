@@ -124,6 +124,10 @@ CASES = [
     (["bench", "dde-precision", "--down-dims", "30"], "--down-dims '30': positive multiples of 8"),
     (["bench", "dde-precision", "--epsilons", "0.1"], "--epsilons '0.1': numbers in (0, 0.05]"),
     (["bench", "train-step", "--method", "nope"], "unknown method 'nope'"),
+    (["bench", "eval-step", "--task", "metaworld-nope"], "unknown task 'metaworld-nope'"),
+    (["bench", "eval-step", "--out", "adir"], "--out adir is a folder"),
+    (["bench", "demos", "--task", "metaworld-nope"], "unknown task 'metaworld-nope'"),
+    (["bench", "demos", "--profile", "nope"], "unknown profile 'nope'"),
     (["bench", "derivatives", "--rounds", "0"], "--rounds must be >= 1, got 0"),
     (["bench", "syncs", "--device", "cpu"], "--device 'cpu': allowed: meta (a stand-in for CUDA), cuda, cuda:N"),
     (["bench", "syncs", "--device", "cuda:99"], "'cuda:99'"),  # no machine has it: CUDA missing, or too few

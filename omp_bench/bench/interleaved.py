@@ -49,10 +49,12 @@ def median_interval(values, confidence: float = 0.95) -> tuple[float, float, flo
 
 def time_interleaved(calls: dict[str, Callable[[], None]], rounds: int, warmup: int = 1,
                      before: Callable[[str, int], None] | None = None,
-                     sync: Callable[[], None] = lambda: None) -> dict[str, dict[str, np.ndarray]]:
+                     sync: Callable[[], None] = lambda: None,
+                     cpu_clock: Callable[[], float] = time.process_time) -> dict[str, dict[str, np.ndarray]]:
     """{clock: {configuration: seconds per call}} for clocks wall and cpu, `rounds` interleaved rounds after
     `warmup` untimed ones. `before(name, round)` runs untimed before each call (e.g. to seed the RNG so every
-    configuration sees the same draws in a round); `sync` brackets each timed call (CUDA synchronisation)."""
+    configuration sees the same draws in a round); `sync` brackets each timed call (CUDA synchronisation);
+    `cpu_clock` is this process's CPU time unless a call's work runs in child processes (with_children)."""
     names = list(calls)
     out = {clock: {n: np.empty(rounds) for n in names} for clock in ("wall", "cpu")}
     for r in range(-warmup, rounds):
@@ -61,13 +63,20 @@ def time_interleaved(calls: dict[str, Callable[[], None]], rounds: int, warmup: 
             if before is not None:
                 before(name, r)
             sync()
-            t0, c0 = time.perf_counter(), time.process_time()
+            t0, c0 = time.perf_counter(), cpu_clock()
             calls[name]()
             sync()
             if r >= 0:
                 out["wall"][name][r] = time.perf_counter() - t0
-                out["cpu"][name][r] = time.process_time() - c0
+                out["cpu"][name][r] = cpu_clock() - c0
     return out
+
+
+def with_children() -> float:
+    """CPU seconds of this process and of its children that have ended (os.times): the CPU clock of a call whose
+    work runs in worker processes it starts and joins."""
+    t = os.times()
+    return t.user + t.system + t.children_user + t.children_system
 
 
 def summarise(times: dict[str, dict[str, np.ndarray]], reference: str | None = None,

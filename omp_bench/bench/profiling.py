@@ -269,21 +269,33 @@ class StepTimeResult:
     batch: int
     step_seconds: float  # median over timed steps
     encoder_share: float  # fraction of a step's forward + backward spent in the point-cloud encoder
+    gflop: float = 0.0  # one step's FLOPs, forward and backward (bench/step_rate.py)
+    gflops_per_s: float = 0.0
+    top_ops: list | None = None  # where the step's time goes (step_rate.top_ops), for a step far from the peak
 
 
 def measure_train_step(method: str, task: str, profile: str, conv_impl: str, batch: int, points: int,
-                       steps: int = 3, device: str = "cpu") -> StepTimeResult:
+                       steps: int = 3, device: str = "cpu", peak_gflops: float | None = None) -> StepTimeResult:
+    """The step's time, its encoder's share and FLOP rate; below half of `peak_gflops` (the CPU's matmul rate),
+    also the ops its time goes to."""
+    from omp_bench.bench import step_rate
+
     torch.set_num_threads(int(os.environ.get("OMP_BENCH_THREADS", "1")))
     cfg = resolve(method, task, 0, profile, {"network": {"conv_impl": conv_impl}})
     policy = build(cfg, device)
     b = synthetic_batch(cfg, batch, points, device)
-    times = time_calls(training_step(cfg, policy, b), device, steps, warmup=1)
+    step = training_step(cfg, policy, b)
+    times = time_calls(step, device, steps, warmup=1)
 
     def encoder_fwd_bwd():  # a timing probe of the encoder's share, not a training step: nothing is updated
         policy.encode(b["obs"]).sum().backward()
 
     enc = time_calls(encoder_fwd_bwd, device, steps, warmup=1)
     med = float(np.median(times))
-    return StepTimeResult(f"{profile} {tuple(cfg.network.down_dims)}", conv_impl,
-                          sum(p.numel() for p in policy.parameters()) / 1e6, batch, med,
-                          float(np.median(enc)) / med)
+    flops, by_op = step_rate.count_flops(step)
+    result = StepTimeResult(f"{profile} {tuple(cfg.network.down_dims)}", conv_impl,
+                            sum(p.numel() for p in policy.parameters()) / 1e6, batch, med,
+                            float(np.median(enc)) / med, flops / 1e9, flops / med / 1e9)
+    if peak_gflops is not None and result.gflops_per_s < step_rate.FAR_FROM_PEAK * peak_gflops:
+        result.top_ops = step_rate.top_ops(step, by_op)
+    return result

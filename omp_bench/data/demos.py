@@ -95,34 +95,95 @@ def collect_episode(env, seed: int, min_success: int, expert=None) -> dict[str, 
     return {k: np.stack(v) for k, v in rows.items() if v}
 
 
-def generate(settings: DemoSettings, out: Path, progress=None) -> dict:
-    """Roll out the expert until `settings.episodes` episodes pass the filter, then write the dataset at `out`."""
-    from omp_bench.core.config import EnvConfig
+class Recorder:
+    """The recording environment and the expert that roll out the episodes of these settings."""
 
-    spec = tasks.get(settings.task)
-    min_success = settings.min_success_steps or FAMILY_MIN_SUCCESS[spec.family]
-    env_cfg = EnvConfig(episode_length=settings.episode_length, image_size=settings.image_size,
-                        action_repeat=settings.action_repeat, pc_frame=settings.pc_frame)
-    env = tasks.make_env(settings.task, env_cfg, n_points=settings.points, record=True, color=True)
-    expert = None if settings.expert is None else load_expert(settings.expert, env.action_dim)
-    episodes, seeds, rejected = [], [], []
-    seed = settings.seed
+    def __init__(self, settings: DemoSettings):
+        from omp_bench.core.config import EnvConfig
+
+        env_cfg = EnvConfig(episode_length=settings.episode_length, image_size=settings.image_size,
+                            action_repeat=settings.action_repeat, pc_frame=settings.pc_frame)
+        self.min_success = settings.min_success_steps or FAMILY_MIN_SUCCESS[tasks.get(settings.task).family]
+        self.env = tasks.make_env(settings.task, env_cfg, n_points=settings.points, record=True, color=True)
+        try:
+            self.expert = None if settings.expert is None else load_expert(settings.expert, self.env.action_dim)
+        except BaseException:
+            self.env.close()
+            raise
+
+    def episode(self, seed: int) -> dict[str, np.ndarray] | None:
+        return collect_episode(self.env, seed, self.min_success, self.expert)
+
+    def close(self) -> None:
+        self.env.close()
+
+
+class Acceptance:
+    """Which seeds make a dataset: seeds settings.seed, +1, ... are judged in seed order and the first
+    `settings.episodes` that pass the success filter are kept. Episodes may arrive in any order (parallel
+    workers); judging waits for the next seed's, so the dataset does not depend on the order of completion."""
+
+    def __init__(self, settings: DemoSettings):
+        self.settings = settings
+        self.wanted = settings.episodes
+        self.next_to_issue = self.next_to_judge = settings.seed
+        self.arrived: dict[int, dict | None] = {}
+        self.episodes: list[dict[str, np.ndarray]] = []
+        self.seeds: list[int] = []
+        self.rejected: list[int] = []
+
+    @property
+    def done(self) -> bool:
+        return len(self.seeds) >= self.wanted  # seeds, not episodes: a stored dataset's episodes are dropped
+
+    def wants_more(self) -> bool:
+        """Whether another seed is worth rolling out now: the accepted ones plus every issued seed not yet judged
+        (counted as if it will pass) fall short of the episodes wanted."""
+        return not self.done and len(self.seeds) + (self.next_to_issue - self.next_to_judge) < self.wanted
+
+    def issue(self) -> int:
+        self.next_to_issue += 1
+        return self.next_to_issue - 1
+
+    def add(self, seed: int, episode: dict[str, np.ndarray] | None) -> int:
+        """An episode (None: it failed the filter) rolled out from `seed`; judges every seed now in order.
+        Returns how many episodes that accepted."""
+        before = len(self.seeds)
+        self.arrived[seed] = episode
+        while self.next_to_judge in self.arrived and not self.done:
+            if len(self.rejected) > MAX_ATTEMPTS_FACTOR * self.wanted:
+                raise UserError(f"{self.settings.task}: the expert passed the success filter in only "
+                                f"{len(self.episodes)} of {len(self.episodes) + len(self.rejected)} episodes; "
+                                f"wanted {self.wanted}")
+            seed = self.next_to_judge
+            ep = self.arrived.pop(seed)
+            (self.episodes.append(ep), self.seeds.append(seed)) if ep is not None else self.rejected.append(seed)
+            self.next_to_judge += 1
+        if self.done:
+            self.arrived.clear()  # later seeds rolled out speculatively are not needed
+        return len(self.seeds) - before
+
+
+def roll_out_serially(accept: Acceptance, on_episode=None) -> None:
+    """Every episode of one dataset in this process, in one environment. on_episode(accept, n): n more accepted."""
+    recorder = Recorder(accept.settings)
     try:
-        while len(episodes) < settings.episodes:
-            if len(rejected) > MAX_ATTEMPTS_FACTOR * settings.episodes:
-                raise UserError(f"{settings.task}: the expert passed the success filter in only {len(episodes)} of "
-                                f"{len(episodes) + len(rejected)} episodes; wanted {settings.episodes}")
-            ep = collect_episode(env, seed, min_success, expert)
-            (episodes.append(ep), seeds.append(seed)) if ep is not None else rejected.append(seed)
-            seed += 1
-            if progress:
-                progress(len(episodes), settings.episodes)
+        while not accept.done:
+            seed = accept.issue()
+            accepted = accept.add(seed, recorder.episode(seed))
+            if accepted and on_episode:
+                on_episode(accept, accepted)
     finally:
-        env.close()
+        recorder.close()
+
+
+def write(accept: Acceptance, out: Path) -> dict:
+    """The accepted episodes as a dataset at `out`, with the seeds that made it in its attributes."""
+    episodes = accept.episodes
     arrays = {k: np.concatenate([e[k] for e in episodes]) for k in episodes[0]}
     ends = np.cumsum([len(e["action"]) for e in episodes]).astype(np.int64)
     write_dataset(out, arrays, ends)
-    info = {"settings": settings.__dict__, "episode_seeds": seeds, "rejected_seeds": rejected,
+    info = {"settings": accept.settings.__dict__, "episode_seeds": accept.seeds, "rejected_seeds": accept.rejected,
             "generated_by_pid": os.getpid()}
     import zarr
 
@@ -131,32 +192,36 @@ def generate(settings: DemoSettings, out: Path, progress=None) -> dict:
     return info
 
 
+def generate(settings: DemoSettings, out: Path, progress=None, workers: int = 1) -> dict:
+    """Roll out the expert until `settings.episodes` episodes pass the filter, then write the dataset at `out`.
+    workers > 1: the episodes in that many processes (data/demo_pool.py); the dataset is the same."""
+    accept = Acceptance(settings)
+    on_episode = _progress_callback(progress)
+    if workers > 1:
+        from omp_bench.data import demo_pool
+
+        demo_pool.roll_out([accept], workers, on_episode=on_episode)
+    else:
+        roll_out_serially(accept, on_episode)
+    return write(accept, out)
+
+
+def _progress_callback(progress):
+    """progress(accepted, wanted) as an on_episode(accept, n) callback."""
+    return progress and (lambda accept, _: progress(len(accept.seeds), accept.wanted))
+
+
 # Set in cluster jobs (Slurm, Ray): their sweep made every dataset before submitting, so a job only reads one.
 # Hundreds of jobs racing to generate the same demos behind a file lock on a shared filesystem, where locks
 # are unreliable, is what this avoids.
 READ_ONLY_ENV = "OMP_BENCH_DEMOS_READ_ONLY"
 
 
-def ensure(settings: DemoSettings, progress=None) -> Path:
-    """The cached dataset for these settings, generated once. Concurrent callers wait on a lock; the dataset is
-    written into a temporary folder and renamed into place, so a reader never sees a half-written one."""
-    final = settings.path()
-    if final.exists():
-        return final
-    if os.environ.get(READ_ONLY_ENV) == "1":
-        raise UserError(f"demo dataset {final} is missing; a cluster job only reads the demos its sweep made "
-                        f"before submitting (rerun the sweep command: it makes them first)")
-    with file_lock(final.with_suffix(".lock")):
-        if final.exists():
-            return final
-        tmp = final.with_name(f".{final.name}.tmp-{os.getpid()}")
-        shutil.rmtree(tmp, ignore_errors=True)
-        try:
-            generate(settings, tmp, progress)
-            replace_dir(tmp, final)
-        finally:
-            shutil.rmtree(tmp, ignore_errors=True)
-    return final
+def ensure(settings: DemoSettings, progress=None, workers: int | None = None) -> Path:
+    """The cached dataset for these settings, generated once, its episodes on `workers` processes (default: the
+    cores this process was given, core/cores.py). Concurrent callers wait on a lock; the dataset is written into a
+    temporary folder and renamed into place, so a reader never sees a half-written one."""
+    return _make([settings], workers, _progress_callback(progress))[0]
 
 
 def dataset_for_run(cfg, progress=None) -> Path:
@@ -168,31 +233,59 @@ def dataset_for_run(cfg, progress=None) -> Path:
     return ensure(DemoSettings.from_run(cfg), progress)
 
 
-def _ensure_in_worker(settings: DemoSettings) -> str:
-    import torch
+def _check_writable(final: Path) -> None:
+    if os.environ.get(READ_ONLY_ENV) == "1":
+        raise UserError(f"demo dataset {final} is missing; a cluster job only reads the demos its sweep made "
+                        f"before submitting (rerun the sweep command: it makes them first)")
 
-    torch.set_num_threads(1)  # one core per worker: oversubscribed threads were measured 10x slower
-    return str(ensure(settings))
+
+def _store(accept: Acceptance) -> None:
+    """Write one finished dataset into the cache: a temporary folder renamed into place. Its episodes are then
+    dropped (a sweep's datasets do not all fit in memory at once)."""
+    final = accept.settings.path()
+    tmp = final.with_name(f".{final.name}.tmp-{os.getpid()}")
+    shutil.rmtree(tmp, ignore_errors=True)
+    try:
+        write(accept, tmp)
+        replace_dir(tmp, final)
+    finally:
+        shutil.rmtree(tmp, ignore_errors=True)
+    accept.episodes.clear()
 
 
-def ensure_many(settings: list[DemoSettings], workers: int = 2, show_progress: bool = True) -> list[Path]:
-    """Datasets for several tasks, generated in parallel processes (cached ones are returned at once)."""
-    import multiprocessing
-    from concurrent.futures import ProcessPoolExecutor, as_completed
+def _make(settings: list[DemoSettings], workers: int | None, on_episode=None) -> list[Path]:
+    """The cached datasets for `settings`, the missing ones generated: every episode of every missing dataset on
+    one pool of `workers` processes (1: here, serially). Each missing dataset's lock is held meanwhile (taken in
+    path order, so two callers asking for overlapping sets cannot deadlock)."""
+    from contextlib import ExitStack
 
+    from omp_bench.core import cores
+
+    todo = list({s.path(): s for s in settings if not s.path().exists()}.values())
+    for s in todo:
+        _check_writable(s.path())
+    with ExitStack() as locks:
+        for s in sorted(todo, key=lambda s: str(s.path())):
+            locks.enter_context(file_lock(s.path().with_suffix(".lock")))
+        accepts = [Acceptance(s) for s in todo if not s.path().exists()]  # made by another caller meanwhile
+        workers = workers or cores.given()
+        if accepts and workers > 1:
+            from omp_bench.data import demo_pool
+
+            demo_pool.roll_out(accepts, workers, on_done=_store, on_episode=on_episode)
+        for accept in accepts if workers <= 1 else ():
+            roll_out_serially(accept, on_episode)
+            _store(accept)
+    return [s.path() for s in settings]
+
+
+def ensure_many(settings: list[DemoSettings], workers: int | None = None, show_progress: bool = True) -> list[Path]:
+    """Datasets for several tasks (cached ones are returned at once), the missing ones' episodes on `workers`
+    parallel processes (default: the cores this process was given)."""
     from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
 
-    todo = [s for s in settings if not s.path().exists()]
-    if todo:
-        with Progress(TextColumn("expert demos"), BarColumn(), MofNCompleteColumn(), TextColumn("{task.fields[last]}"),
-                      TimeElapsedColumn(), disable=not show_progress) as progress:
-            bar = progress.add_task("demos", total=len(todo), last="")
-            # spawn, not fork: a forked child of a process that already holds torch/OpenMP threads or an EGL
-            # context can deadlock (seen with the test runner after rendering tests)
-            ctx = multiprocessing.get_context("spawn")
-            with ProcessPoolExecutor(max_workers=max(1, workers), mp_context=ctx) as pool:
-                futures = {pool.submit(_ensure_in_worker, s): s for s in todo}
-                for fut in as_completed(futures):
-                    fut.result()  # re-raises a worker's UserError in this process
-                    progress.update(bar, advance=1, last=futures[fut].task)
-    return [s.path() for s in settings]
+    missing = [s for s in settings if not s.path().exists()]
+    with Progress(TextColumn("expert demos"), BarColumn(), MofNCompleteColumn(), TextColumn("{task.fields[last]}"),
+                  TimeElapsedColumn(), disable=not (show_progress and missing)) as progress:
+        bar = progress.add_task("episodes", total=sum(s.episodes for s in missing), last="")
+        return _make(settings, workers, lambda accept, n: progress.update(bar, advance=n, last=accept.settings.task))

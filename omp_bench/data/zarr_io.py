@@ -156,3 +156,18 @@ def check_layout(path: Path | None, arrays: dict[str, np.ndarray], ends: np.ndar
                 rows_bad = np.flatnonzero(~finite)
                 shown = ", ".join(map(str, rows_bad[:5])) + (" ..." if len(rows_bad) > 5 else "")
                 raise bad(f"data/{key} has NaN or inf in {len(rows_bad)} of {n} rows (first: {shown})")
+
+
+def content_hash(path: Path) -> str:
+    """SHA-256 of a dataset's arrays (every array of data/ and meta/: name, dtype, shape and values), not of its
+    files: two builds of the same data hash alike whatever their chunks' compressed bytes or attributes."""
+    import hashlib
+
+    root = zarr.open_group(str(path), mode="r")
+    digest = hashlib.sha256()
+    for group in ("data", "meta"):
+        for name, array in sorted(root[group].arrays()):
+            values = np.ascontiguousarray(array[...])
+            digest.update(f"{group}/{name} {values.dtype.str} {values.shape}\n".encode())
+            digest.update(values.tobytes())
+    return digest.hexdigest()

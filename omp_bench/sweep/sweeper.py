@@ -342,8 +342,6 @@ class Prepared:
 def prepare_datasets(runs: list[PlannedRun], console=None) -> list[Path]:
     """Every dataset the runs need, made (in parallel, here) or checked once before a cluster sweep submits: its
     jobs then only read them, instead of racing to generate the same demos behind a shared-filesystem lock."""
-    import os
-
     from omp_bench.data import demos
     from omp_bench.data.zarr_io import read_dataset
 
@@ -356,8 +354,7 @@ def prepare_datasets(runs: list[PlannedRun], console=None) -> list[Path]:
     if console is not None:
         console.print(f"datasets: {len(settings) + len(given)} needed, {len(missing)} to make before submitting",
                       highlight=False)
-    return demos.ensure_many(settings, workers=min(len(missing) or 1, os.cpu_count() or 1),
-                             show_progress=console is not None and console.is_terminal)
+    return demos.ensure_many(settings, show_progress=console is not None and console.is_terminal)
 
 
 def prepare(runs: list[PlannedRun], spec: SweepSpec) -> Prepared:

@@ -50,7 +50,9 @@ def test_profilers_time_and_measure_the_training_step(monkeypatch, tmp_path):
     clipped.write_text("extends: smoke\ntrain: {grad_clip: 0.5}\n")
     profiling.measure_train_step("mp1", "metaworld-reach", str(clipped), "unfold", batch=2, points=32, steps=1)
     mem = profiling.measure_step_memory("omp-dde", "metaworld-reach", 4, 32, 2, str(clipped), "cpu")
-    assert calls == [(True, True, 0.5)] * 4  # a warm-up and a timed step each, with the profile's clip
+    # with the profile's clip: the train-step profiler's warm-up, timed and FLOP-counted steps, the memory
+    # profiler's warm-up and measured one
+    assert calls == [(True, True, 0.5)] * 5
     assert mem.saved_for_backward_mb > 0
     # held between steps: weights, gradients, AdamW's two moments and one EMA copy (the normalisers' few numbers)
     copy_mb = mem.params_m * 1e6 * 4 / 2**20

@@ -30,16 +30,24 @@ def test_two_processes_asking_for_one_dataset_produce_one_valid_dataset(tmp_path
     assert leftovers == []
 
 
-def test_ensure_many_generates_each_task_once_in_parallel(tmp_path, monkeypatch):
-    monkeypatch.setenv("OMP_BENCH_CACHE", str(tmp_path))
-    from omp_bench.data.demos import DemoSettings, ensure_many
+def test_ensure_many_on_two_workers_makes_the_serial_build_of_each_task(tmp_path, monkeypatch):
+    """Episodes of two tasks on one pool of two processes: each dataset has the serial build's content hash and
+    seeds, and a second call finds them cached."""
+    monkeypatch.setenv("OMP_BENCH_CACHE", str(tmp_path / "cache"))
+    from omp_bench.data.demos import DemoSettings, ensure_many, generate
+    from omp_bench.data.zarr_io import content_hash
 
-    settings = [DemoSettings(task=t, episodes=1, points=64, episode_length=100)
-                for t in ("metaworld-drawer-close", "metaworld-button-press")]
+    settings = [DemoSettings(task="metaworld-drawer-close", episodes=2, points=64, episode_length=100, image_size=64),
+                DemoSettings(task="metaworld-button-press", episodes=1, points=64, episode_length=100, image_size=64)]
+    serial = [generate(s, tmp_path / f"serial-{s.task}.zarr", workers=1) for s in settings]
     paths = ensure_many(settings, workers=2, show_progress=False)
-    assert [p.exists() for p in paths] == [True, True] and paths[0] != paths[1]
-    pids = {zarr.open_group(str(p), mode="r").attrs["omp_bench"]["generated_by_pid"] for p in paths}
-    assert os.getpid() not in pids  # generated in worker processes
+    assert [content_hash(p) for p in paths] == [content_hash(tmp_path / f"serial-{s.task}.zarr") for s in settings]
+    infos = [zarr.open_group(str(p), mode="r").attrs["omp_bench"] for p in paths]
+    assert [(i["episode_seeds"], i["rejected_seeds"]) for i in infos] == \
+        [(i["episode_seeds"], i["rejected_seeds"]) for i in serial]
+    assert [len(i["episode_seeds"]) for i in infos] == [2, 1]
     mtimes = [p.stat().st_mtime for p in paths]
     assert ensure_many(settings, workers=2, show_progress=False) == paths  # cached: nothing regenerated
     assert [p.stat().st_mtime for p in paths] == mtimes
+    leftovers = [p.name for p in (tmp_path / "cache" / "demos").iterdir() if ".tmp-" in p.name]
+    assert leftovers == []

@@ -1,0 +1,86 @@
+"""Expert episodes rolled out in parallel processes, one thread each, for one dataset or several (a sweep makes its
+datasets before its jobs): the episodes of every dataset share one pool, so two cores stay busy on one task too.
+
+Each episode is a function of its seed alone (the environments reset from the seed: envs/metaworld.py, adroit.py),
+and demos.Acceptance judges the seeds in order whatever order they finish in, so a dataset is the one the serial
+build makes (the same content hash: tests/data/test_demos.py). A worker keeps its last environment (demos.Recorder), so
+a worker rolling out one task's episodes builds it once.
+"""
+from __future__ import annotations
+
+import multiprocessing
+import os
+from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
+from contextlib import contextmanager
+from typing import Callable, Iterator
+
+from omp_bench.data import demos
+
+# One thread a worker (the processes already fill the cores): BLAS and OpenMP pools of one (the point-cloud
+# transforms' matmuls would otherwise start a thread per core in every worker), and Mesa's software renderer
+# drawing on the worker's own thread (LP_NUM_THREADS=0; by default llvmpipe starts a thread per core)
+ONE_THREAD = {**{name: "1" for name in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS")},
+              "LP_NUM_THREADS": "0"}
+
+_recorder: tuple[demos.DemoSettings, demos.Recorder] | None = None
+
+
+def _episode(settings: demos.DemoSettings, seed: int):
+    """In a worker: one expert episode of `settings` from `seed` (None if it fails the filter)."""
+    global _recorder
+    if _recorder is None or _recorder[0] != settings:
+        if _recorder is not None:
+            _recorder[1].close()
+        _recorder = (settings, demos.Recorder(settings))
+    return _recorder[1].episode(seed)
+
+
+@contextmanager
+def _one_thread_children() -> Iterator[None]:
+    """os.environ with ONE_THREAD while the pool spawns its workers (a spawned child reads it when it starts,
+    before numpy loads its BLAS); the parent's own settings come back afterwards."""
+    saved = {k: os.environ.get(k) for k in ONE_THREAD}
+    os.environ.update(ONE_THREAD)
+    try:
+        yield
+    finally:
+        for k, v in saved.items():
+            os.environ.pop(k, None) if v is None else os.environ.__setitem__(k, v)
+
+
+def roll_out(accepts: list[demos.Acceptance], workers: int,
+             on_done: Callable[[demos.Acceptance], None] | None = None,
+             on_episode: Callable[[demos.Acceptance, int], None] | None = None) -> None:
+    """Roll out episodes for every dataset in `accepts` on `workers` processes until each has its episodes.
+    The earlier datasets' seeds go first, so they finish (and `on_done` writes them) while later ones still run.
+    A dataset whose expert fails too often raises its UserError here; the datasets already done stay done."""
+    workers = max(1, min(workers, sum(a.wanted for a in accepts)))
+    # spawn, not fork: a forked child of a process that already holds torch/OpenMP threads or an EGL
+    # context can deadlock (seen with the test runner after rendering tests)
+    with _one_thread_children(), ProcessPoolExecutor(workers, mp_context=multiprocessing.get_context("spawn")) as pool:
+        in_flight: dict = {}
+
+        def fill() -> None:
+            while len(in_flight) < workers:
+                accept = next((a for a in accepts if a.wants_more()), None)
+                if accept is None:
+                    return
+                seed = accept.issue()
+                in_flight[pool.submit(_episode, accept.settings, seed)] = (accept, seed)
+
+        fill()
+        try:
+            while in_flight:
+                finished, _ = wait(in_flight, return_when=FIRST_COMPLETED)
+                for future in finished:
+                    accept, seed = in_flight.pop(future)
+                    was_done = accept.done
+                    accepted = accept.add(seed, future.result())  # a worker's exception is raised here
+                    if accepted and on_episode is not None:
+                        on_episode(accept, accepted)
+                    if accept.done and not was_done and on_done is not None:
+                        on_done(accept)
+                fill()
+        finally:
+            for future in in_flight:
+                future.cancel()

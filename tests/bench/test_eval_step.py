@@ -1,0 +1,63 @@
+"""`bench eval-step` (where an evaluation decision's time goes) and bench/step_rate.py (a training step's FLOPs,
+the matmul rate, the per-op profile)."""
+import pytest
+import torch
+
+from omp_bench.bench import eval_step, step_rate
+
+
+def test_a_stage_nested_in_another_counts_once():
+    clock = eval_step.StageClock()
+    inner = clock.timed(lambda: sum(range(20000)), "inner")
+    outer = clock.timed(lambda: [inner() for _ in range(3)], "outer")
+    outside = clock.timed(outer, "outside")  # wall of the whole call, all of it attributed below
+    import time
+
+    t0 = time.perf_counter()
+    outside()
+    total = time.perf_counter() - t0
+    assert dict(clock.calls) == {"inner": 3, "outer": 1, "outside": 1}
+    assert sum(clock.wall.values()) <= total  # exclusive times add up to at most the whole
+    assert clock.wall["inner"] > clock.wall["outer"]  # outer's own loop is cheap next to its three inner calls
+
+
+def test_patch_everywhere_reaches_modules_that_imported_the_function_and_restores_them():
+    from omp_bench.envs import metaworld, pointcloud
+
+    clock, original = eval_step.StageClock(), pointcloud.make_cloud
+    with clock.patch_everywhere(original, "crop"):
+        assert metaworld.make_cloud is pointcloud.make_cloud is not original
+    assert metaworld.make_cloud is pointcloud.make_cloud is original
+
+
+def test_flops_of_a_linear_layer_forward_and_backward():
+    layer = torch.nn.Linear(8, 4, bias=False)
+    x = torch.rand(2, 8, requires_grad=True)
+    total, by_op = step_rate.count_flops(lambda: layer(x).sum().backward())
+    assert total == 3 * 2 * 2 * 8 * 4  # forward, and the gradients of input and weight: 2 m n k each
+    assert set(by_op) == {"aten::mm"}
+    ops = step_rate.top_ops(lambda: layer(x).sum().backward(), by_op)
+    assert ops and all(0 < o.share <= 1 for o in ops) and sum(o.share for o in ops) <= 1 + 1e-9
+    assert any(o.op == "aten::mm" and o.gflops_per_s is not None for o in ops)
+
+
+def test_matmul_rate_is_measured():
+    assert step_rate.matmul_gflops(n=128, repeats=3) > 0
+
+
+@pytest.mark.slow
+def test_eval_step_times_every_piece_of_real_episodes_and_compares_fps_variants(cli, tmp_path):
+    out = tmp_path / "eval_step.md"
+    res = cli("bench", "eval-step", "--profile", "smoke", "--episodes", "1", "--length", "9", "--fps-rounds", "1",
+              "--out", str(out), timeout=600)
+    assert res.returncode == 0, res.stderr
+    md = out.read_text()
+    for stage in ("policy (predict_action)", "physics (mj_step)", "render: mjr_render", "read-back: mjr_readPixels",
+                  "crop: mask", "farthest point sampling", "back-projection"):
+        assert f"| {stage} |" in md
+    decision = next(line for line in md.splitlines() if line.startswith("| policy (predict_action) |"))
+    assert decision.split("|")[2].strip() == "1.00"  # one policy call a decision
+    today = next(line for line in md.splitlines() if line.startswith("| fps_sampling (today) | wall"))
+    same = today.split("|")[-2].strip()
+    assert same.split("/")[0] == same.split("/")[1] != "0"  # today's sampler agrees with itself on every cloud
+    assert "The bare physics step (mj_step" in md
