@@ -18,10 +18,7 @@ import pytest
 from omp_bench.core import config, rundir, store
 from omp_bench.run import loggers, stopping, train
 
-pytestmark = pytest.mark.slow
-
-pytest.importorskip("tensorboard")
-pytest.importorskip("wandb")
+pytestmark = pytest.mark.slow  # tensorboard and wandb are dev extras: these tests run wherever the suite does
 
 SETTINGS = ["train.epochs=2", "train.steps_per_epoch=3", "train.log_every=1", "eval.episodes=1",
             "env.episode_length=12"]

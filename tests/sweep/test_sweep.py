@@ -364,6 +364,7 @@ def test_the_worker_reads_back_the_loggers_its_command_names(tmp_path):
     assert worker.parse_args(argv[3:]) == (str(tmp_path), ("tensorboard", "wandb"))
     assert worker.parse_args([str(tmp_path), "--tensorboard"]) == (str(tmp_path), ("tensorboard",))  # as before
     assert worker.parse_args([str(tmp_path)]) == (str(tmp_path), ())
+    assert worker.logger_names(True) == ["tensorboard"] and worker.logger_names(False) == []  # a job pickled before
 
 
 @pytest.mark.slow
