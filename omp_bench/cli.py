@@ -64,22 +64,12 @@ def train(method: str = typer.Option(..., help="Method name (omp-bench list meth
     """Train one run (resumes when its folder already has a checkpoint)."""
     from omp_bench.core import config
     from omp_bench.run import loggers
-    from omp_bench.sweep.sweeper import dataset_label
 
     names = loggers.check(logger)
 
-    overrides = config.parse_set(set_)
-    if no_eval:
-        overrides = config.deep_update(overrides, {"eval": {"enabled": False}})
-    if dataset is not None:
-        overrides = config.deep_update(overrides, {"data": {"dataset": str(dataset)}})
+    task, overrides = _dataset_run(config.parse_set(set_), task, dataset, no_eval)
     if expert is not None:
         overrides = config.deep_update(overrides, {"data": {"expert": expert}})
-    if task is None:
-        if dataset is None or not no_eval:
-            raise UserError("give --task (omp-bench list tasks), or --dataset PATH --no-eval to train on a dataset "
-                            "without a simulator")
-        task = dataset_label(dataset)
     if device is not None:
         overrides = config.deep_update(overrides, {"train": {"device": device}})
     cfg = config.resolve(method, task, seed, profile, overrides)
@@ -101,6 +91,24 @@ def train(method: str = typer.Option(..., help="Method name (omp-bench list meth
                   f"of {cfg.eval.episodes} seeded episodes ({rundir.eval_log(run_dir)})")
 
 
+def _dataset_run(overrides: dict, task: str | None, dataset: Path | None, no_eval: bool) -> tuple[str, dict]:
+    """(the task, the overrides) of `train` and `config` with --dataset and --no-eval: the task is --task, or,
+    for a dataset without a simulator, the dataset's label (docs/data.md)."""
+    from omp_bench.core import config
+    from omp_bench.sweep.sweeper import dataset_label
+
+    if no_eval:
+        overrides = config.deep_update(overrides, {"eval": {"enabled": False}})
+    if dataset is not None:
+        overrides = config.deep_update(overrides, {"data": {"dataset": str(dataset)}})
+    if task is None:
+        if dataset is None or not no_eval:
+            raise UserError("give --task (omp-bench list tasks), or --dataset PATH --no-eval to train on a dataset "
+                            "without a simulator")
+        task = dataset_label(dataset)
+    return task, overrides
+
+
 def _print_curve(evals: list[dict]) -> None:
     table = Table(title="evaluations (EMA model)")
     for col in ("epoch", "step", "success", "episodes", "seconds"):
@@ -114,17 +122,21 @@ def _print_curve(evals: list[dict]) -> None:
 @app.command("config")
 def show_config(method: str = typer.Option(..., help="Method name (omp-bench list methods), or module:Class of "
                                             "an Objective subclass."),
-                task: str = typer.Option(..., help="Task name, e.g. adroit-pen (omp-bench list tasks)."),
+                task: Optional[str] = typer.Option(None, help="Task name, e.g. adroit-pen (omp-bench list tasks); "
+                                                   "with --dataset and --no-eval, as for train."),
                 profile: str = typer.Option("paper", help="Protocol profile (suites/profiles/): paper, clean, "
                                             "mp1-code, quick, smoke."),
                 seed: int = typer.Option(0, help="Run seed."),
-                set_: Optional[List[str]] = typer.Option(None, "--set", help="Override a setting: section.key=value.")):
+                set_: Optional[List[str]] = typer.Option(None, "--set", help="Override a setting: section.key=value."),
+                dataset: Optional[Path] = typer.Option(None, help="A reference-layout zarr dataset, as for train."),
+                no_eval: bool = typer.Option(False, "--no-eval", help="Never evaluate (eval.enabled=false).")):
     """The fully resolved settings of a run as YAML on stdout (its config hash on stderr); nothing runs."""
     import yaml
 
     from omp_bench.core import config
 
-    cfg = config.resolve(method, task, seed, profile, config.parse_set(set_))
+    task, overrides = _dataset_run(config.parse_set(set_), task, dataset, no_eval)
+    cfg = config.resolve(method, task, seed, profile, overrides)
     sys.stdout.write(yaml.safe_dump(cfg.to_dict(), sort_keys=False))
     sys.stderr.write(f"config hash {cfg.config_hash()}\n")
 
