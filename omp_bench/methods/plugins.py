@@ -20,7 +20,7 @@ from omp_bench.core.imports import first_line, import_module
 
 GROUP = "omp_bench.methods"
 _IDENT = r"[A-Za-z_][A-Za-z0-9_]*"
-MODULE_PATH = re.compile(rf"^{_IDENT}(\.{_IDENT})*:{_IDENT}(\.{_IDENT})*$")
+MODULE_PATH = re.compile(rf"^{_IDENT}(\.{_IDENT})*:{_IDENT}$")  # a dotted module, a colon, a class of it
 # an entry name is a method name: a run folder's name, so one that needs no quoting in a shell
 ENTRY_NAME = re.compile(r"^[A-Za-z0-9][A-Za-z0-9._+=-]*$")
 
@@ -84,12 +84,9 @@ def load_class(name: str, target: str, origin: str):
                         f"{exc.name!r} (install its package, or run from the folder that holds it)") from None
     except Exception as exc:  # the plugin's own import failed: one line, its first
         raise UserError(f"method {name!r} ({origin}): importing {module_name!r} raised {first_line(exc)}") from None
-    obj = module
-    for part in attr.split("."):
-        if not hasattr(obj, part):
-            raise UserError(f"method {name!r} ({origin}): module {module_name!r} has no {attr!r}")
-        obj = getattr(obj, part)
-    return obj
+    if not hasattr(module, attr):
+        raise UserError(f"method {name!r} ({origin}): module {module_name!r} has no {attr!r}")
+    return getattr(module, attr)
 
 
 def source_file(obj) -> str | None:

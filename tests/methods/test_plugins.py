@@ -88,6 +88,7 @@ def test_list_methods_says_where_each_comes_from_and_config_shows_a_plugins_sett
     ("omp_no_such_plugin:Flow", "cannot import module 'omp_no_such_plugin': no module named 'omp_no_such_plugin'"),
     ("omp_toy_flow.sub:Flow", "cannot import module 'omp_toy_flow.sub': no module named 'omp_toy_flow.sub'"),
     ("omp_toy_flow:", "'omp_toy_flow:' is not module:Class"),
+    ("omp_toy_flow:ToyFlow.Settings", "'omp_toy_flow:ToyFlow.Settings' is not module:Class"),
     ("omp_toy_flow", "unknown method 'omp_toy_flow'; allowed: dp3, flowpolicy, mp1, omp-dde, omp-jvp, simple-dp3, "
                      "toy-flow, or module:Class"),
 ])
