@@ -50,7 +50,10 @@ def folder_name(name: str) -> str:
 
 
 def from_folder_name(folder: str) -> str:
-    return folder.replace("+", "/")
+    """folder_name's inverse; only a plugin task's name is mapped (a dataset's label may hold a "+" of its own)."""
+    from omp_bench.envs import gym_tasks
+
+    return folder.replace("+", "/") if gym_tasks.is_plugin(folder) else folder
 
 
 def get(name: str) -> TaskSpec:

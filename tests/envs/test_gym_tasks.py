@@ -229,6 +229,8 @@ def test_a_namespaced_env_id_round_trips_through_its_run_folder():
 
     key = RunKey("omp-dde", "", "gym:mylab.envs:mylab/Reach-v1", 10)
     assert "/" not in key.parts[1] and RunKey.parse(key.rel) == key
+    labelled = RunKey("omp-dde", "", "arm+gripper", 0)  # a dataset's label (docs/data.md) keeps its "+"
+    assert RunKey.parse(labelled.rel) == labelled
 
 
 def test_the_gymnasium_face_and_the_picture_of_a_plugin_task(plugin_on_path, tmp_path):
