@@ -320,10 +320,13 @@ def profile_latency(methods_: str = typer.Option("all", "--methods", help="Metho
                     calls: int = typer.Option(50, min=1, help="Interleaved rounds: timed calls per method and part."),
                     warmup: int = typer.Option(10, min=0, help="Warm-up rounds."),
                     compile_: bool = typer.Option(False, "--compile", help="torch.compile the UNet."),
+                    onnx: bool = typer.Option(False, "--onnx", help="Also time each sampler's ONNX graph on "
+                                              "onnxruntime (CPU), in the same rounds."),
                     device: str = typer.Option("auto", help="cuda, cpu, ..."),
                     out: Path = typer.Option(Path("results/bench/latency.json"), help="JSON output.")):
     """Time to produce one action chunk at batch 1 against its floor (encoder + NFE UNet forwards): every
-    method's call, encoder and bare forward in the same interleaved rounds; medians with 95% intervals."""
+    method's call, encoder and bare forward in the same interleaved rounds; medians with 95% intervals. --onnx adds
+    onnxruntime rows beside torch's."""
     from dataclasses import asdict
 
     from omp_bench.core import stack as envinfo
@@ -334,12 +337,23 @@ def profile_latency(methods_: str = typer.Option("all", "--methods", help="Metho
     preflight.file_path(out, "--out")
     chosen = _methods_arg(methods_)
     dev = envinfo.resolve_device(device)
+    if onnx:
+        if dev != "cpu":
+            raise UserError(f"--onnx times onnxruntime's CPU provider beside torch on the same CPU; use --device cpu, "
+                            f"not {dev}")
+        from omp_bench.model.onnx_export import require_onnx
+
+        require_onnx()
     from omp_bench.bench import interleaved, latency, profiling  # torch: after the checks
 
     load_before = interleaved.load_average()
     with console.status(f"{calls} interleaved rounds ({profile} network) ..."):
-        rows = latency.measure_floor_latency(chosen, task, profile, dev, calls, warmup, compile_=compile_)
+        rows = latency.measure_floor_latency(chosen, task, profile, dev, calls, warmup, compile_=compile_, onnx=onnx)
     head = profiling.header(dev, batch=1, compiled=compile_)
+    if onnx:
+        import onnxruntime
+
+        head["onnxruntime"] = onnxruntime.__version__
     head.update(profile=profile, rounds=calls, warmup=warmup, clock=latency.reported_clock(dev),
                 load=f"{load_before} before, {interleaved.load_average()} after")
     # the JSON keeps the reported clock's rows (what `plot speed-success` reads); the Markdown shows every clock

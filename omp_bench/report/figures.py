@@ -90,7 +90,7 @@ def speed_success(results: Path, latency_json: Path, out: Path, experiment: str 
     if not Path(latency_json).exists():
         raise UserError(f"missing file: {latency_json}; run `omp-bench bench latency` first")
     lat = json.loads(Path(latency_json).read_text())
-    hz = {r["method"]: r["chunk_hz"] for r in lat["rows"]}
+    hz = {r["method"]: r["chunk_hz"] for r in lat["rows"] if r.get("runtime", "torch") == "torch"}
     runs = tables.collect(results, experiment, score)
     rows, _ = tables.build_rows("main", runs, with_paper=False)
     plt = pyplot()

@@ -37,6 +37,18 @@ def test_latency_floor_rows_for_every_method_and_clock():
         assert r.overhead > 0.5  # a call cannot take half its own encoder + forwards
 
 
+def test_latency_onnx_rows_time_onnxruntime_beside_torch_in_the_same_rounds():
+    rows = latency.measure_floor_latency(["flowpolicy"], "metaworld-reach", "smoke", "cpu", rounds=5, warmup=1,
+                                         onnx=True)
+    assert [(r.runtime, r.clock) for r in rows] == [("torch", "wall"), ("onnxruntime", "wall"), ("torch", "cpu"),
+                                                    ("onnxruntime", "cpu")]
+    for torch_row, ort_row in (rows[:2], rows[2:]):
+        assert torch_row.vs_torch is None and ort_row.call_ms > 0
+        # the same floor (torch's encoder + forward) and a paired ratio to torch's call of the same rounds
+        assert (ort_row.encoder_ms, ort_row.unet_forward_ms) == (torch_row.encoder_ms, torch_row.unet_forward_ms)
+        assert ort_row.vs_torch_low <= ort_row.vs_torch <= ort_row.vs_torch_high and ort_row.vs_torch > 0
+
+
 def test_derivative_comparison_times_all_three_forms_on_one_network():
     rows, goals = derivatives.compare_derivative_steps("metaworld-reach", "smoke", batch=4, points=32, rounds=3)
     assert {r.name for r in rows} == set(derivatives.CONFIGURATIONS)

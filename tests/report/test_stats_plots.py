@@ -34,7 +34,8 @@ def test_statistics_figures_say_how_their_runs_were_obtained(results, tmp_path, 
 def test_speed_success_has_one_legend_entry_per_method_and_notes_short_top5(results, tmp_path, monkeypatch):
     latency = tmp_path / "latency.json"
     latency.write_text(json.dumps({"header": {"device": "cpu"}, "rows": [
-        {"method": "omp-dde", "chunk_hz": 100.0}, {"method": "mp1", "chunk_hz": 101.0}]}))
+        {"method": "omp-dde", "chunk_hz": 100.0}, {"method": "omp-dde", "runtime": "onnxruntime", "chunk_hz": 300.0},
+        {"method": "mp1", "chunk_hz": 101.0}]}))
     seen = {}
     monkeypatch.setattr(figures, "save_figure", lambda fig, stem: seen.update(fig=fig) or [stem])
     figures.speed_success(results, latency, tmp_path, "exp", "top5")
@@ -42,6 +43,8 @@ def test_speed_success_has_one_legend_entry_per_method_and_notes_short_top5(resu
     labels = [t.get_text() for t in ax.get_legend().get_texts()]
     assert len(labels) == 2 and labels[0].startswith("MP1 (NFE 1") and labels[1].startswith("OMP-DDE (NFE 1")
     assert "n=3" in labels[0]
+    # bench latency --onnx's onnxruntime rows stay out: a method's point is at torch's rate
+    assert sorted(float(c.lines[0].get_xdata()[0]) for c in ax.containers) == [100.0, 101.0]
     assert "fewer than 5 evaluations" in ax.get_title()  # two evaluations each: top5 averages epoch 0 in
     line = tables.provenance_line(tables.collect(results, "exp", "top5"))
     assert [t.get_text() for t in seen["fig"].texts if t.get_text().endswith(line)]  # the tables' own sentences
