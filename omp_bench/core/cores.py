@@ -7,7 +7,8 @@ A training process uses the cores it is given, not one thread while the rest idl
 - on Slurm, `--cpus` (the job's SLURM_CPUS_PER_TASK); on Ray, `--cpus` (what each task asks the cluster for).
 $OMP_BENCH_CORES set by hand wins over all of these (the test suite sets 1: its processes share two cores), and a
 config's explicit `train.threads` wins over the cores given. Processes that share cores with others (evaluation
-environment workers, demo-generation workers, the tests) keep one thread each and do not come here.
+environment workers, demo-generation workers, the tests) keep one thread each; demo generation runs as many such
+workers as the cores given (data/demo_pool.py).
 The count a run trained with is environment.json's `torch_threads` (core/stack.py reads it back from torch).
 """
 from __future__ import annotations

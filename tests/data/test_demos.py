@@ -37,8 +37,9 @@ def test_ensure_many_on_two_workers_makes_the_serial_build_of_each_task(tmp_path
     from omp_bench.data.demos import DemoSettings, ensure_many, generate
     from omp_bench.data.zarr_io import content_hash
 
-    settings = [DemoSettings(task="metaworld-drawer-close", episodes=2, points=64, episode_length=100, image_size=64),
-                DemoSettings(task="metaworld-button-press", episodes=1, points=64, episode_length=100, image_size=64)]
+    # the shortest episodes whose experts pass the filter (5 success steps): reach from step 45-50, button-press 61
+    settings = [DemoSettings(task="metaworld-reach", episodes=2, points=64, episode_length=60, image_size=64),
+                DemoSettings(task="metaworld-button-press", episodes=1, points=64, episode_length=70, image_size=64)]
     serial = [generate(s, tmp_path / f"serial-{s.task}.zarr", workers=1) for s in settings]
     paths = ensure_many(settings, workers=2, show_progress=False)
     assert [content_hash(p) for p in paths] == [content_hash(tmp_path / f"serial-{s.task}.zarr") for s in settings]

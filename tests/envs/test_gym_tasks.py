@@ -260,3 +260,15 @@ def test_demos_of_the_scripted_experts_keep_their_cache_key():
     before = {k: v for k, v in scripted.__dict__.items() if k != "expert"}  # the settings as they were
     assert scripted.key() == hashlib.sha256(json.dumps(before, sort_keys=True).encode()).hexdigest()[:10]
     assert DemoSettings(task="metaworld-reach", expert="mylab.experts:reach").key() != scripted.key()
+
+
+def test_plugin_task_demos_on_two_workers_are_the_serial_build(plugin_on_path, tmp_path):
+    """The spawned demo workers import the plugin's module and expert as this process does (its sys.path)."""
+    from omp_bench.data.demos import DemoSettings, generate
+    from omp_bench.data.zarr_io import content_hash
+
+    settings = DemoSettings(task=TASK, episodes=3, points=48, episode_length=40, expert=EXPERT)
+    serial = generate(settings, tmp_path / "serial.zarr", workers=1)
+    parallel = generate(settings, tmp_path / "parallel.zarr", workers=2)
+    assert content_hash(tmp_path / "serial.zarr") == content_hash(tmp_path / "parallel.zarr")
+    assert serial["episode_seeds"] == parallel["episode_seeds"] and len(serial["episode_seeds"]) == 3
