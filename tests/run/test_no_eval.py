@@ -122,6 +122,12 @@ def test_tables_and_status_say_not_evaluated_instead_of_zero(swept):
     assert "2 runs were not evaluated (eval.enabled false: arm, gripper) and count in no mean" in main
     with pytest.raises(UserError, match="every one was trained without evaluation"):
         stats.report(tables.collect(results, "datasets-smoke"))
+    from omp_bench.report import site
+
+    index = site.build(results, "datasets-smoke", results / "site")  # the results site says so too
+    assert index.read_text().count("not evaluated") >= 4  # the table's two cells, the runs list's two scores
+    page = (index.parent / "runs" / "omp-dde__arm__seed0.html").read_text()
+    assert "not evaluated (<code>eval.enabled</code> false)" in page and "% over" not in page
     console = Console(record=True, width=200)
     console.print(progress.render(progress.collect(results), show_all=True))
     rows = [line for line in console.export_text().splitlines() if "seed0" in line]
