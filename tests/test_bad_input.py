@@ -49,6 +49,8 @@ CASES = [
     (TRAIN + ["--dataset", "xyz.zarr", "--set", "network.use_pc_color=true"],
      "dataset xyz.zarr has xyz clouds (3 channels), but network.use_pc_color=true needs xyz+rgb (6)"),
     (["train", "--method", "nope", "--task", "metaworld-reach"], "unknown method 'nope'"),
+    (["train", "--method", "nolab.flows:Flow", "--task", "metaworld-reach"],
+     "method 'nolab.flows:Flow' (module path): cannot import module 'nolab.flows': no module named 'nolab'"),
     (["train", "--method", "mp1", "--task", "metaworld-nope"], "unknown task 'metaworld-nope'"),
     (["train", "--method", "mp1", "--task", "metaworld-reach", "--profile", "nope"], "unknown profile 'nope'"),
     (["train", "--method", "mp1", "--task", "metaworld-reach", "--seed", "x"], "'--seed'"),
