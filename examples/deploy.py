@@ -79,10 +79,15 @@ def main(argv=None) -> dict:
         from omp_bench.model.onnx_export import onnx_policy_session
 
         session = onnx_policy_session(args.export, args.threads)
-    env = gymnasium.make(args.env or f"omp_bench/{cfg.task}", points=cfg.env.points,
-                         episode_length=cfg.env.episode_length, n_obs_steps=policy.n_obs_steps,
-                         n_action_steps=policy.n_action_steps)
-    steps = args.steps or env.unwrapped.episode_length
+    env_id = args.env or f"omp_bench/{cfg.task}"
+    if env_id not in gymnasium.registry:  # a dataset without a simulator, a plugin task, a typo
+        parser.error(f"no gymnasium environment {env_id!r} (the run's task is {cfg.task!r}): give --env ID, your "
+                     f"robot's environment, with its module imported where gymnasium can find it")
+    # omp-bench's own tasks take the run's sizes; another environment is built as its author registered it
+    sizes = dict(points=cfg.env.points, episode_length=cfg.env.episode_length, n_obs_steps=policy.n_obs_steps,
+                 n_action_steps=policy.n_action_steps) if env_id.startswith("omp_bench/") else {}
+    env = gymnasium.make(env_id, **sizes)
+    steps = args.steps or getattr(env.unwrapped, "episode_length", None) or env.spec.max_episode_steps or 200
     controller = ChunkedController(policy, session, args.seed)
     obs, _ = env.reset(seed=args.seed)
     controller.reset(obs)

@@ -86,3 +86,26 @@ def test_a_trained_run_exports_to_onnx_and_deploys_on_torch_and_onnxruntime(trai
     assert (on_torch["runtime"], on_onnx["runtime"]) == ("torch", "onnxruntime")
     # the same seeded noise and episode: the two runtimes act alike
     assert abs(on_torch["mean_abs_action"] - on_onnx["mean_abs_action"]) < 1e-4
+
+
+def test_export_without_onnx_installed_says_how_to_install_it(tmp_path):
+    """onnx missing (as without the extra): one line naming the extra, exit 2, nothing written."""
+    (tmp_path / "run" / "export").mkdir(parents=True)
+    (tmp_path / "run" / "export" / rundir.EXPORT_WEIGHTS).write_bytes(b"")
+    code = ("import sys; sys.modules['onnx'] = None; sys.argv = ['omp-bench', 'export', '--onnx', 'run']; "
+            "from omp_bench.cli import main; main()")
+    result = subprocess.run([sys.executable, "-c", code], cwd=tmp_path, capture_output=True, text=True, timeout=120)
+    assert result.returncode == 2 and "Traceback" not in result.stderr
+    assert "ONNX export needs onnx and onnxruntime (onnx is missing): pip install 'omp-bench[onnx]'" in \
+        " ".join(result.stderr.split())
+    assert sorted(p.name for p in (tmp_path / "run" / "export").iterdir()) == [rundir.EXPORT_WEIGHTS]
+
+
+def test_deploy_refuses_a_run_whose_task_has_no_environment(tmp_path, trained_looking_policy):
+    cfg, policy = trained_looking_policy("flowpolicy")
+    policy.export(tmp_path / "export", {**cfg.to_dict(), "task": "robot-arm"})
+    result = subprocess.run([sys.executable, str(ROOT / "examples" / "deploy.py"), str(tmp_path / "export")],
+                            capture_output=True, text=True, timeout=120)
+    assert result.returncode == 2 and "Traceback" not in result.stderr
+    assert "no gymnasium environment 'omp_bench/robot-arm' (the run's task is 'robot-arm'): give --env ID" in \
+        " ".join(result.stderr.split())
