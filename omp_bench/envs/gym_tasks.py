@@ -125,10 +125,10 @@ def _registered(name: str, module: str | None, env_id: str) -> None:
     if env_id not in gymnasium.registry:
         loaded = load_entry_points()
         if env_id not in gymnasium.registry:
-            where = f"importing {module!r}" if module else (
-                f"importing the {ENTRY_POINT_GROUP} entry points ({', '.join(loaded)})" if loaded else
+            where = f"after importing {module!r}" if module else (
+                f"after importing the {ENTRY_POINT_GROUP} entry points: {', '.join(loaded)}" if loaded else
                 f"no {ENTRY_POINT_GROUP} entry point is installed")
-            raise UserError(f"task {name!r}: gymnasium has no environment {env_id!r} after {where}; name the module "
+            raise UserError(f"task {name!r}: gymnasium has no environment {env_id!r} ({where}); name the module "
                             f"that registers it: gym:<module>:{env_id}")
 
 

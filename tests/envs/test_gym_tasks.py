@@ -3,6 +3,7 @@ like the built-in ones: resolved against the contract, its demos from an expert 
 evaluated, re-evaluated and tabled through the CLI."""
 import json
 import os
+import re
 from pathlib import Path
 
 import numpy as np
@@ -70,14 +71,15 @@ def plugin_on_path(monkeypatch):
 
 
 @pytest.mark.parametrize("name, message", [
-    ("gym:pointmass_task:Nowhere-v0", "gymnasium has no environment 'Nowhere-v0' after importing 'pointmass_task'"),
+    ("gym:pointmass_task:Nowhere-v0", "gymnasium has no environment 'Nowhere-v0' (after importing 'pointmass_task')"),
+    ("gym:Nowhere-v0", "gymnasium has no environment 'Nowhere-v0' ("),  # then the entry points installed here
     ("gym:no_such_module_xyz:PointMass-v0", "cannot import module 'no_such_module_xyz'"),
     ("gym:", "expected gym:<env id> or gym:<module>:<env id>"),
 ])
 def test_unresolvable_names_are_one_line(plugin_on_path, name, message):
     from omp_bench.envs import tasks
 
-    with pytest.raises(UserError, match=message.replace("[", r"\[").replace("(", r"\(")):
+    with pytest.raises(UserError, match=re.escape(message)):
         tasks.get(name)
 
 
