@@ -36,8 +36,10 @@ demo: install
 	$(BIN)/omp-bench table --experiment demo --per-task --score last
 
 # Both profilers, the train-step and du/dt comparisons (du/dt also on the paper network, where its goals are
-# set: about 2 minutes), parallel evaluation, where an evaluation step's time goes, demo generation on 2 processes
-# against serial (about 6 minutes) and the paper sweep's dry run -> results/bench/*.md
+# set: about 2 minutes), evaluation before/after observing only the window and in parallel (20 quick episodes),
+# where an evaluation step's time goes, demo generation on 2 processes against serial (about 6 minutes), an
+# evaluation worker's start-up, the whole reeval command on 2 workers vs 1 (a smoke run trained first) and the
+# paper sweep's dry run -> results/bench/*.md
 bench: install
 	$(BIN)/omp-bench bench memory --methods omp-jvp,omp-dde,mp1 --task adroit-hammer --horizons 4,16 \
 	  --points 512,1024 --batch 16 --profile quick --out results/bench/memory.json
@@ -47,11 +49,13 @@ bench: install
 	  --out results/bench/derivatives.md
 	$(BIN)/omp-bench bench derivatives --profile quick --batch 16 --points 512 --rounds 10 \
 	  --out results/bench/derivatives_quick.md
-	$(BIN)/omp-bench bench eval-workers --profile quick --workers 2 --episodes 4 --rounds 3 \
+	$(BIN)/omp-bench bench eval-workers --profile quick --workers 2 --episodes 20 --rounds 3 \
 	  --out results/bench/eval_workers.md
 	$(BIN)/omp-bench bench eval-step --task metaworld-reach --profile quick --episodes 2 --out results/bench/eval_step.md
 	$(BIN)/omp-bench bench demos --task metaworld-drawer-close --profile quick --workers 2 --rounds 3 \
 	  --out results/bench/demos.md
+	$(BIN)/omp-bench bench startup --profile quick --rounds 5 --out results/bench/startup.md
+	$(BIN)/omp-bench bench reeval-workers --episodes 40 --workers 2 --rounds 3 --out results/bench/reeval_workers.md
 	$(BIN)/omp-bench bench dry-run --rounds 5 --out results/bench/dry_run.md
 
 # The first thing to run on a lab's GPU machine: one row per check, each in a fresh process, met / not met

@@ -550,8 +550,9 @@ def bench_eval_workers(method: str = typer.Option("omp-dde", help="Method whose 
                        length: int = typer.Option(200, min=1, help="Steps per episode."),
                        rounds: int = typer.Option(3, min=1, help="Interleaved rounds (one evaluation of each)."),
                        out: Path = typer.Option(Path("results/bench/eval_workers.md"), help="Markdown output.")):
-    """One evaluation on N parallel environments (gymnasium AsyncVectorEnv) against one, interleaved, with the
-    paired wall-time ratio and whether the per-episode results agree."""
+    """One evaluation as before (one environment observing every step) against one observing only what the policy
+    reads and N parallel environments (gymnasium AsyncVectorEnv), interleaved, with the paired wall-time ratios and
+    whether the per-episode results agree."""
     from omp_bench.core.store import atomic_write_text
 
     _check_rollout_bench(method, task, profile, out)
@@ -560,7 +561,7 @@ def bench_eval_workers(method: str = typer.Option("omp-dde", help="Method whose 
     from omp_bench.bench import eval_workers, interleaved, profiling  # torch and the simulators: after the checks
 
     load_before = interleaved.load_average()
-    with console.status(f"{rounds} interleaved rounds of {episodes} episodes on 1 and {workers} workers ..."):
+    with console.status(f"{rounds} interleaved rounds of {episodes} episodes, 3 configurations ..."):
         rows, same = eval_workers.compare_eval_workers(method, task, profile, workers, episodes, length, rounds)
     head = profiling.header("cpu", batch=1)
     head.update(method=method, task=task, profile=profile, episodes=episodes, episode_length=length, rounds=rounds,
@@ -629,6 +630,62 @@ def bench_demos(task: str = typer.Option("metaworld-drawer-close", help="Task wh
                 load=f"{load_before} before, {interleaved.load_average()} after",
                 same_dataset_hash="yes" if len(hashes) == 1 else f"NO ({len(hashes)} different)",
                 content_hash=sorted(hashes)[0][:16])
+    md = profiling.markdown(head, [asdict(r) for r in rows], interleaved.COLUMNS)
+    atomic_write_text(out, md)
+    print(md)
+
+
+@bench_app.command("startup")
+def bench_startup(task: str = typer.Option("metaworld-reach", help="Task whose environment a worker builds."),
+                  profile: str = typer.Option("quick", help="Profile whose env settings are used."),
+                  rounds: int = typer.Option(5, min=1, help="Interleaved rounds (one fresh process of each)."),
+                  out: Path = typer.Option(Path("results/bench/startup.md"), help="Markdown output.")):
+    """An evaluation worker's start-up to its first step, and the vector env's spaces in its parent, before and
+    after run/env_worker.py, each a fresh interpreter, interleaved: wall and the child's CPU, paired ratios."""
+    from omp_bench.core.config import load_profile
+    from omp_bench.core.store import atomic_write_text
+    from omp_bench.envs import tasks
+
+    tasks.get(task)
+    load_profile(profile)
+    preflight.file_path(out, "--out")
+    from omp_bench.bench import interleaved, profiling, startup
+
+    load_before = interleaved.load_average()
+    with console.status(f"{rounds} interleaved rounds of 4 fresh processes ..."):
+        rows = startup.compare_startup(task, profile, rounds)
+    head = profiling.header("cpu", batch=1)
+    head.update(task=task, profile=profile, rounds=rounds, load=f"{load_before} before, "
+                f"{interleaved.load_average()} after", cpu="the child process's own (kernel accounting)")
+    md = profiling.markdown(head, rows, startup.COLUMNS)
+    atomic_write_text(out, md)
+    print(md)
+
+
+@bench_app.command("reeval-workers")
+def bench_reeval_workers(run: Optional[Path] = typer.Option(None, "--run", help="Run folder to re-evaluate (a "
+                                                            "copy of it; default: a smoke run trained first)."),
+                         episodes: int = typer.Option(40, min=1, help="Episodes of each reeval command."),
+                         workers: int = typer.Option(2, min=2, help="Workers to compare with one."),
+                         rounds: int = typer.Option(3, min=1, help="Interleaved rounds (one command of each)."),
+                         out: Path = typer.Option(Path("results/bench/reeval_workers.md"), help="Markdown output.")):
+    """The whole `omp-bench reeval --episodes E --workers N` command against `--workers 1`, each a fresh process,
+    interleaved: wall and CPU (with the workers'), the paired ratio, and whether the per-episode results agree."""
+    from omp_bench.core.store import atomic_write_text
+
+    if run is not None:
+        rundir.read_config(run)  # refuses a folder without config.yaml
+    preflight.file_path(out, "--out")
+    from dataclasses import asdict
+
+    from omp_bench.bench import interleaved, profiling, reeval_workers
+
+    load_before = interleaved.load_average()
+    with console.status(f"{rounds} interleaved rounds of reeval --episodes {episodes} on 1 and {workers} workers"):
+        rows, same, facts = reeval_workers.compare_reeval_workers(run, episodes, workers, rounds)
+    head = profiling.header("cpu", batch=1)
+    head.update(**facts, episodes=episodes, rounds=rounds, load=f"{load_before} before, "
+                f"{interleaved.load_average()} after", same_per_episode_results="yes" if same else "NO")
     md = profiling.markdown(head, [asdict(r) for r in rows], interleaved.COLUMNS)
     atomic_write_text(out, md)
     print(md)
@@ -1212,6 +1269,7 @@ def eval_cmd(run: Path = typer.Option(..., "--run", help="Run folder."),
     """Re-evaluate a run's fixed checkpoint on fresh seeds; writes RUN/reeval-<checkpoint>.json."""
     from omp_bench.run import reeval
 
+    stopping.stop_on_signals()  # SIGINT/SIGTERM: the environments and their workers closed, exit 130
     with console.status(f"re-evaluating {run} ({checkpoint}) ...") as st:
         result = reeval.reevaluate(run, episodes, checkpoint, device,
                                    progress=lambda k, n: st.update(f"re-evaluating {run}: {k}/{n} episodes"),

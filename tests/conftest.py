@@ -38,6 +38,21 @@ def smoke_dataset():
     return ensure(DemoSettings.from_run(cfg))
 
 
+@pytest.fixture(scope="session")
+def tiny_run(smoke_dataset, tmp_path_factory):
+    """A trained run folder in seconds (2 steps of the smoke network, 10-step episodes), for the commands that
+    read one (reeval and its benchmark). Tests copy it or only read it."""
+    from omp_bench.core import config
+    from omp_bench.run import train
+
+    cfg = config.resolve("omp-dde", "metaworld-drawer-close", 0, "smoke", {
+        "data": {"dataset": str(smoke_dataset)}, "env": {"episode_length": 10}, "eval": {"episodes": 1},
+        "train": {"epochs": 1, "steps_per_epoch": 2}})
+    run_dir = tmp_path_factory.mktemp("tiny") / "run"
+    train.train_run(cfg, run_dir, show_progress=False)
+    return run_dir
+
+
 def run_cli(*args, env=None, cwd=None, timeout=120) -> subprocess.CompletedProcess:
     """`python -m omp_bench.cli ARGS` in a fresh interpreter, as a user runs it (output captured as text)."""
     return subprocess.run([sys.executable, "-m", "omp_bench.cli", *map(str, args)], capture_output=True, text=True,

@@ -8,7 +8,6 @@ no torch or simulator): the paper's 666 runs planned in under 2 s of CPU."""
 from __future__ import annotations
 
 import re
-import resource
 import subprocess
 import sys
 import tempfile
@@ -21,17 +20,12 @@ from omp_bench.core.errors import UserError
 GOAL_CPU_S = 2.0
 
 
-def child_cpu() -> float:
-    r = resource.getrusage(resource.RUSAGE_CHILDREN)
-    return r.ru_utime + r.ru_stime
-
-
 def dry_run_once(args: list[str], results: Path) -> tuple[float, float, str]:
     """(wall s, CPU s, stdout) of one `omp-bench run ARGS --dry-run` in a fresh interpreter."""
-    c0, t0 = child_cpu(), time.perf_counter()
+    c0, t0 = interleaved.child_cpu(), time.perf_counter()
     res = subprocess.run([sys.executable, "-m", "omp_bench.cli", "run", *args, "--dry-run", "--results",
                           str(results)], capture_output=True, text=True, timeout=600)
-    wall, cpu = time.perf_counter() - t0, child_cpu() - c0
+    wall, cpu = time.perf_counter() - t0, interleaved.child_cpu() - c0
     if res.returncode != 0:  # the run's own one-line refusal of a bad option (an unknown method, a bad seed list)
         lines = res.stderr.strip().splitlines() or [f"exit status {res.returncode}"]
         raise UserError(f"omp-bench run {' '.join(args)} --dry-run: {lines[-1]}")

@@ -9,6 +9,7 @@ contention). On an idle machine the two agree; on CUDA only wall time (synchroni
 from __future__ import annotations
 
 import os
+import subprocess
 import time
 from dataclasses import dataclass
 from typing import Callable
@@ -77,6 +78,38 @@ def with_children() -> float:
     work runs in worker processes it starts and joins."""
     t = os.times()
     return t.user + t.system + t.children_user + t.children_system
+
+
+def child_cpu() -> float:
+    """CPU seconds of this process's ended (waited-for) children and theirs, without this process's own
+    (with_children counts both): the CPU clock of a command run in a fresh process."""
+    t = os.times()
+    return t.children_user + t.children_system
+
+
+def time_commands(commands: dict[str, list[str]], rounds: int, warmup: int = 1, timeout: float = 900,
+                  env: dict | None = None) -> dict[str, dict[str, np.ndarray]]:
+    """time_interleaved of whole commands, each a fresh process: {clock: {name: seconds}}, its cpu clock the
+    child's own CPU time (and its children's: an evaluation's workers), not this process's. A command that fails
+    raises RuntimeError with the last line it printed."""
+    cpu = {name: np.empty(rounds) for name in commands}
+    at = [0]
+
+    def command(name: str) -> Callable[[], None]:
+        def run() -> None:
+            c0 = child_cpu()
+            res = subprocess.run(commands[name], capture_output=True, text=True, timeout=timeout, env=env)
+            if res.returncode != 0:
+                last = (res.stderr.strip().splitlines() or [f"exit status {res.returncode}"])[-1]
+                raise RuntimeError(f"{name}: {' '.join(commands[name])}: {last}")
+            if at[0] >= 0:
+                cpu[name][at[0]] = child_cpu() - c0
+        return run
+
+    times = time_interleaved({name: command(name) for name in commands}, rounds, warmup,
+                             before=lambda name, r: at.__setitem__(0, r))
+    times["cpu"] = cpu
+    return times
 
 
 def summarise(times: dict[str, dict[str, np.ndarray]], reference: str | None = None,

@@ -21,7 +21,7 @@ import time
 from pathlib import Path
 
 from omp_bench.bench import interleaved
-from omp_bench.bench.dry_run import child_cpu
+from omp_bench.bench.interleaved import child_cpu
 from omp_bench.core import rundir, store
 from omp_bench.core.errors import UserError
 

@@ -116,8 +116,8 @@ def test_gpu_check_rows_in_this_process_on_the_cpu_at_the_smoke_size():
 
 @pytest.mark.slow
 def test_eval_workers_compares_two_workers_with_one_on_the_same_episodes(cli, tmp_path):
-    """`bench eval-workers` on real Meta-World episodes: both configurations timed, the ratio paired to one
-    worker, and the per-episode results of the vector env equal to one environment's."""
+    """`bench eval-workers` on real Meta-World episodes: the three configurations timed, the ratios paired to one
+    worker observing every step, and the per-episode results of all equal."""
     out = tmp_path / "eval_workers.md"
     res = cli("bench", "eval-workers", "--profile", "smoke", "--episodes", "2", "--length", "15", "--rounds", "1",
               "--out", str(out), timeout=600)
@@ -125,7 +125,8 @@ def test_eval_workers_compares_two_workers_with_one_on_the_same_episodes(cli, tm
     md = out.read_text()
     assert "same_per_episode_results: yes" in md
     rows = [line for line in md.splitlines() if line.startswith("| 1 worker") or line.startswith("| 2 workers")]
-    assert len(rows) == 2 and rows[0].split("|")[6].strip() == "1.00"  # the reference's ratio to itself
+    assert [r.split("|")[1].strip() for r in rows] == ["1 worker, every step", "1 worker", "2 workers"]
+    assert rows[0].split("|")[6].strip() == "1.00"  # the reference's ratio to itself
 
 
 def test_dry_run_benchmark_times_the_plan_in_a_fresh_interpreter(cli, tmp_path):
@@ -139,3 +140,36 @@ def test_dry_run_benchmark_times_the_plan_in_a_fresh_interpreter(cli, tmp_path):
     assert "planned: 4 runs" in md
     cpu = next(line for line in md.splitlines() if line.startswith("| cpu |"))
     assert 0 < float(cpu.split("|")[2]) and ("< 2.0 s: met" in cpu or "NOT met" in cpu)
+
+
+@pytest.mark.slow
+def test_startup_times_a_worker_and_the_spaces_before_and_after_in_fresh_processes(cli, tmp_path):
+    """`bench startup`: the two pairs, each configuration a fresh process that builds a real environment (or its
+    spaces), each pair's ratio paired to its 'before'."""
+    out = tmp_path / "startup.md"
+    res = cli("bench", "startup", "--profile", "smoke", "--rounds", "1", "--out", str(out), timeout=600)
+    assert res.returncode == 0, res.stderr
+    rows = [line.split("|") for line in out.read_text().splitlines() if line.startswith("| worker") or
+            line.startswith("| the vector env")]
+    names = [(r[1].strip(), r[2].strip(), r[3].strip()) for r in rows]
+    assert {n[1] for n in names} == {"worker, before (imports torch)", "worker", "spaces, before (a whole "
+                                     "environment)", "spaces"} and {n[2] for n in names} == {"wall", "cpu"}
+    assert all(float(r[4]) > 0 for r in rows)
+    assert all(r[7].strip() == "1.00" for r in rows if "before" in r[2])  # each reference's ratio to itself
+
+
+@pytest.mark.slow
+def test_reeval_workers_times_the_whole_command_on_a_copy_of_the_run(cli, tmp_path, tiny_run):
+    """`bench reeval-workers --run RUN`: both whole commands timed on copies (the run's folder gets no
+    reeval-best.json), the per-episode results of both equal."""
+    out = tmp_path / "reeval_workers.md"
+    res = cli("bench", "reeval-workers", "--run", str(tiny_run), "--episodes", "3", "--rounds", "1", "--out",
+              str(out), timeout=600)
+    assert res.returncode == 0, res.stderr
+    md = out.read_text()
+    assert "same_per_episode_results: yes" in md and "episode_length: 10" in md
+    rows = [line.split("|") for line in md.splitlines() if line.startswith("| reeval --workers")]
+    assert sorted((r[1].strip(), r[2].strip()) for r in rows) == [
+        ("reeval --workers 1", "cpu"), ("reeval --workers 1", "wall"), ("reeval --workers 2", "cpu"),
+        ("reeval --workers 2", "wall")]
+    assert not list(tiny_run.glob("reeval-*"))

@@ -1,8 +1,12 @@
 """An evaluation worker's start-up: its environment factory imports no torch in the worker, and in the process
 that makes the vector env it builds the spaces alone, no simulator and no renderer (run/env_worker.py)."""
 import pickle
+import shutil
+import signal
 import subprocess
 import sys
+import time
+from pathlib import Path
 
 import gymnasium
 import pytest
@@ -45,3 +49,37 @@ def test_the_factory_in_its_own_process_gives_the_real_environments_spaces_alone
     finally:
         real.close()
         stand_in.close()
+
+
+def _children(pid: int) -> list[int]:
+    path = Path(f"/proc/{pid}/task/{pid}/children")
+    return [int(c) for c in path.read_text().split()] if path.exists() else []
+
+
+def _cmdline(pid: int) -> str:
+    try:
+        return Path(f"/proc/{pid}/cmdline").read_bytes().replace(b"\0", b" ").decode()
+    except OSError:
+        return ""
+
+
+@pytest.mark.slow
+def test_sigterm_on_reeval_closes_its_workers_and_exits_130(tmp_path, tiny_run):
+    """Fails before reeval stopped on signals: SIGTERM killed the command (exit -15) in the middle of its
+    evaluation, its environments never closed."""
+    run_dir = tmp_path / "run"
+    shutil.copytree(tiny_run, run_dir)
+    proc = subprocess.Popen([sys.executable, "-m", "omp_bench.cli", "reeval", "--run", str(run_dir), "--episodes",
+                             "400", "--workers", "2"], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    deadline = time.time() + 240
+    while time.time() < deadline and len([c for c in _children(proc.pid) if "spawn_main" in _cmdline(c)]) < 2:
+        time.sleep(0.5)
+    workers = [c for c in _children(proc.pid) if "spawn_main" in _cmdline(c)]
+    assert len(workers) == 2, "the evaluation workers did not start"
+    time.sleep(3)  # into the episodes
+    proc.send_signal(signal.SIGTERM)
+    _, err = proc.communicate(timeout=120)
+    assert proc.returncode == 130, err[-3000:]
+    assert "Traceback" not in err, err[-3000:]
+    assert err.strip().splitlines()[-1].startswith("stopped by SIGTERM")
+    assert not [w for w in workers if Path(f"/proc/{w}").exists() and "spawn_main" in _cmdline(w)]
