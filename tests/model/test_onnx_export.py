@@ -88,6 +88,32 @@ def test_a_trained_run_exports_to_onnx_and_deploys_on_torch_and_onnxruntime(trai
     assert abs(on_torch["mean_abs_action"] - on_onnx["mean_abs_action"]) < 1e-4
 
 
+@pytest.mark.slow
+def test_a_graph_that_differs_from_torch_is_refused_and_nothing_is_written(trained_run, tmp_path, monkeypatch):
+    """The check can fail: a graph of weights 1% off the policy's differs by more than 1e-4 on the run's data."""
+    import copy
+    import shutil
+
+    from omp_bench.core.errors import UserError
+
+    run = Path(shutil.copytree(trained_run, tmp_path / "run"))
+    for name in (rundir.EXPORT_ONNX, rundir.EXPORT_ONNX_CHECK):  # written there when the CLI test ran first
+        (rundir.export_dir(run) / name).unlink(missing_ok=True)
+    to_onnx = onnx_export.to_onnx
+
+    def one_percent_off(policy, cfg, example):
+        other = copy.deepcopy(policy)
+        with torch.no_grad():
+            for p in other.unet.parameters():
+                p.mul_(1.01)
+        return to_onnx(other, cfg, example)
+
+    monkeypatch.setattr(onnx_export, "to_onnx", one_percent_off)
+    with pytest.raises(UserError, match=r"onnxruntime differs from torch by .* > 0.0001 .*; nothing written"):
+        onnx_export.export_run(run)
+    assert not (rundir.export_dir(run) / rundir.EXPORT_ONNX).exists()
+    assert not (rundir.export_dir(run) / rundir.EXPORT_ONNX_CHECK).exists()
+
 def test_export_without_onnx_installed_says_how_to_install_it(tmp_path):
     """onnx missing (as without the extra): one line naming the extra, exit 2, nothing written."""
     (tmp_path / "run" / "export").mkdir(parents=True)
