@@ -49,7 +49,8 @@ def check(names: list[str] | None) -> list[str]:
 
 class Logger:
     """One tracker. train_run's events come in through __call__; a backend writes `_start`, `_scalars`,
-    `_videos` and `_close`. `sent` is how far this tracker got, kept in RUN/logger-<name>.json."""
+    `_videos` and `_close`, and writes nothing into the run folder before `_start` (train_run may yet refuse the
+    folder). `sent` is how far this tracker got, kept in RUN/logger-<name>.json."""
 
     name = ""
 
@@ -121,11 +122,13 @@ class TensorBoardLogger(Logger):
 
     def __init__(self, run_dir: Path):
         super().__init__(run_dir)
-        from torch.utils.tensorboard import SummaryWriter
-
-        self.writer = SummaryWriter(log_dir=str(rundir.tensorboard_dir(self.run_dir)))
+        self.writer = None
 
     def _start(self, config, environment, step):
+        from torch.utils.tensorboard import SummaryWriter
+
+        # made here, once train_run has claimed the folder: a writer makes its event file as it is made
+        self.writer = SummaryWriter(log_dir=str(rundir.tensorboard_dir(self.run_dir)))
         for tag, value in (("config", config), ("environment", environment)):  # markdown: a code block reads as is
             self.writer.add_text(tag, "```\n" + json.dumps(value, indent=2) + "\n```", step)
 
@@ -139,7 +142,8 @@ class TensorBoardLogger(Logger):
         self.writer.flush()
 
     def _close(self):
-        self.writer.close()
+        if self.writer is not None:
+            self.writer.close()
 
 
 def video_tensor(path: str):

@@ -16,6 +16,7 @@ import numpy as np
 import pytest
 
 from omp_bench.core import config, rundir, store
+from omp_bench.core.errors import UserError
 from omp_bench.run import loggers, stopping, train
 
 pytestmark = pytest.mark.slow  # tensorboard and wandb are dev extras: these tests run wherever the suite does
@@ -146,6 +147,17 @@ def test_a_logger_sends_the_lines_an_earlier_attempt_wrote_without_sending(tmp_p
     assert scalars["train/loss"] == [(3, np.float32(1 / 3)), (4, 0.25), (5, np.float32(0.2))]
     assert scalars["eval/success_rate"] == [(4, 0.5)] and "train/step" not in scalars and "eval/time" not in scalars
     assert store.read_json_or_empty(rundir.logger_state_file(tmp_path, "tensorboard")) == {"step": 5, "epoch": 1}
+
+
+def test_a_run_folder_of_another_config_gets_no_tracker_files(tmp_path, smoke_dataset):
+    """train_run refuses the folder (it holds another config); the loggers opened before must leave it as it was."""
+    run_dir = tmp_path / "run"
+    rundir.write_config(run_dir, "0" * 16, {"method": "another"})
+    before = sorted(p.name for p in run_dir.iterdir())
+    with loggers.opened(BOTH, run_dir) as log:
+        with pytest.raises(UserError, match="holds a different config"):
+            train.train_run(run_config(smoke_dataset), run_dir, show_progress=False, on_event=log)
+    assert sorted(p.name for p in run_dir.iterdir()) == before
 
 
 def test_an_unknown_logger_or_a_missing_package_is_one_line_before_anything_is_written(tmp_path, cli):
