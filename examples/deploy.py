@@ -3,6 +3,7 @@
     python examples/deploy.py RUN/export                       # on the run's own task as the stand-in robot
     python examples/deploy.py RUN/export --onnx                # the same loop on onnxruntime (export --onnx first)
     python examples/deploy.py RUN/export --env omp_bench/metaworld-reach --steps 200 --seed 3
+    (a plugin task's run, gym:<module>:<env id>, runs on its own environment, the module importable)
 
 The policy sees a rolling window of the last n_obs_steps observations (the first one repeated at reset, as
 omp-bench's evaluation does) and returns a chunk of n_action_steps actions, executed one per control step before
@@ -23,6 +24,7 @@ import numpy as np
 import torch
 
 from omp_bench import load_policy
+from omp_bench.envs import gym_tasks, gymnasium_env
 
 
 class ChunkedController:
@@ -80,13 +82,18 @@ def main(argv=None) -> dict:
 
         session = onnx_policy_session(args.export, args.threads)
     env_id = args.env or f"omp_bench/{cfg.task}"
-    if env_id not in gymnasium.registry:  # a dataset without a simulator, a plugin task, a typo
-        parser.error(f"no gymnasium environment {env_id!r} (the run's task is {cfg.task!r}): give --env ID, your "
-                     f"robot's environment, with its module imported where gymnasium can find it")
-    # omp-bench's own tasks take the run's sizes; another environment is built as its author registered it
     sizes = dict(points=cfg.env.points, episode_length=cfg.env.episode_length, n_obs_steps=policy.n_obs_steps,
-                 n_action_steps=policy.n_action_steps) if env_id.startswith("omp_bench/") else {}
-    env = gymnasium.make(env_id, **sizes)
+                 n_action_steps=policy.n_action_steps)
+    if args.env is None and gym_tasks.is_plugin(cfg.task):
+        # a plugin task (docs/tasks.md): its own environment, its clouds brought to the run's points as evaluation
+        # brings them (its module imported by the task's name)
+        env = gymnasium_env.make(cfg.task, **sizes)
+    else:
+        if env_id not in gymnasium.registry:  # a dataset without a simulator, a typo
+            parser.error(f"no gymnasium environment {env_id!r} (the run's task is {cfg.task!r}): give --env ID, your "
+                         f"robot's environment, with its module imported where gymnasium can find it")
+        # omp-bench's own tasks take the run's sizes; another environment is built as its author registered it
+        env = gymnasium.make(env_id, **(sizes if env_id.startswith("omp_bench/") else {}))
     steps = args.steps or getattr(env.unwrapped, "episode_length", None) or env.spec.max_episode_steps or 200
     controller = ChunkedController(policy, session, args.seed)
     obs, _ = env.reset(seed=args.seed)

@@ -4,6 +4,8 @@ evaluated, re-evaluated and tabled through the CLI."""
 import json
 import os
 import re
+import subprocess
+import sys
 from pathlib import Path
 
 import numpy as np
@@ -22,7 +24,7 @@ def _env_with_plugin_path() -> dict:
 
 
 @pytest.mark.slow
-def test_plugin_task_trains_evaluates_reevaluates_and_tables(cli, tmp_path, plugin_on_path):
+def test_plugin_task_trains_evaluates_reevaluates_deploys_and_tables(cli, tmp_path, plugin_on_path):
     from omp_bench.core.config import resolve
     from omp_bench.data.demos import DemoSettings, ensure
 
@@ -46,6 +48,12 @@ def test_plugin_task_trains_evaluates_reevaluates_and_tables(cli, tmp_path, plug
     assert reeval.returncode == 0, reeval.stdout + reeval.stderr
     result = json.loads((run_dir / "reeval-best.json").read_text())
     assert result["episodes"] == 3 and len(result["seeds"]) == 3
+
+    deployed = subprocess.run([sys.executable, str(HERE.parents[1] / "examples" / "deploy.py"), run_dir / "export",
+                               "--steps", "12"], capture_output=True, text=True, env=env, timeout=300)
+    assert deployed.returncode == 0, deployed.stderr
+    summary = json.loads(deployed.stdout.splitlines()[-1])  # 12 steps of the plugin env, 3 actions a call
+    assert (summary["steps"], summary["calls"]) == (12, 4)
 
     table = cli("table", "--results", results, env=env)
     assert table.returncode == 0, table.stderr
