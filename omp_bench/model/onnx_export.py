@@ -17,8 +17,11 @@ torch.export-based exporter (dynamo=True, with onnxscript) took about 13x longer
 """
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import io
+import os
+import sys
 import warnings
 from pathlib import Path
 
@@ -79,12 +82,33 @@ def to_onnx(policy, cfg, example: dict) -> bytes:
     dynamic = {"point_cloud": {0: "batch", 2: "points"}, "agent_pos": {0: "batch"}, "noise": {0: "batch"},
                "action": {0: "batch"}, "action_pred": {0: "batch"}}
     buffer = io.BytesIO()
-    with warnings.catch_warnings():  # the tracer's notes on shapes read as Python values: static in this graph
+    # the tracer's warnings are notes on shapes read as Python values (static in this graph); a failing export
+    # logs its whole graph to the process's stdout from C++ (torch 2.13 leaves that log on), not for a user's eyes
+    with warnings.catch_warnings(), _stdout_discarded():
         warnings.simplefilter("ignore")
-        torch.onnx.export(sampler, (obs["point_cloud"], obs["agent_pos"], noise), buffer, dynamo=False,
-                          input_names=list(INPUTS), output_names=list(OUTPUTS), dynamic_axes=dynamic,
-                          opset_version=OPSET)
+        try:
+            torch.onnx.export(sampler, (obs["point_cloud"], obs["agent_pos"], noise), buffer, dynamo=False,
+                              input_names=list(INPUTS), output_names=list(OUTPUTS), dynamic_axes=dynamic,
+                              opset_version=OPSET)
+        except Exception as exc:  # an operator ONNX lacks (a plugin method's sampler), a graph over protobuf's 2 GB
+            first = (str(exc).strip().splitlines() or [type(exc).__name__])[0][:300]
+            raise UserError(f"method {cfg.method}: its sampler does not export to ONNX (opset {OPSET}): "
+                            f"{first}") from None
     return buffer.getvalue()
+
+
+@contextlib.contextmanager
+def _stdout_discarded():
+    """File descriptor 1 sent to /dev/null for the block (what C++ writes there too), then given back."""
+    sys.stdout.flush()
+    saved = os.dup(1)
+    try:
+        with open(os.devnull, "w") as null:
+            os.dup2(null.fileno(), 1)
+            yield
+    finally:
+        os.dup2(saved, 1)
+        os.close(saved)
 
 
 def session(model: bytes | Path, threads: int = 1):

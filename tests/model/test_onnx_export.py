@@ -46,6 +46,20 @@ def test_the_onnx_sampler_equals_torch_to_1e4(method, trained_looking_policy):
     assert onnx_export.max_error(other, sess, *window(2, 64, 3)) > onnx_export.TOLERANCE
 
 
+def test_a_sampler_with_an_operator_onnx_lacks_is_refused_in_one_line(trained_looking_policy, monkeypatch, capfd):
+    """A plugin method's sampler may use what ONNX has no operator for: one line naming the method and the op."""
+    from omp_bench.core.errors import UserError
+
+    cfg, policy = trained_looking_policy("flowpolicy")
+    sample = policy.objective.sample
+    monkeypatch.setattr(policy.objective, "sample", lambda net, noise, cond: torch.special.zeta(
+        sample(net, noise, cond).abs() + 2.0, torch.tensor(2.0)))
+    with pytest.raises(UserError, match=r"^method flowpolicy: its sampler does not export to ONNX \(opset 17\): "
+                                        r"Exporting the operator 'aten::special_zeta' to ONNX opset version 17 is "
+                                        r"not supported$"):
+        onnx_export.to_onnx(policy, cfg, window(2, 32, 0)[0])
+    assert "graph" not in capfd.readouterr().out  # the exporter's own dump of the graph stays out of the output
+
 # a finished smoke run: one epoch, one 12-step evaluation episode
 RUN_SETTINGS = {"env": {"episode_length": 12}, "eval": {"episodes": 1}, "train": {"epochs": 1}}
 
