@@ -14,7 +14,8 @@ from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
 from contextlib import contextmanager
 from typing import Callable, Iterator
 
-from omp_bench.data import demos
+# demos imports this module to run its pools, so this one does not import demos back (tests/test_imports.py holds
+# the package free of cycles): the caller hands over its Recorder class, which a spawned worker unpickles by name
 
 # One thread a worker (the processes already fill the cores): BLAS and OpenMP pools of one (the point-cloud
 # transforms' matmuls would otherwise start a thread per core in every worker), and Mesa's software renderer
@@ -22,16 +23,17 @@ from omp_bench.data import demos
 ONE_THREAD = {**{name: "1" for name in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS")},
               "LP_NUM_THREADS": "0"}
 
-_recorder: tuple[demos.DemoSettings, demos.Recorder] | None = None
+_recorder = None  # (DemoSettings, demos.Recorder) of this worker's last episode
 
 
-def _episode(settings: demos.DemoSettings, seed: int):
-    """In a worker: one expert episode of `settings` from `seed` (None if it fails the filter)."""
+def _episode(recorder_class: type, settings, seed: int):
+    """In a worker: one expert episode of `settings` (a demos.DemoSettings) from `seed` (None if it fails the
+    filter), by a recorder_class (demos.Recorder) kept for the next episode of the same settings."""
     global _recorder
     if _recorder is None or _recorder[0] != settings:
         if _recorder is not None:
             _recorder[1].close()
-        _recorder = (settings, demos.Recorder(settings))
+        _recorder = (settings, recorder_class(settings))
     return _recorder[1].episode(seed)
 
 
@@ -48,10 +50,10 @@ def _one_thread_children() -> Iterator[None]:
             os.environ.pop(k, None) if v is None else os.environ.__setitem__(k, v)
 
 
-def roll_out(accepts: list[demos.Acceptance], workers: int,
-             on_done: Callable[[demos.Acceptance], None] | None = None,
-             on_episode: Callable[[demos.Acceptance, int], None] | None = None) -> None:
-    """Roll out episodes for every dataset in `accepts` on `workers` processes until each has its episodes.
+def roll_out(accepts: list, workers: int, recorder_class: type,
+             on_done: Callable | None = None, on_episode: Callable | None = None) -> None:
+    """Roll out episodes for every dataset in `accepts` (demos.Acceptance) on `workers` processes, each episode
+    recorded by a `recorder_class` (demos.Recorder), until each dataset has its episodes.
     The earlier datasets' seeds go first, so they finish (and `on_done` writes them) while later ones still run.
     A dataset whose expert fails too often raises its UserError here; the datasets already done stay done."""
     workers = max(1, min(workers, sum(a.wanted for a in accepts)))
@@ -66,7 +68,7 @@ def roll_out(accepts: list[demos.Acceptance], workers: int,
                 if accept is None:
                     return
                 seed = accept.issue()
-                in_flight[pool.submit(_episode, accept.settings, seed)] = (accept, seed)
+                in_flight[pool.submit(_episode, recorder_class, accept.settings, seed)] = (accept, seed)
 
         fill()
         try:

@@ -200,7 +200,7 @@ def generate(settings: DemoSettings, out: Path, progress=None, workers: int = 1)
     if workers > 1:
         from omp_bench.data import demo_pool
 
-        demo_pool.roll_out([accept], workers, on_episode=on_episode)
+        demo_pool.roll_out([accept], workers, Recorder, on_episode=on_episode)
     else:
         roll_out_serially(accept, on_episode)
     return write(accept, out)
@@ -272,7 +272,7 @@ def _make(settings: list[DemoSettings], workers: int | None, on_episode=None) ->
         if accepts and workers > 1:
             from omp_bench.data import demo_pool
 
-            demo_pool.roll_out(accepts, workers, on_done=_store, on_episode=on_episode)
+            demo_pool.roll_out(accepts, workers, Recorder, on_done=_store, on_episode=on_episode)
         for accept in accepts if workers <= 1 else ():
             roll_out_serially(accept, on_episode)
             _store(accept)
