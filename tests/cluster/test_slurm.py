@@ -84,7 +84,9 @@ def start_sweep(args, log_path: Path) -> subprocess.Popen:
                             stderr=subprocess.STDOUT, env=dict(os.environ, COLUMNS="200"))
 
 
-@pytest.mark.timeout(1800)  # about 4 minutes on an idle 2-core machine; each attempt gets less done under load
+# about 4 minutes on an idle 2-core machine; each attempt gets less done under load: 22 minutes with
+# a parallel `make test` at load 15 (2026-12-17; 13 requeues by epoch 213 of 240)
+@pytest.mark.timeout(3600)
 def test_time_limit_and_scontrol_requeue_resume_with_every_evaluation_once(tmp_path, slurm, same_training):
     """Two sweeps at once. "limit": one run with a 2-minute limit and more work than fits in one attempt; submitit
     signals it before the limit, it checkpoints and requeues itself (maybe more than once). "requeue": one run
@@ -113,7 +115,7 @@ def test_time_limit_and_scontrol_requeue_resume_with_every_evaluation_once(tmp_p
                    status_of(requeued).get("state") == "running", 600, "the run to start again after the requeue")
         back_after = time.time() - t0
         for exp, sweep in sweeps.items():
-            assert sweep.wait(timeout=1500) == 0, (tmp_path / f"{exp}.log").read_text()
+            assert sweep.wait(timeout=3300) == 0, (tmp_path / f"{exp}.log").read_text()  # it ends with its run
     finally:
         for sweep in sweeps.values():
             if sweep.poll() is None:
