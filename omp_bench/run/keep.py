@@ -35,13 +35,12 @@ def kept_state(module, precision: str) -> dict:
 
     dtype = getattr(torch, precision)
     params = {name for name, _ in module.named_parameters()}
-    out = {}
-    for name, value in module.state_dict().items():
-        value = value.detach()
-        if name in params and value.is_floating_point() and value.dtype != dtype:
-            rounded = value.to(dtype)
-            value = rounded if bool(torch.isfinite(rounded).all()) else value
-        out[name] = value
+    out = {name: value.detach() for name, value in module.state_dict().items()}
+    rounded = {name: value.to(dtype) for name, value in out.items()
+               if name in params and value.is_floating_point() and value.dtype != dtype}
+    if rounded:  # one read of the device for every tensor's check (this runs at each evaluation)
+        finite = torch.stack([torch.isfinite(r).all() for r in rounded.values()]).tolist()
+        out.update({name: r for (name, r), ok in zip(rounded.items(), finite) if ok})
     return out
 
 

@@ -155,3 +155,23 @@ def test_a_folder_from_before_these_settings_ends_as_it_did(before_the_end, smok
     _, policy, info = reeval.load_checkpoint_policy(run_dir, "last", "cpu")
     assert info["checkpoint_precision"] == "float32"
     assert all(torch.equal(policy.state_dict()[k], v) for k, v in export.items())
+
+
+def test_a_kept_policy_is_rounded_with_one_host_wait_and_keeps_what_float16_cannot_hold():
+    """kept_state runs at every evaluation on the training device: it read each parameter's finite check on its
+    own (a wait for the device per tensor, ten here, hundreds at the paper size); now one read answers them all.
+    Counted on the meta device (bench/host_syncs.py); the rounding itself on the CPU."""
+    from omp_bench.bench.host_syncs import HostSyncs
+
+    net = torch.nn.Sequential(*[torch.nn.Linear(4, 4) for _ in range(5)]).to("meta")
+    with HostSyncs() as syncs:
+        kept = keep.kept_state(net, "float16")
+    assert len(syncs.events) <= 1, syncs.events
+    assert {v.dtype for v in kept.values()} == {torch.float16}
+    net = torch.nn.Sequential(torch.nn.Linear(2, 2), torch.nn.BatchNorm1d(2)).to("cpu")
+    with torch.no_grad():
+        net[0].weight[0, 0] = 1e6  # beyond float16's range
+    kept = keep.kept_state(net, "float16")
+    assert kept["0.weight"].dtype == torch.float32 and torch.equal(kept["0.weight"], net[0].weight)
+    assert kept["0.bias"].dtype == torch.float16 and kept["1.weight"].dtype == torch.float16
+    assert kept["1.running_mean"].dtype == torch.float32  # a buffer stays as it is
