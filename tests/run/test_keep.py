@@ -124,9 +124,9 @@ def test_a_kill_between_any_two_writes_of_the_end_leaves_a_run_that_finishes(bef
                 break  # all its writes done before the kill point: the run has finished
             except Kill:
                 killed.append(writes)
-    # killed before the checkpoint, the export, the last top-k entry's reference and latest.pt's bookkeeping
-    assert killed[:3] == [[], ["atomic_torch_save"], ["atomic_torch_save", "replace_dir"]] and len(killed) >= 4, \
-        killed
+    # killed before the export, the last top-k entry's reference and latest.pt's bookkeeping (the rerun resumes
+    # from the checkpoint of the last epoch, which it no longer writes again: run/train.py, `epoch != saved`)
+    assert killed[:3] == [[], ["replace_dir"], ["replace_dir", "atomic_torch_save"]] and len(killed) >= 3, killed
     finish_without_training(cfg, run_dir)
     assert_finished(cfg, run_dir, logs)
 
