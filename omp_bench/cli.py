@@ -897,12 +897,12 @@ def list_suites():
 
     table = Table(title="suites")
     for col in ("suite", "tasks", "groups", "description"):
-        table.add_column(col)
+        table.add_column(col, no_wrap=col != "description")  # a group list read whole; the description wraps
     for name in suites.available_suites():
         s = suites.load_suite(name)
         groups = ", ".join(f"{g} {len(ts)}" for g, ts in s.groups.items())
         table.add_row(name, str(len(s.tasks)), groups, s.description)
-    console.print(table)
+    _wide().print(table)
 
 
 def _list_yaml_files(kind: str):

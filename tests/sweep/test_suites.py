@@ -81,7 +81,8 @@ def test_cli_lists_suites():
 
     from omp_bench.cli import app
 
-    result = CliRunner().invoke(app, ["list", "suites"], env={"COLUMNS": "200"})
+    # no COLUMNS: under pytest-xdist the module's console was made at 80 columns, and a group list wrapped there
+    result = CliRunner().invoke(app, ["list", "suites"])
     assert result.exit_code == 0, result.output
     for name in SHIPPED:
         assert name in result.output
