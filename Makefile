@@ -66,11 +66,15 @@ gpu-check: install
 	$(BIN)/python -m omp_bench.bench.gpu_check --out results/bench/gpu_check.md
 
 # -rs: every skipped test says why (on a CPU machine only the CUDA-only ones should; the cluster tests run in test-cluster)
+# The tests run on one pytest-xdist worker per core (at most 4: the paper-size test alone holds 10 GB), each test
+# process on one thread (tests/conftest.py), so the workers fill the cores without oversubscribing them.
+TEST_WORKERS ?= $(shell $(PYTHON) -c "import os; print(min(len(os.sched_getaffinity(0)), 4))")
+
 test: install
-	$(BIN)/python -m pytest -q -rs
+	$(BIN)/python -m pytest -q -rs -n $(TEST_WORKERS)
 
 test-fast: install
-	$(BIN)/python -m pytest -q -m "not slow"
+	$(BIN)/python -m pytest -q -m "not slow" -n $(TEST_WORKERS)
 
 # Can the tests fail? Each mutant of tests/mutants/mutants.toml (a small patch of real code) is applied to a temporary
 # copy of the repository and the tests that own that code run there: killed or survived, exit 1 if one survives.

@@ -77,6 +77,8 @@ def _run_ahead(request, test_name: str, param: str, work, workers: int = 2) -> d
             value = item.callspec.params[param]
             values.append(tuple(value) if isinstance(value, list) else value)
     factory = request.getfixturevalue("tmp_path_factory")
+    if os.environ.get("PYTEST_XDIST_WORKER"):  # the xdist workers already fill the cores: one case at a time
+        workers = 1
     pool = ThreadPoolExecutor(workers)
     request.addfinalizer(lambda: pool.shutdown(cancel_futures=True))
     return {v: pool.submit(work, v, factory.mktemp("case")) for v in dict.fromkeys(values)}
