@@ -191,24 +191,37 @@ def train_method(method: str, s: SpectralSettings, eval_set: dict, progress=None
     obj = objective(method, s)
     opt = torch.optim.Adam(net.parameters(), lr=s.lr)
     data = torch.Generator().manual_seed(s.seed + 1)
-    results, losses = {}, []
-    start = time.perf_counter()
-    for step in range(1, s.budgets[-1] + 1):
+
+    def step() -> float:
         x, cond = trajectories(random_phases(s.batch, s, data), s)
         loss, _ = obj.loss(call, x, cond)
         opt.zero_grad(set_to_none=True)
         loss.backward()
         opt.step()
-        losses.append(loss.item())
-        if step in s.budgets:
-            pred = obj.sample(call, eval_set["noise"], eval_set["cond"])
-            r = response(pred, eval_set["x"], s.freqs)
-            r["example"] = pred[0, :, 0].tolist()
+        return loss.item()
+
+    def measure() -> dict:
+        pred = obj.sample(call, eval_set["noise"], eval_set["cond"])
+        return {**response(pred, eval_set["x"], s.freqs), "example": pred[0, :, 0].tolist()}
+
+    return train_to_budgets(method, s.budgets, step, measure, progress)
+
+
+def train_to_budgets(method: str, budgets, step, measure, progress=None) -> dict:
+    """Run `step` (one optimiser step, returning its loss) up to the last budget and `measure` the model at each
+    budget, with the mean loss of the last 50 steps and the seconds so far: {'budgets': {step: ...}, 'seconds'}.
+    Both variants of the experiment (here and prelim/spectral_flowtime.py) train through it."""
+    results, losses = {}, []
+    start = time.perf_counter()
+    for n in range(1, budgets[-1] + 1):
+        losses.append(step())
+        if n in budgets:
+            r = measure()
             r["loss"] = sum(losses[-50:]) / len(losses[-50:])
             r["seconds"] = time.perf_counter() - start
-            results[step] = r
+            results[n] = r
             if progress:
-                progress(method, step, r)
+                progress(method, n, r)
     return {"budgets": results, "seconds": time.perf_counter() - start}
 
 

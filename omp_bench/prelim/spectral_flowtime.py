@@ -18,7 +18,6 @@ Measured, beside the paper's "about 1/64" at 8 Hz against 1 Hz:
 from __future__ import annotations
 
 import math
-import time
 from dataclasses import asdict, dataclass
 
 import torch
@@ -26,7 +25,7 @@ from torch import nn
 
 from omp_bench.core.errors import UserError
 from omp_bench.prelim.report import markdown_table
-from omp_bench.prelim.spectral import TimeEmbed, response
+from omp_bench.prelim.spectral import TimeEmbed, response, train_to_budgets
 
 METHODS = ("flow", "meanflow")
 LABELS = {"flow": "flow matching (regresses v)", "meanflow": "MeanFlow (regresses u, inverse transform)"}
@@ -149,9 +148,8 @@ def train_method(method: str, s: FlowTimeSettings, eval_set: dict, progress=None
     net = TimeMLP(s)
     opt = torch.optim.Adam(net.parameters(), lr=s.lr)
     g = torch.Generator().manual_seed(s.seed + 1)  # the same phases and times for both
-    results, losses = {}, []
-    start = time.perf_counter()
-    for step in range(1, s.budgets[-1] + 1):
+
+    def step() -> float:
         phases, r, t = draw(s.batch, s, g)
         if method == "flow":
             loss = (net(t, t, phases) - velocity(t, phases, s)).pow(2).mean()
@@ -160,17 +158,13 @@ def train_method(method: str, s: FlowTimeSettings, eval_set: dict, progress=None
         opt.zero_grad(set_to_none=True)
         loss.backward()
         opt.step()
-        losses.append(loss.item())
-        if step in s.budgets:
-            pred = implied_velocity(method, net, eval_set["t"], eval_set["phases"]).reshape(eval_set["v"].shape)
-            res = response(pred, eval_set["v"], s.freqs)
-            res["example"] = pred[0, :, 0].tolist()
-            res["loss"] = sum(losses[-50:]) / len(losses[-50:])
-            res["seconds"] = time.perf_counter() - start
-            results[step] = res
-            if progress:
-                progress(method, step, res)
-    return {"budgets": results, "seconds": time.perf_counter() - start}
+        return loss.item()
+
+    def measure() -> dict:
+        pred = implied_velocity(method, net, eval_set["t"], eval_set["phases"]).reshape(eval_set["v"].shape)
+        return {**response(pred, eval_set["v"], s.freqs), "example": pred[0, :, 0].tolist()}
+
+    return train_to_budgets(method, s.budgets, step, measure, progress)
 
 
 def run(s: FlowTimeSettings, progress=None) -> dict:
