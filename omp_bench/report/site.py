@@ -173,10 +173,8 @@ def _copy_if_changed(src: Path, dst: Path) -> None:
     s = src.stat()
     if dst.exists() and dst.stat().st_size == s.st_size and int(dst.stat().st_mtime) == int(s.st_mtime):
         return
-    dst.parent.mkdir(parents=True, exist_ok=True)
-    tmp = dst.with_name(f".{dst.name}.tmp")
-    shutil.copy2(src, tmp)
-    tmp.replace(dst)
+    with store.replacing(dst, needed=lambda: s.st_size) as tmp:  # a full disk: one line, no temporary left
+        shutil.copy2(src, tmp)
 
 
 # -- statistics -----------------------------------------------------------------------------------------------

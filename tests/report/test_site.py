@@ -227,3 +227,20 @@ def test_watch_rebuilds_when_a_run_writes(built, experiment, tmp_path):
         proc.terminate()
         proc.wait(timeout=30)
         rundir.write_status(run, **before)
+
+
+def test_a_site_file_copied_onto_a_full_disk_is_one_line_and_leaves_no_temporary(tmpfs, tmp_path):
+    """A video or checkpoint figure copied into the site goes through core/store's temporary-then-rename: on a full
+    disk a DiskFull line (exit 2), nothing half-copied beside it. Before, an OSError traceback, and a
+    `.name.tmp` left on the disk (a fixed name, which two builds of one site also shared)."""
+    src = tmp_path / "video.mp4"
+    src.write_bytes(b"x" * (2 << 20))
+    disk = tmpfs(tmp_path / "disk", 1)
+    with pytest.raises(store.DiskFull, match="no space left on device to write"):
+        site._copy_if_changed(src, disk / "videos" / "video.mp4")
+    assert [p.name for p in (disk / "videos").iterdir()] == []
+    small = tmp_path / "small.mp4"
+    small.write_bytes(b"y" * 1000)
+    site._copy_if_changed(small, disk / "videos" / "small.mp4")
+    assert (disk / "videos" / "small.mp4").read_bytes() == small.read_bytes()
+    assert int((disk / "videos" / "small.mp4").stat().st_mtime) == int(small.stat().st_mtime)
