@@ -399,7 +399,8 @@ def profile_train_step(method: str = typer.Option("omp-dde", help="Method."),
         row["of_peak"] = row["gflops_per_s"] / peak
     head = profiling.header("cpu", batch=batch)
     head.update(method=method, points=points, matmul=f"{peak:.1f} GFLOP/s ({step_rate.MATMUL_SIZE}^2 fp32, "
-                                                     f"{torch.get_num_threads()} thread(s))")
+                                                     f"{torch.get_num_threads()} thread(s))",
+                rates="GFLOP per second of CPU time")
     md = profiling.markdown(head, rows, [("network", "network"), ("conv_impl", "conv"), ("params_m", "params (M)"),
                                          ("step_seconds", "step (s)"), ("encoder_share", "encoder share"),
                                          ("gflop", "GFLOP / step"), ("gflops_per_s", "GFLOP/s"),

@@ -270,7 +270,7 @@ class StepTimeResult:
     step_seconds: float  # median over timed steps
     encoder_share: float  # fraction of a step's forward + backward spent in the point-cloud encoder
     gflop: float = 0.0  # one step's FLOPs, forward and backward (bench/step_rate.py)
-    gflops_per_s: float = 0.0
+    gflops_per_s: float = 0.0  # per second of CPU time (all threads), as step_rate.matmul_gflops
     top_ops: list | None = None  # where the step's time goes (step_rate.top_ops), for a step far from the peak
 
 
@@ -285,7 +285,10 @@ def measure_train_step(method: str, task: str, profile: str, conv_impl: str, bat
     policy = build(cfg, device)
     b = synthetic_batch(cfg, batch, points, device)
     step = training_step(cfg, policy, b)
-    times = time_calls(step, device, steps, warmup=1)
+    step()  # warm-up
+    c0 = time.process_time()
+    times = time_calls(step, device, steps, warmup=0)
+    cpu_seconds = (time.process_time() - c0) / steps  # the rate's clock: a shared machine's waits do not count
 
     def encoder_fwd_bwd():  # a timing probe of the encoder's share, not a training step: nothing is updated
         policy.encode(b["obs"]).sum().backward()
@@ -295,7 +298,7 @@ def measure_train_step(method: str, task: str, profile: str, conv_impl: str, bat
     flops, by_op = step_rate.count_flops(step)
     result = StepTimeResult(f"{profile} {tuple(cfg.network.down_dims)}", conv_impl,
                             sum(p.numel() for p in policy.parameters()) / 1e6, batch, med,
-                            float(np.median(enc)) / med, flops / 1e9, flops / med / 1e9)
+                            float(np.median(enc)) / med, flops / 1e9, flops / cpu_seconds / 1e9)
     if peak_gflops is not None and result.gflops_per_s < step_rate.FAR_FROM_PEAK * peak_gflops:
         result.top_ops = step_rate.top_ops(step, by_op)
     return result

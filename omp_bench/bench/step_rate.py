@@ -1,6 +1,6 @@
 """How far a training step is from the CPU's limit: its FLOPs (torch.utils.flop_counter.FlopCounterMode, forward
 and backward of every counted op: matmuls, convolutions, attention), its rate, this CPU's measured matmul rate on
-the same thread count (a 2048 x 2048 fp32 matmul), and, for a step far from that rate, the ops its time goes to
+the same thread count (a 2048 x 2048 fp32 matmul), both per second of CPU time, and, for a step far from that rate, the ops its time goes to
 (torch.profiler, self CPU time, with each op's own FLOP rate where the counter counts it)."""
 from __future__ import annotations
 
@@ -16,15 +16,17 @@ FAR_FROM_PEAK = 0.5  # a step below half the matmul rate gets its per-op profile
 
 
 def matmul_gflops(n: int = MATMUL_SIZE, repeats: int = 5) -> float:
-    """The median rate of an n x n fp32 matmul on torch's current thread count, in GFLOP/s (2 n^3 per product)."""
+    """The median rate of an n x n fp32 matmul on torch's current thread count, in GFLOP (2 n^3 a product) per
+    second of this process's CPU time: on a shared machine the waits for a core do not count (on an idle one, with
+    one thread, CPU and wall time agree)."""
     g = torch.Generator().manual_seed(0)
     a, b = torch.rand(n, n, generator=g), torch.rand(n, n, generator=g)
     torch.mm(a, b)  # warm-up: the first call allocates and picks its kernel
     seconds = []
     for _ in range(repeats):
-        t0 = time.perf_counter()
+        t0 = time.process_time()
         torch.mm(a, b)
-        seconds.append(time.perf_counter() - t0)
+        seconds.append(time.process_time() - t0)
     return 2 * n ** 3 / float(np.median(seconds)) / 1e9
 
 
