@@ -346,7 +346,7 @@ def profile_latency(methods_: str = typer.Option("all", "--methods", help="Metho
         require_onnx()
     from omp_bench.bench import interleaved, latency, profiling  # torch: after the checks
 
-    load_before = interleaved.load_average()
+    load = interleaved.LoadSpan()
     with console.status(f"{calls} interleaved rounds ({profile} network) ..."):
         rows = latency.measure_floor_latency(chosen, task, profile, dev, calls, warmup, compile_=compile_, onnx=onnx)
     head = profiling.header(dev, batch=1, compiled=compile_)
@@ -355,7 +355,7 @@ def profile_latency(methods_: str = typer.Option("all", "--methods", help="Metho
 
         head["onnxruntime"] = onnxruntime.__version__
     head.update(profile=profile, rounds=calls, warmup=warmup, clock=latency.reported_clock(dev),
-                load=f"{load_before} before, {interleaved.load_average()} after")
+                load=load.text())
     # the JSON keeps the reported clock's rows (what `plot speed-success` reads); the Markdown shows every clock
     profiling.save_json(out, head, [r for r in rows if r.clock == head["clock"]])
     md = profiling.markdown(head, [asdict(r) for r in rows], latency.COLUMNS)
@@ -478,13 +478,13 @@ def profile_derivatives(task: str = typer.Option("adroit-hammer", help="Task who
     preflight.file_path(out, "--out")
     dev = envinfo.resolve_device(device)
     from omp_bench.bench import derivatives, interleaved, profiling  # torch: after the checks
-    load_before = interleaved.load_average()
+    load = interleaved.LoadSpan()
     steps = len(derivatives.CONFIGURATIONS)
     with console.status(f"{rounds} interleaved rounds of {steps} training steps ({profile} network) ..."):
         rows, goals = derivatives.compare_derivative_steps(task, profile, batch, points, rounds, dev)
     head = profiling.header(dev, batch=batch)
     head.update(profile=profile, task=task, points=points, rounds=rounds,
-                load=f"{load_before} before, {interleaved.load_average()} after")
+                load=load.text())
     md = derivatives.markdown(head, rows, goals)
     atomic_write_text(out, md)
     print(md)
@@ -517,14 +517,14 @@ def bench_dde_precision(down_dims: str = typer.Option("512,1024,2048", help="UNe
     from omp_bench.bench import dde_precision, interleaved, profiling  # torch: after the checks
 
     torch.set_num_threads(int(os.environ.get("OMP_BENCH_THREADS", "1")))  # what the header says
-    load_before = interleaved.load_average()
+    load = interleaved.LoadSpan()
     with console.status(f"du/dt errors on a UNet of widths {dims} ..."):
         c = dde_precision.case(dims, batch, dev, seed)
         rows = dde_precision.table(c, eps)
     head = profiling.header(dev, batch=batch)
     head.update(down_dims=dims, params_m=round(sum(p.numel() for p in c.net.parameters()) / 1e6, 1), seed=seed,
                 tf32="emulated (operands rounded to 10 mantissa bits)" if dev == "cpu" else "the device's",
-                load=f"{load_before} before, {interleaved.load_average()} after")
+                load=load.text())
     md = "_" + ", ".join(f"{k}: {v}" for k, v in head.items()) + "_\n\n" + dde_precision.markdown(rows, eps)
     atomic_write_text(out, md)
     print(md)
@@ -561,12 +561,12 @@ def bench_eval_workers(method: str = typer.Option("omp-dde", help="Method whose 
 
     from omp_bench.bench import eval_workers, interleaved, profiling  # torch and the simulators: after the checks
 
-    load_before = interleaved.load_average()
+    load = interleaved.LoadSpan()
     with console.status(f"{rounds} interleaved rounds of {episodes} episodes, 3 configurations ..."):
         rows, same = eval_workers.compare_eval_workers(method, task, profile, workers, episodes, length, rounds)
     head = profiling.header("cpu", batch=1)
     head.update(method=method, task=task, profile=profile, episodes=episodes, episode_length=length, rounds=rounds,
-                load=f"{load_before} before, {interleaved.load_average()} after",
+                load=load.text(),
                 same_per_episode_results="yes" if same else "NO")
     md = profiling.markdown(head, [asdict(r) for r in rows], interleaved.COLUMNS)
     atomic_write_text(out, md)
@@ -589,14 +589,14 @@ def bench_eval_step(method: str = typer.Option("omp-dde", help="Method whose (un
     _check_rollout_bench(method, task, profile, out)
     from omp_bench.bench import eval_step, interleaved, profiling  # torch and the simulators: after the checks
 
-    load_before = interleaved.load_average()
+    load = interleaved.LoadSpan()
     with console.status(f"{episodes} episodes of {task} ..."):
         stages, totals, clouds = eval_step.measure_eval_step(method, task, profile, episodes, length)
     with console.status(f"{fps_rounds} rounds of FPS variants ..."):
         fps_rows, same, compared = eval_step.compare_fps(clouds, fps_rounds)
     md = eval_step.markdown(stages, totals, fps_rows, same, compared, {
         **profiling.header("cpu", batch=1), "method": method, "task": task, "profile": profile,
-        "episodes": episodes, "load": f"{load_before} before, {interleaved.load_average()} after"})
+        "episodes": episodes, "load": load.text()})
     atomic_write_text(out, md)
     print(md)
 
@@ -622,13 +622,13 @@ def bench_demos(task: str = typer.Option("metaworld-drawer-close", help="Task wh
     preflight.file_path(out, "--out")
     from omp_bench.bench import demo_build, interleaved, profiling
 
-    load_before = interleaved.load_average()
+    load = interleaved.LoadSpan()
     with console.status(f"{rounds} interleaved rounds of {settings.episodes} episodes, serial and {workers} "
                         f"processes ..."):
         rows, hashes = demo_build.compare_demo_build(settings, workers, rounds)
     head = profiling.header("cpu")
     head.update(task=task, profile=profile, episodes=settings.episodes, points=settings.points, rounds=rounds,
-                load=f"{load_before} before, {interleaved.load_average()} after",
+                load=load.text(),
                 same_dataset_hash="yes" if len(hashes) == 1 else f"NO ({len(hashes)} different)",
                 content_hash=sorted(hashes)[0][:16])
     md = profiling.markdown(head, [asdict(r) for r in rows], interleaved.COLUMNS)
@@ -652,12 +652,12 @@ def bench_startup(task: str = typer.Option("metaworld-reach", help="Task whose e
     preflight.file_path(out, "--out")
     from omp_bench.bench import interleaved, profiling, startup
 
-    load_before = interleaved.load_average()
+    load = interleaved.LoadSpan()
     with console.status(f"{rounds} interleaved rounds of 4 fresh processes ..."):
         rows = startup.compare_startup(task, profile, rounds)
     head = profiling.header("cpu", batch=1)
-    head.update(task=task, profile=profile, rounds=rounds, load=f"{load_before} before, "
-                f"{interleaved.load_average()} after", cpu="the child process's own (kernel accounting)")
+    head.update(task=task, profile=profile, rounds=rounds, load=load.text(),
+                cpu="the child process's own (kernel accounting)")
     md = profiling.markdown(head, rows, startup.COLUMNS)
     atomic_write_text(out, md)
     print(md)
@@ -681,12 +681,12 @@ def bench_reeval_workers(run: Optional[Path] = typer.Option(None, "--run", help=
 
     from omp_bench.bench import interleaved, profiling, reeval_workers
 
-    load_before = interleaved.load_average()
+    load = interleaved.LoadSpan()
     with console.status(f"{rounds} interleaved rounds of reeval --episodes {episodes} on 1 and {workers} workers"):
         rows, same, facts = reeval_workers.compare_reeval_workers(run, episodes, workers, rounds)
     head = profiling.header("cpu", batch=1)
-    head.update(**facts, episodes=episodes, rounds=rounds, load=f"{load_before} before, "
-                f"{interleaved.load_average()} after", same_per_episode_results="yes" if same else "NO")
+    head.update(**facts, episodes=episodes, rounds=rounds, load=load.text(),
+                same_per_episode_results="yes" if same else "NO")
     md = profiling.markdown(head, [asdict(r) for r in rows], interleaved.COLUMNS)
     atomic_write_text(out, md)
     print(md)
@@ -708,13 +708,13 @@ def bench_dry_run(suite: str = typer.Option("paper", help="Suite whose sweep is 
     from omp_bench.bench import dry_run, interleaved, profiling
 
     args = ["--suite", suite, "--methods", methods, "--seeds", seeds]
-    load_before = interleaved.load_average()
+    load = interleaved.LoadSpan()
     with console.status(f"{rounds + 1} dry runs of the {suite} sweep ..."):
         rows, said = dry_run.time_dry_run(args, rounds)
     head = profiling.header("cpu")
     head.update(command=f"omp-bench run {' '.join(args)} --dry-run",
                 planned=dry_run.planned(said),
-                load=f"{load_before} before, {interleaved.load_average()} after")
+                load=load.text())
     md = profiling.markdown(head, rows, dry_run.COLUMNS)
     atomic_write_text(out, md)
     print(md)
@@ -733,12 +733,12 @@ def bench_report(runs: int = typer.Option(100, help="Run folders in the syntheti
     preflight.file_path(out, "--out")
     if reps < 100:
         raise UserError(f"--reps must be at least 100 for a 95% interval, got {reps}")
-    load_before = interleaved.load_average()
+    load = interleaved.LoadSpan()
     with console.status(f"{runs} synthetic runs, {3 * rounds} reports ..."):
         rows, made = report_site.time_report(runs, rounds, reps)
     head = profiling.header("cpu")
     head.update(command=f"omp-bench report --experiment bench --reps {reps}", runs=made,
-                load=f"{load_before} before, {interleaved.load_average()} after")
+                load=load.text())
     md = profiling.markdown(head, rows, report_site.COLUMNS)
     atomic_write_text(out, md)
     print(md)

@@ -137,3 +137,13 @@ def clocks_for(device) -> tuple[str, ...]:
 def load_average() -> str:
     """The 1, 5 and 15 minute load averages, recorded with every timing (the machine may be shared)."""
     return " / ".join(f"{v:.2f}" for v in os.getloadavg())
+
+
+class LoadSpan:
+    """The load averages when a measurement starts; `text()` adds those at its end (every bench report says both)."""
+
+    def __init__(self):
+        self.before = load_average()
+
+    def text(self) -> str:
+        return f"{self.before} before, {load_average()} after"
