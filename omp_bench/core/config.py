@@ -427,7 +427,7 @@ def resolve(method: str, task: str, seed: int, profile: str = "paper", overrides
     if cfg.data.expert is not None:  # importable and callable, or refused before any run starts
         from omp_bench.core.imports import load_function
 
-        load_function(cfg.data.expert, "data.expert")
+        load_function(cfg.data.expert, f"data.expert={cfg.data.expert!r}")
     cfg.objective = spec.objective_settings(cfg.objective)  # fills defaults; imports the objective (and torch)
     if cfg.train.compile and cfg.objective.get("derivative") == "jvp" and cfg.objective.get("jvp_mode") == "mp1":
         raise UserError("objective.jvp_mode=mp1 cannot run with train.compile=true (MP1's JVP is a double backward, "

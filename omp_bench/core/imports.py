@@ -31,25 +31,41 @@ def import_module(module: str):
     return loaded
 
 
-def load_object(ref: str, what: str):
-    """The attribute `ref` = module:attribute names; a one-line UserError naming `what` (e.g. data.expert) when
-    the module cannot be imported or lacks it."""
-    module, sep, attr = ref.partition(":")
-    if not sep or not module or not attr:
-        raise UserError(f"{what}={ref!r} must be module:attribute")
+def is_module_name(name: str) -> bool:
+    """A dotted module name: identifiers joined by dots (mylab.envs)."""
+    return all(part.isidentifier() for part in name.split("."))
+
+
+def import_user_module(module: str, what: str):
+    """import_module for the user's own code: any failure while importing it is theirs to see, in one UserError
+    line that begins with `what` is being loaded (e.g. "method 'x' (module path)", "task 'gym:m:Env-v0'")."""
     try:
-        loaded = import_module(module)
-    except Exception as exc:  # whatever the user's module raises on import
-        raise UserError(f"{what}={ref!r}: cannot import module {module!r} ({first_line(exc)})") from None
+        return import_module(module)
+    except ModuleNotFoundError as exc:
+        raise UserError(f"{what}: cannot import module {module!r}: no module named {exc.name!r} (install its "
+                        f"package, or run from the folder that holds it)") from None
+    except Exception as exc:  # whatever the user's module raises on import: one line, its first
+        raise UserError(f"{what}: importing {module!r} raised {first_line(exc)}") from None
+
+
+def load_object(ref: str, what: str, form: str = "module:attribute", example: str = "mylab.experts:policy"):
+    """The attribute `ref` = module:attribute names (a dotted module, a colon, one name of it), imported by
+    import_user_module; every refusal is one UserError line beginning with `what` (e.g. data.expert); `form` and
+    `example` say what a well-formed reference of this kind looks like."""
+    module, sep, attr = ref.partition(":")
+    if not (sep and is_module_name(module) and attr.isidentifier()):
+        raise UserError(f"{what}: {ref!r} is not {form} (e.g. {example}: a dotted module, a colon, a name it "
+                        f"defines)")
+    loaded = import_user_module(module, what)
     try:
         return getattr(loaded, attr)
     except AttributeError:
-        raise UserError(f"{what}={ref!r}: module {module!r} has no {attr!r}") from None
+        raise UserError(f"{what}: module {module!r} has no {attr!r}") from None
 
 
 def load_function(ref: str, what: str):
-    """load_object, refused in one line unless what it names can be called."""
-    fn = load_object(ref, what)
+    """load_object of a module:function, refused in one line unless what it names can be called."""
+    fn = load_object(ref, what, "module:function")
     if not callable(fn):
-        raise UserError(f"{what}={ref!r} is a {type(fn).__name__}, not a function")
+        raise UserError(f"{what}: {ref!r} is a {type(fn).__name__}, not a function")
     return fn

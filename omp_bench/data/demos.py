@@ -61,7 +61,7 @@ def load_expert(ref: str, action_dim: int):
     """The function data.expert names, wrapped so that what it returns is checked: (action_dim,) finite numbers."""
     from omp_bench.core.imports import load_function
 
-    fn = load_function(ref, "data.expert")
+    fn = load_function(ref, f"data.expert={ref!r}")
 
     def act(obs: dict) -> np.ndarray:
         action = np.asarray(fn(obs), dtype=np.float32)

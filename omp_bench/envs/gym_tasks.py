@@ -16,14 +16,13 @@ callable (data.expert = module:function, observation dict -> action), which data
 """
 from __future__ import annotations
 
-import re
 from dataclasses import dataclass
 from functools import lru_cache
 
 import numpy as np
 
 from omp_bench.core.errors import UserError
-from omp_bench.core.imports import first_line, import_module
+from omp_bench.core.imports import first_line, import_user_module, is_module_name, load_object
 from omp_bench.envs.base import Step
 from omp_bench.envs.task_spec import DEFAULT_EPISODE_LENGTH, TaskSpec
 
@@ -31,7 +30,6 @@ PREFIX = "gym:"
 FAMILY = "gym"
 ENTRY_POINT_GROUP = "omp_bench.tasks"
 SUCCESS_RULES = ("any", "end")
-_MODULE = re.compile(r"[A-Za-z_][\w]*(\.[A-Za-z_][\w]*)*")
 
 
 def is_plugin(name: str) -> bool:
@@ -62,17 +60,10 @@ def parse(name: str) -> tuple[str | None, str]:
     module, sep, env_id = rest.partition(":")
     if not sep:
         module, env_id = None, rest
-    if not env_id or (module is not None and not _MODULE.fullmatch(module)):
+    if not env_id or (module is not None and not is_module_name(module)):
         raise UserError(f"task {name!r}: expected gym:<env id> or gym:<module>:<env id>, e.g. "
                         f"gym:mylab.envs:PointMass-v0")
     return module, env_id
-
-
-def _import(name: str, module: str) -> None:
-    try:
-        import_module(module)  # the working directory importable too, as for method plugins
-    except Exception as exc:  # the user's module: any failure while importing it is theirs to see, in one line
-        raise UserError(f"task {name!r}: cannot import module {module!r} ({first_line(exc)})") from None
 
 
 def _entry_points() -> list:
@@ -83,13 +74,16 @@ def _entry_points() -> list:
 
 def _load(ep) -> None:
     """Import an entry point's module (value `module`), or call its function (`module:function`, no arguments)."""
+    what = f"entry point {ep.name!r} ({ep.value}) of group {ENTRY_POINT_GROUP}"
+    if not ep.attr:
+        import_user_module(ep.module, what)
+        return
+    register = load_object(f"{ep.module}:{ep.attr}", what, "module or module:function", "mylab.envs:register")
     try:
-        loaded = ep.load()
-        if callable(loaded):
-            loaded()
-    except Exception as exc:
-        raise UserError(f"entry point {ep.name!r} ({ep.value}) of group {ENTRY_POINT_GROUP} failed: "
-                        f"{first_line(exc)}") from None
+        if callable(register):
+            register()
+    except Exception as exc:  # the distribution's own code: one line, its first
+        raise UserError(f"{what}: calling {ep.attr} raised {first_line(exc)}") from None
 
 
 def load_entry_points() -> list[str]:
@@ -121,7 +115,7 @@ def _registered(name: str, module: str | None, env_id: str) -> None:
     import gymnasium
 
     if module is not None:
-        _import(name, module)
+        import_user_module(module, f"task {name!r}")  # the working directory importable, as for method plugins
     if env_id not in gymnasium.registry:
         loaded = load_entry_points()
         if env_id not in gymnasium.registry:

@@ -16,11 +16,9 @@ from dataclasses import dataclass
 from importlib import metadata
 
 from omp_bench.core.errors import UserError
-from omp_bench.core.imports import first_line, import_module
+from omp_bench.core.imports import load_object
 
 GROUP = "omp_bench.methods"
-_IDENT = r"[A-Za-z_][A-Za-z0-9_]*"
-MODULE_PATH = re.compile(rf"^{_IDENT}(\.{_IDENT})*:{_IDENT}$")  # a dotted module, a colon, a class of it
 # an entry name is a method name: a run folder's name, so one that needs no quoting in a shell
 ENTRY_NAME = re.compile(r"^[A-Za-z0-9][A-Za-z0-9._+=-]*$")
 
@@ -73,20 +71,7 @@ def entry_point(name: str) -> EntryPoint | None:
 def load_class(name: str, target: str, origin: str):
     """The object `module:Class` names (not yet checked to be an Objective: contract.check does that), imported
     with the working directory importable (core/imports.import_module, which passes it on to the workers)."""
-    if not MODULE_PATH.match(target):
-        raise UserError(f"method {name!r}: {target!r} is not module:Class (e.g. mylab.flows:MyFlow: a dotted "
-                        f"module, a colon, the Objective subclass)")
-    module_name, attr = target.split(":")
-    try:
-        module = import_module(module_name)
-    except ModuleNotFoundError as exc:
-        raise UserError(f"method {name!r} ({origin}): cannot import module {module_name!r}: no module named "
-                        f"{exc.name!r} (install its package, or run from the folder that holds it)") from None
-    except Exception as exc:  # the plugin's own import failed: one line, its first
-        raise UserError(f"method {name!r} ({origin}): importing {module_name!r} raised {first_line(exc)}") from None
-    if not hasattr(module, attr):
-        raise UserError(f"method {name!r} ({origin}): module {module_name!r} has no {attr!r}")
-    return getattr(module, attr)
+    return load_object(target, f"method {name!r} ({origin})", "module:Class", "mylab.flows:MyFlow")
 
 
 def source_file(obj) -> str | None:
