@@ -16,19 +16,42 @@ def first_line(exc: Exception) -> str:
 
 def import_module(module: str):
     """importlib.import_module, with the working directory importable as under `python -m`: a module beside the
-    command is found from the console script too (whose sys.path does not hold the working directory). When it
-    is found only there, the working directory joins PYTHONPATH, which the sweep's workers inherit (local
-    processes; sbatch's default --export=ALL; Ray's runtime_env, executors.RUN_ENV)."""
+    command is found from the console script too (whose sys.path does not hold the working directory). Whenever
+    the module is found there (added here, or already first on sys.path under `python -m` or in a notebook), the
+    working directory joins PYTHONPATH, which the sweep's workers inherit (local processes; sbatch's default
+    --export=ALL; Ray's runtime_env, executors.RUN_ENV): a worker that starts in another folder (a Ray cluster's)
+    imports the same module."""
+    cwd = os.getcwd()
     try:
-        return importlib.import_module(module)
+        loaded = importlib.import_module(module)
     except ModuleNotFoundError as exc:
-        cwd = os.getcwd()
         if exc.name != module.split(".")[0] or cwd in sys.path or "" in sys.path:
             raise
-    sys.path.insert(0, cwd)
-    loaded = importlib.import_module(module)
-    os.environ["PYTHONPATH"] = os.pathsep.join(p for p in (cwd, os.environ.get("PYTHONPATH")) if p)
+        sys.path.insert(0, cwd)
+        loaded = importlib.import_module(module)
+    top = module.split(".")[0]
+    if top != _OWN_PACKAGE and cwd in _found_in(sys.modules[top]):
+        _pass_on_to_workers(cwd)
     return loaded
+
+
+# omp-bench's own modules (a built-in method's objective) come to the workers from their installation, also when a
+# command runs in the root of a checkout, where they are found in the working directory as well
+_OWN_PACKAGE = __name__.split(".")[0]
+
+
+def _found_in(top) -> set[str]:
+    """The sys.path folders a top-level module or package (namespace packages too) was found in."""
+    if hasattr(top, "__path__"):
+        return {os.path.dirname(os.path.abspath(p)) for p in top.__path__}
+    where = getattr(top, "__file__", None)
+    return {os.path.dirname(os.path.abspath(where))} if where else set()
+
+
+def _pass_on_to_workers(folder: str) -> None:
+    paths = [p for p in os.environ.get("PYTHONPATH", "").split(os.pathsep) if p]
+    if folder not in paths:
+        os.environ["PYTHONPATH"] = os.pathsep.join([folder, *paths])
 
 
 def is_module_name(name: str) -> bool:

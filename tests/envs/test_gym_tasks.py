@@ -282,3 +282,31 @@ def test_plugin_task_demos_on_two_workers_are_the_serial_build(plugin_on_path, t
     parallel = generate(settings, tmp_path / "parallel.zarr", workers=2)
     assert content_hash(tmp_path / "serial.zarr") == content_hash(tmp_path / "parallel.zarr")
     assert serial["episode_seeds"] == parallel["episode_seeds"] and len(serial["episode_seeds"]) == 3
+
+
+# A sweep's parent, started in `cwd`, resolves the task as planning does (sweep/sweeper._template), then starts a
+# worker in another folder with only what Ray sends a cluster's workers (executors.RUN_ENV): the least a worker gets.
+PARENT = """
+import os, subprocess, sys
+{prelude}
+from omp_bench.envs import tasks
+from omp_bench.sweep.executors import RUN_ENV
+tasks.get("gym:cwd_pointmass:PointMass-v0")
+env = {{"PATH": os.environ["PATH"], **{{k: os.environ[k] for k in RUN_ENV if k in os.environ}}}}
+worker = "from omp_bench.envs import tasks; print(tasks.get('gym:cwd_pointmass:PointMass-v0').points_stored)"
+sys.exit(subprocess.run([sys.executable, "-c", worker], cwd=sys.argv[1], env=env).returncode)
+"""
+
+
+@pytest.mark.parametrize("prelude", ["", "sys.path.insert(0, os.getcwd())"], ids=["console script", "python -m"])
+def test_a_task_module_found_only_in_the_working_directory_reaches_a_worker_started_elsewhere(tmp_path, prelude):
+    """The console script's sys.path lacks the working directory (omp-bench adds it); `python -m omp_bench.cli`
+    puts it first, where the module was found without omp-bench passing the folder on in PYTHONPATH: a Ray
+    cluster's worker, started in a folder of its own, could not import it."""
+    cwd, elsewhere = tmp_path / "cwd", tmp_path / "elsewhere"
+    cwd.mkdir(), elsewhere.mkdir()
+    (cwd / "cwd_pointmass.py").write_text((HERE / "pointmass_task.py").read_text())
+    env = {k: v for k, v in os.environ.items() if k != "PYTHONPATH"}
+    res = subprocess.run([sys.executable, "-P", "-c", PARENT.format(prelude=prelude), str(elsewhere)], cwd=cwd,
+                         env=env, capture_output=True, text=True, timeout=120)
+    assert res.returncode == 0 and res.stdout.split() == ["32"], res.stdout + res.stderr
