@@ -25,11 +25,12 @@ def cache_dir(kind: str) -> Path:
     return path
 
 
-def _umask_mode() -> int:
-    """The mode an ordinary open() would give a new file (mkstemp's own 0600 would hide results from a group)."""
+def _umask() -> int:
+    """This process's umask: the bits an ordinary open() or mkdir() leaves out of a new file's mode (mkstemp's
+    0600 and mkdtemp's 0700 would hide results from a group)."""
     mask = os.umask(0)
     os.umask(mask)
-    return 0o666 & ~mask
+    return mask
 
 
 class DiskFull(UserError):
@@ -69,7 +70,7 @@ def no_space_is_disk_full(path: Path, needed: Callable[[], int] | None = None) -
     try:
         yield
     except Exception as exc:
-        if not _no_space(exc):
+        if isinstance(exc, DiskFull) or not _no_space(exc):  # a DiskFull from within names its own file
             raise
         raise disk_full(path, needed() if needed else None) from None
 
@@ -87,7 +88,7 @@ def replacing(path: Path, suffix: str = ".tmp", needed: Callable[[], int] | None
         fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=suffix)
         os.close(fd)
         try:
-            os.chmod(tmp, _umask_mode())  # mkstemp's 0600 is for temporaries; the result is an ordinary file
+            os.chmod(tmp, 0o666 & ~_umask())  # mkstemp's 0600 is for temporaries; the result is an ordinary file
             yield Path(tmp)
             os.replace(tmp, path)
         except BaseException:
@@ -209,6 +210,39 @@ def file_lock(path: Path) -> Iterator[None]:
             yield
         finally:
             fcntl.flock(f.fileno(), fcntl.LOCK_UN)
+
+
+@contextlib.contextmanager
+def replacing_dir(path: Path, overwrite: bool = True) -> Iterator[Path]:
+    """A new temporary folder beside `path` (its own name: two writers of one target never share it; ordinary
+    permissions) to write; swapped in for `path` (replace_dir) when the block ends without an error, removed
+    otherwise: readers see the old or the new folder, never half of one. overwrite=False: a `path` that appeared
+    meanwhile (another writer's) is kept and the new folder refused in one line. A full disk is DiskFull, raised
+    once the temporary folder is gone (a DiskFull from within, naming the file it was writing, as it came)."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    with no_space_is_disk_full(path):
+        tmp = Path(tempfile.mkdtemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp"))
+        try:
+            os.chmod(tmp, 0o777 & ~_umask())  # mkdtemp's 0700 is for temporaries; the result is an ordinary folder
+            yield tmp
+            if overwrite:
+                replace_dir(tmp, path)
+            else:
+                _rename_new(tmp, path)
+        finally:
+            shutil.rmtree(tmp, ignore_errors=True)
+
+
+def _rename_new(tmp: Path, final: Path) -> None:
+    """Rename tmp to final unless something is there (rename(2) takes the place of an empty folder only)."""
+    try:
+        os.rename(tmp, final)
+    except OSError as exc:
+        if exc.errno not in (errno.EEXIST, errno.ENOTEMPTY, errno.ENOTDIR):
+            raise
+        raise UserError(f"{final} was written by someone else meanwhile; it is kept, and this one is not "
+                        f"(give a new path)") from None
 
 
 def replace_dir(tmp: Path, final: Path) -> None:

@@ -10,7 +10,6 @@ dataset is written beside its place and renamed into it, and an existing path is
 """
 from __future__ import annotations
 
-import shutil
 from pathlib import Path
 
 import numpy as np
@@ -60,14 +59,8 @@ def from_numpy(out: Path | str, point_cloud, state, action, episode_ends, img=No
         raise UserError(f"{out} exists; give a new path for the dataset (nothing was written)")
     preflight.folder_path(out, "dataset")
     arrays, ends = checked_arrays(point_cloud, state, action, episode_ends, img, depth)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    tmp = out.with_name(f".{out.name}.tmp")
-    shutil.rmtree(tmp, ignore_errors=True)
-    try:
+    with store.replacing_dir(out, overwrite=False) as tmp:  # never another conversion's, done meanwhile
         zarr_io.write_dataset(tmp, arrays, ends)
-        store.replace_dir(tmp, out)
-    finally:
-        shutil.rmtree(tmp, ignore_errors=True)
     return zarr_io.sizes(out)
 
 

@@ -11,7 +11,6 @@ from __future__ import annotations
 import hashlib
 import json
 import os
-import shutil
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -19,7 +18,7 @@ import numpy as np
 
 from omp_bench.envs import tasks
 from omp_bench.core.errors import UserError
-from omp_bench.core.store import cache_dir, file_lock, replace_dir
+from omp_bench.core.store import cache_dir, file_lock, replacing_dir
 from omp_bench.data.zarr_io import read_dataset, write_dataset
 
 FAMILY_MIN_SUCCESS = {"metaworld": 5, "adroit": 10, "gym": 1}  # plugin tasks: at least one success step
@@ -242,14 +241,8 @@ def _check_writable(final: Path) -> None:
 def _store(accept: Acceptance) -> None:
     """Write one finished dataset into the cache: a temporary folder renamed into place. Its episodes are then
     dropped (a sweep's datasets do not all fit in memory at once)."""
-    final = accept.settings.path()
-    tmp = final.with_name(f".{final.name}.tmp-{os.getpid()}")
-    shutil.rmtree(tmp, ignore_errors=True)
-    try:
+    with replacing_dir(accept.settings.path()) as tmp:
         write(accept, tmp)
-        replace_dir(tmp, final)
-    finally:
-        shutil.rmtree(tmp, ignore_errors=True)
     accept.episodes.clear()
 
 

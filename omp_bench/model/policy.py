@@ -92,25 +92,15 @@ class Policy(nn.Module):
         the weights to write instead of the module's own (run/keep.py's, at train.kept_precision). The folder is
         written beside its place and swapped in whole: a reader never sees the weights of one export and the
         config of another, and a kill leaves the previous export."""
-        import shutil
-
         from safetensors.torch import save
 
         from omp_bench.core import rundir
-        from omp_bench.core.store import atomic_write_bytes, atomic_write_yaml, replace_dir
+        from omp_bench.core.store import atomic_write_bytes, atomic_write_yaml, replacing_dir
 
-        path = Path(path)
-        tmp = path.with_name(f".{path.name}.tmp")
-        shutil.rmtree(tmp, ignore_errors=True)
-        tmp.mkdir(parents=True)
         state = self.state_dict() if state is None else state
-        try:  # serialised in memory and written by core/store: a full disk is one line, and no side folder is left
+        with replacing_dir(Path(path)) as tmp:  # serialised in memory: a full disk is one line, no side folder left
             atomic_write_bytes(tmp / rundir.EXPORT_WEIGHTS, save({k: v.contiguous() for k, v in state.items()}))
             atomic_write_yaml(tmp / rundir.CONFIG, config)
-        except BaseException:
-            shutil.rmtree(tmp, ignore_errors=True)
-            raise
-        replace_dir(tmp, path)
 
 
 def build_policy(cfg, action_dim: int, state_dim: int, device) -> Policy:

@@ -15,7 +15,13 @@ def full_disk(tmpfs, tmp_path):
     disk = tmpfs(tmp_path / "disk", 1)
     store.atomic_write_json(disk / "state.json", {"epoch": 1})
     store.append_jsonl(disk / "log.jsonl", {"epoch": 1})
-    fd = os.open(disk / "filler", os.O_WRONLY | os.O_CREAT)
+    fill(disk)
+    return disk
+
+
+def fill(disk) -> None:
+    """A file `filler` that takes the disk's last byte."""
+    fd = os.open(disk / "filler", os.O_WRONLY | os.O_CREAT | os.O_APPEND)
     try:
         while True:
             os.write(fd, b"x" * 4096)
@@ -23,7 +29,6 @@ def full_disk(tmpfs, tmp_path):
         pass
     finally:
         os.close(fd)
-    return disk
 
 
 def test_an_atomic_write_on_a_full_disk_is_one_line_and_leaves_the_old_file(full_disk):
@@ -78,3 +83,36 @@ def test_a_dataset_on_a_full_disk_is_disk_full_naming_it(full_disk):
               "state": np.zeros((300, 9), np.float32), "action": np.zeros((300, 4), np.float32)}
     with pytest.raises(store.DiskFull, match=f"no space left on device to write {full_disk / 'd.zarr'}: "):
         write_dataset(full_disk / "d.zarr", arrays, np.array([300]))
+
+
+def test_a_folder_on_a_full_disk_is_disk_full_and_leaves_the_old_folder(full_disk):
+    """store.replacing_dir (a policy's export, a dataset): the failed folder's temporary is gone, the old folder
+    whole. A DiskFull of a write inside names that file and its size; a bare ENOSPC is DiskFull for the folder."""
+    (full_disk / "filler").unlink()
+    with store.replacing_dir(full_disk / "export") as tmp:
+        store.atomic_write_json(tmp / "config.json", {"export": 1})
+    fill(full_disk)
+    with pytest.raises(store.DiskFull, match=r"\.export\.\w+\.tmp/model\.bin: it needs 20000 bytes"):
+        with store.replacing_dir(full_disk / "export") as tmp:
+            store.atomic_write_bytes(tmp / "model.bin", b"w" * 20_000)
+    with pytest.raises(store.DiskFull, match=f"no space left on device to write {full_disk / 'export'}: "):
+        with store.replacing_dir(full_disk / "export") as tmp:
+            (tmp / "model.bin").write_bytes(b"w" * 20_000)
+    assert sorted(p.name for p in full_disk.iterdir()) == ["export", "filler", "log.jsonl", "state.json"]
+    assert [p.name for p in (full_disk / "export").iterdir()] == ["config.json"]
+    umask = os.umask(0)
+    os.umask(umask)
+    assert (full_disk / "export").stat().st_mode & 0o777 == 0o777 & ~umask  # not mkdtemp's 0700
+    assert store.read_json_or_empty(full_disk / "export" / "config.json") == {"export": 1}
+
+
+def test_a_figure_on_a_full_disk_is_disk_full_not_an_oserror(full_disk):
+    """report/plots.save_figure writes through store.replacing. Before, its own temporary-then-rename let
+    matplotlib's OSError out as a traceback."""
+    from omp_bench.report.plots import pyplot, save_figure
+
+    fig, ax = pyplot().subplots()
+    ax.imshow(__import__("numpy").random.default_rng(0).random((200, 200)))  # noise: a PNG of tens of kB
+    with pytest.raises(store.DiskFull, match=f"no space left on device to write {full_disk / 'curves.png'}: "):
+        save_figure(fig, full_disk / "curves")
+    assert sorted(p.name for p in full_disk.iterdir()) == ["filler", "log.jsonl", "state.json"]

@@ -47,6 +47,27 @@ def test_an_existing_path_is_never_overwritten(tmp_path, robot_arrays):
     assert sizes(tmp_path / "robot.zarr")["action"] == 7
 
 
+def test_a_conversion_done_meanwhile_to_the_same_path_is_kept(tmp_path, robot_arrays, monkeypatch):
+    """Two conversions to one new path at once: the second to finish is refused in one line and the first's
+    dataset kept. Before, both wrote into one fixed `.robot.zarr.tmp` (the second's start removed the first's
+    arrays) and the one finishing last failed with a FileNotFoundError traceback."""
+    from omp_bench.data import zarr_io
+
+    write, out = zarr_io.write_dataset, tmp_path / "robot.zarr"
+
+    def another_conversion_meanwhile(path, arrays, ends):
+        write(path, arrays, ends)
+        monkeypatch.setattr(zarr_io, "write_dataset", write)
+        convert.from_numpy(out, **robot_arrays(action=2))  # starts after this one and ends before it
+
+    monkeypatch.setattr(zarr_io, "write_dataset", another_conversion_meanwhile)
+    with pytest.raises(UserError) as err:
+        convert.from_numpy(out, **robot_arrays())
+    assert str(err.value) == f"{out} was written by someone else meanwhile; it is kept, and this one is not " \
+                             f"(give a new path)"
+    assert sizes(out)["action"] == 2 and [p.name for p in tmp_path.iterdir()] == ["robot.zarr"]
+
+
 def test_an_npz_names_its_arrays_as_the_layout_does(tmp_path, robot_arrays):
     np.savez(tmp_path / "ok.npz", **robot_arrays())
     assert convert.from_npz(tmp_path / "ok.npz", tmp_path / "ok.zarr")["episodes"] == 2
