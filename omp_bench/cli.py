@@ -170,7 +170,7 @@ def demos(task: Optional[str] = typer.Option(None, help="One task, e.g. metaworl
           workers: Optional[int] = typer.Option(None, min=1, help="Parallel processes rolling out episodes (of one "
                                                 "task or several); default: this machine's cores."),
           set_: Optional[List[str]] = typer.Option(None, "--set", help="Override a setting: section.key=value."),
-          out: Optional[Path] = typer.Option(None, help="With --task: write here instead of the cache.")):
+          out: Optional[Path] = typer.Option(None, help="With --task: write here (a new path) instead of the cache.")):
     """Generate (or find cached) expert demonstrations in the reference zarr layout."""
     import time
 
@@ -183,7 +183,7 @@ def demos(task: Optional[str] = typer.Option(None, help="One task, e.g. metaworl
     if out is not None:
         if suite:
             raise UserError("--out goes with --task only")
-        preflight.folder_path(out, "--out")
+        preflight.new_folder_path(out, "--out")
     names = [task] if task else suites.load_suite(suite).tasks
     overrides = config.parse_set(set_)
     if episodes is not None:

@@ -83,6 +83,8 @@ CASES = [
     # demos
     (DEMOS + ["--episodes", "0"], "data.demos=0: must be >= 1"),
     (DEMOS + ["--out", "afile"], "--out afile is a file"),
+    # was overwritten after the episodes' roll-out (zarr's mode "w" empties a folder first)
+    (DEMOS + ["--out", "nan.zarr"], "--out nan.zarr exists; give a new path (nothing was written)"),
     (DEMOS + ["--workers", "0"], "'--workers'"),
     (["demos", "--task", "metaworld-reach", "--suite", "paper"], "give exactly one of --task"),
     (["demos", "--task", "adroit-nope"], "unknown task 'adroit-nope'"),

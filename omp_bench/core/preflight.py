@@ -33,6 +33,15 @@ def folder_path(path: Path, what: str) -> Path:
     return path
 
 
+def new_folder_path(path: Path, what: str) -> Path:
+    """`path` can be made as a new folder (a dataset written there): nothing is there yet, and no file above it.
+    What exists is never written over (zarr's mode "w" would empty a folder first)."""
+    path = folder_path(path, what)  # a file there: say so
+    if path.exists():
+        raise UserError(f"{what} {path} exists; give a new path (nothing was written)")
+    return path
+
+
 def existing_folder(path: Path, what: str) -> Path:
     """`path` is a folder that exists (one to read from)."""
     path = Path(path)

@@ -55,9 +55,7 @@ def from_numpy(out: Path | str, point_cloud, state, action, episode_ends, img=No
     state (N, D), action (N, A), episode_ends (E,) the cumulative end row of each episode; optional img
     (N, H, W, 3) uint8 and depth (N, H, W)."""
     out = Path(out).expanduser()
-    if out.exists():
-        raise UserError(f"{out} exists; give a new path for the dataset (nothing was written)")
-    preflight.folder_path(out, "dataset")
+    preflight.new_folder_path(out, "dataset")
     arrays, ends = checked_arrays(point_cloud, state, action, episode_ends, img, depth)
     with store.replacing_dir(out, overwrite=False) as tmp:  # never another conversion's, done meanwhile
         zarr_io.write_dataset(tmp, arrays, ends)

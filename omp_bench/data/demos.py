@@ -17,6 +17,7 @@ from pathlib import Path
 import numpy as np
 
 from omp_bench.envs import tasks
+from omp_bench.core import preflight
 from omp_bench.core.errors import UserError
 from omp_bench.core.store import cache_dir, file_lock, replacing_dir
 from omp_bench.data.zarr_io import read_dataset, write_dataset
@@ -192,8 +193,10 @@ def write(accept: Acceptance, out: Path) -> dict:
 
 
 def generate(settings: DemoSettings, out: Path, progress=None, workers: int = 1) -> dict:
-    """Roll out the expert until `settings.episodes` episodes pass the filter, then write the dataset at `out`.
+    """Roll out the expert until `settings.episodes` episodes pass the filter, then write the dataset at `out`, a
+    new path (refused before any episode if something is there; written beside it and renamed into place).
     workers > 1: the episodes in that many processes (data/demo_pool.py); the dataset is the same."""
+    out = preflight.new_folder_path(Path(out).expanduser(), "dataset")
     accept = Acceptance(settings)
     on_episode = _progress_callback(progress)
     if workers > 1:
@@ -202,7 +205,8 @@ def generate(settings: DemoSettings, out: Path, progress=None, workers: int = 1)
         demo_pool.roll_out([accept], workers, Recorder, on_episode=on_episode)
     else:
         roll_out_serially(accept, on_episode)
-    return write(accept, out)
+    with replacing_dir(out, overwrite=False) as tmp:
+        return write(accept, tmp)
 
 
 def _progress_callback(progress):
