@@ -14,6 +14,8 @@ The count a run trained with is environment.json's `torch_threads` (core/stack.p
 from __future__ import annotations
 
 import os
+from contextlib import contextmanager
+from typing import Iterator
 
 CORES_ENV = "OMP_BENCH_CORES"
 
@@ -47,3 +49,40 @@ def use(requested: int | None = None) -> int:
     threads = requested or given()
     torch.set_num_threads(threads)
     return threads
+
+
+# A process that shares the cores with others (an evaluation or demo-generation worker) runs on one thread: BLAS and
+# OpenMP pools of one (the point-cloud transforms' matmuls would otherwise start a thread per core in every worker),
+# and Mesa's software renderer drawing on the process's own thread (LP_NUM_THREADS=0; by default llvmpipe starts a
+# thread per core, and two workers' render threads then fought over two cores: the whole reeval on 2 workers, 28.9 s
+# with them, 23.5 s with one thread everywhere, docs/results.md).
+ONE_THREAD = {**{name: "1" for name in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS")},
+              "LP_NUM_THREADS": "0"}
+
+
+@contextmanager
+def one_thread_children() -> Iterator[None]:
+    """os.environ with ONE_THREAD while a pool spawns its workers (a spawned child reads it when it starts, before
+    numpy loads its BLAS or Mesa its renderer); the parent's own settings come back afterwards."""
+    saved = {k: os.environ.get(k) for k in ONE_THREAD}
+    os.environ.update(ONE_THREAD)
+    try:
+        yield
+    finally:
+        for k, v in saved.items():
+            os.environ.pop(k, None) if v is None else os.environ.__setitem__(k, v)
+
+
+@contextmanager
+def torch_threads(n: int) -> Iterator[None]:
+    """torch's intra-op threads set to n for the block, then back: the evaluation's main process runs the policy on
+    one thread while its environment workers fill the cores (two OpenMP threads spin-waiting between policy calls
+    took a core from the workers: 55 s of CPU for the 35 s whole reeval on one worker, 34 s with one thread)."""
+    import torch
+
+    before = torch.get_num_threads()
+    torch.set_num_threads(n)
+    try:
+        yield
+    finally:
+        torch.set_num_threads(before)

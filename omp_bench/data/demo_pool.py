@@ -9,19 +9,14 @@ a worker rolling out one task's episodes builds it once.
 from __future__ import annotations
 
 import multiprocessing
-import os
 from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
-from contextlib import contextmanager
-from typing import Callable, Iterator
+from typing import Callable
+
+from omp_bench.core import cores
 
 # demos imports this module to run its pools, so this one does not import demos back (tests/test_imports.py holds
-# the package free of cycles): the caller hands over its Recorder class, which a spawned worker unpickles by name
-
-# One thread a worker (the processes already fill the cores): BLAS and OpenMP pools of one (the point-cloud
-# transforms' matmuls would otherwise start a thread per core in every worker), and Mesa's software renderer
-# drawing on the worker's own thread (LP_NUM_THREADS=0; by default llvmpipe starts a thread per core)
-ONE_THREAD = {**{name: "1" for name in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS")},
-              "LP_NUM_THREADS": "0"}
+# the package free of cycles): the caller hands over its Recorder class, which a spawned worker unpickles by name.
+# Each worker runs on one thread (core/cores.ONE_THREAD): the processes already fill the cores.
 
 _recorder = None  # (DemoSettings, demos.Recorder) of this worker's last episode
 
@@ -37,19 +32,6 @@ def _episode(recorder_class: type, settings, seed: int):
     return _recorder[1].episode(seed)
 
 
-@contextmanager
-def _one_thread_children() -> Iterator[None]:
-    """os.environ with ONE_THREAD while the pool spawns its workers (a spawned child reads it when it starts,
-    before numpy loads its BLAS); the parent's own settings come back afterwards."""
-    saved = {k: os.environ.get(k) for k in ONE_THREAD}
-    os.environ.update(ONE_THREAD)
-    try:
-        yield
-    finally:
-        for k, v in saved.items():
-            os.environ.pop(k, None) if v is None else os.environ.__setitem__(k, v)
-
-
 def roll_out(accepts: list, workers: int, recorder_class: type,
              on_done: Callable | None = None, on_episode: Callable | None = None) -> None:
     """Roll out episodes for every dataset in `accepts` (demos.Acceptance) on `workers` processes, each episode
@@ -59,7 +41,7 @@ def roll_out(accepts: list, workers: int, recorder_class: type,
     workers = max(1, min(workers, sum(a.wanted for a in accepts)))
     # spawn, not fork: a forked child of a process that already holds torch/OpenMP threads or an EGL
     # context can deadlock (seen with the test runner after rendering tests)
-    with _one_thread_children(), ProcessPoolExecutor(workers, mp_context=multiprocessing.get_context("spawn")) as pool:
+    with cores.one_thread_children(), ProcessPoolExecutor(workers, mp_context=multiprocessing.get_context("spawn")) as pool:
         in_flight: dict = {}
 
         def fill() -> None:

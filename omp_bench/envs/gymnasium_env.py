@@ -126,6 +126,29 @@ class PointCloudTaskEnv(gymnasium.Env):
             info["success_steps"] = int(sum(self._flags))
         return (self._obs(step.obs) if observe else self._blank), step.reward, False, truncated, info
 
+    # -- the evaluator's calls (run/vector_eval.py): an episode driven one action chunk per round trip --------------
+    def begin_episode(self, seed: int, observe=None, frame: bool = False) -> dict:
+        """reset(seed, options={"observe": observe}) -> {"obs": its observation, "frame": the colour image or None}."""
+        obs, _ = self.reset(seed=seed, options=None if observe is None else {"observe": observe})
+        return {"obs": obs, "frame": self.env.color_frame() if frame else None}
+
+    def step_chunk(self, actions, frames: bool = False) -> dict:
+        """step() each action of a chunk in turn, stopping where the episode ends: the observations (None where not
+        observed), each step's reward and success flag, the colour image after each step (frames=True), and
+        the last step's info (which holds the episode's success once it ends)."""
+        out = {"obs": [], "reward": [], "success": [], "frames": [], "info": {}, "done": False}
+        for action in actions:
+            obs, reward, _, truncated, info = self.step(action)
+            out["obs"].append(obs if info["observed"] else None)
+            out["reward"].append(reward)  # summed by the caller, in order: the same float as one step at a time
+            out["success"].append(info["success"])
+            if frames:
+                out["frames"].append(self.env.color_frame())
+            out["info"], out["done"] = info, truncated
+            if truncated:
+                break
+        return out
+
     def close(self):
         if self.env is not None:
             self.env.close()

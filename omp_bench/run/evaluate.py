@@ -13,6 +13,7 @@ from collections import deque
 import numpy as np
 import torch
 
+from omp_bench.core import cores
 from omp_bench.envs import tasks
 from omp_bench.run import window as obs_window
 
@@ -43,6 +44,21 @@ def _window_tensor(window: deque, device) -> dict:
                                                                                           "agent_pos")}
 
 
+def next_chunk(policy, window: deque, generator: torch.Generator, device) -> np.ndarray:
+    """The policy's next action chunk (n_action_steps, A) for one episode's observation window, its sampler noise
+    from the episode's own generator: the one policy call of every evaluator (one environment or many)."""
+    actions = policy.predict_action(_window_tensor(window, device), generator=generator)["action"][0]
+    obs_window.check_chunk(len(actions), policy.n_action_steps)
+    return actions.cpu().numpy()
+
+
+def episode_result(seed: int, success: float, success_steps: int, rewards: list[float]) -> dict:
+    ret = 0.0
+    for reward in rewards:  # in step order, so every evaluator sums the same float
+        ret += reward
+    return {"seed": int(seed), "success": float(success), "success_steps": int(success_steps), "return": ret}
+
+
 def run_episode(env, policy, seed: int, device, recorder=None, observe_every_step: bool = False) -> dict:
     """One seeded episode; a `video.EpisodeRecorder` also gets the colour frame of every step (rendered apart from
     the observation, so recording does not change which observations are built)."""
@@ -53,30 +69,28 @@ def run_episode(env, policy, seed: int, device, recorder=None, observe_every_ste
     window = deque([obs] * policy.n_obs_steps, maxlen=policy.n_obs_steps)
     generator = torch.Generator(device=device).manual_seed(int(seed))
     flags: list[bool] = []
-    ret = 0.0
+    rewards: list[float] = []
     if recorder:
         recorder.frame(env.color_frame(), 0, 0, False, False)
     chunk = 0
     while len(flags) < env.episode_length:
-        actions = policy.predict_action(_window_tensor(window, device), generator=generator)["action"][0]
+        actions = next_chunk(policy, window, generator, device)
         chunk += 1
-        obs_window.check_chunk(len(actions), policy.n_action_steps)
-        for i, action in enumerate(actions.cpu().numpy()):
+        for i, action in enumerate(actions):
             if len(flags) >= env.episode_length:
                 break
             step = env.step(action, observe=bool(read[len(flags) + 1]))  # obs None: never in a window
             window.append(step.obs)
             flags.append(step.success)
-            ret += step.reward
+            rewards.append(step.reward)
             if recorder:
                 recorder.frame(env.color_frame(), len(flags), chunk, i == 0, step.success)
-    return {"seed": int(seed), "success": float(env.episode_success(flags)), "success_steps": int(sum(flags)),
-            "return": ret}
+    return episode_result(seed, env.episode_success(flags), sum(flags), rewards)
 
 
 class Evaluator:
     """Holds the environment(s) for all of a run's evaluations (building one costs a renderer and a model).
-    eval.workers > 1: that many environments on gymnasium's AsyncVectorEnv, the policy batched across them
+    eval.workers > 1: that many environment worker processes, the policy's calls overlapped with their steps
     (`vector_eval`), with per-episode results equal to one worker's. observe_every_step: build every step's
     observation, not only those the policy reads (the same results, slower: for comparisons)."""
 
@@ -88,28 +102,23 @@ class Evaluator:
         if self.workers > 1:
             from omp_bench.run import vector_eval
 
-            self.env = vector_eval.make_vector_env(cfg, self.workers)
+            self.env = vector_eval.WorkerPool(cfg, self.workers)
         else:
             self.env = tasks.make_env(cfg.task, cfg.env, n_points=cfg.env.points, horizon=cfg.horizon)
-        self._single = None if self.workers > 1 else self.env
 
-    @property
-    def single_env(self):
-        """One environment in this process (recorded episodes need its colour frames); built on first use when the
-        episodes otherwise run on the vector env."""
-        if self._single is None:
-            self._single = tasks.make_env(self.cfg.task, self.cfg.env, n_points=self.cfg.env.points,
-                                          horizon=self.cfg.horizon)
-        return self._single
-
-    def rollouts(self, policy, seeds: list[int]) -> list[dict]:
-        """One dict per episode (seed, success, success_steps, return), in the order of `seeds`."""
+    def rollouts(self, policy, seeds: list[int], recorders: dict | None = None) -> list[dict]:
+        """One dict per episode (seed, success, success_steps, return), in the order of `seeds`; `recorders`: a
+        video.EpisodeRecorder per index of `seeds` whose episode is recorded."""
+        recorders = recorders or {}
         if self.workers > 1:
             from omp_bench.run import vector_eval
 
-            return vector_eval.run_episodes(self.env, policy, seeds, self.device, self.observe_every_step)
-        return [run_episode(self.env, policy, s, self.device, observe_every_step=self.observe_every_step)
-                for s in seeds]
+            # the main process shares the cores with its workers: the policy on one thread (core/cores.py)
+            with cores.torch_threads(1):
+                return vector_eval.run_episodes(self.env, policy, seeds, self.device, self.observe_every_step,
+                                                recorders)
+        return [run_episode(self.env, policy, s, self.device, recorders.get(i), self.observe_every_step)
+                for i, s in enumerate(seeds)]
 
     def evaluate(self, policy, seeds: list[int], videos: int = 0, video_path=None, label: str = "") -> dict:
         """Success over seeded episodes; the first `videos` episodes are also written as MP4 to
@@ -119,12 +128,10 @@ class Evaluator:
         was_training = policy.training
         policy.eval()
         t0 = time.time()
-        episodes, written = [], []
-        for s in seeds[:videos]:  # recorded episodes run on one environment (their results equal the others')
-            recorder = EpisodeRecorder(self.single_env.episode_length, s, label)
-            episodes.append(run_episode(self.single_env, policy, s, self.device, recorder, self.observe_every_step))
-            written.append(str(write_mp4(recorder.frames, video_path(s))))
-        episodes += self.rollouts(policy, seeds[videos:])
+        length = self.env.episode_length
+        recorders = {i: EpisodeRecorder(length, s, label) for i, s in enumerate(seeds[:videos])}
+        episodes = self.rollouts(policy, seeds, recorders)
+        written = [str(write_mp4(r.frames, video_path(r.seed))) for r in recorders.values()]
         policy.train(was_training)
         successes = [e["success"] for e in episodes]
         return {"episodes": len(episodes), "successes": float(sum(successes)),
@@ -135,5 +142,3 @@ class Evaluator:
 
     def close(self) -> None:
         self.env.close()
-        if self._single is not None and self._single is not self.env:
-            self._single.close()

@@ -1,21 +1,29 @@
-"""One evaluation's episodes on gymnasium's AsyncVectorEnv, the policy batched across the environments.
+"""One evaluation's episodes on N environment worker processes, the policy's calls overlapped with their steps.
 
-Each of the N worker processes holds one `omp_bench/<task>` environment; a round resets all N with the next N
-seeds of the evaluation's seed list (an input, so fresh-seed and video callers pass their own), steps them in lock
-step (every episode has the same number of decisions) and feeds the policy one batch of N observation windows.
-Per-episode results equal `evaluate.run_episode`'s: each episode draws its sampler noise from its own generator
-seeded with its seed, exactly as one worker does, and its success is the task's own rule, computed in the worker.
-The workers render only the observations that enter a window (run/window.py), told at each reset.
+Each worker is a gymnasium AsyncVectorEnv of ONE `omp_bench/<task>` environment (spawned, built without torch:
+run/env_worker.py), not one AsyncVectorEnv of N: that one steps its environments in lock step, one step per round
+trip, so its workers idled while the main process ran the policy for all of them and the main process idled while
+they stepped (the whole `reeval --workers 2` took 0.75x one worker's time). Here the main process runs the policy for
+one worker while the others step, and a worker steps a whole action chunk per call (`PointCloudTaskEnv.step_chunk`):
+one round trip per decision.
+
+Every episode runs as `evaluate.run_episode` runs it on one environment: its sampler noise from its own generator
+seeded with its seed, the policy at batch 1 (`evaluate.next_chunk`), only the observations its window reads
+(run/window.py), its rewards summed in step order. So per-episode results equal one worker's exactly, whichever
+worker an episode lands on (tests/envs/test_gymnasium_envs.py). Recorded episodes (videos) run on the workers too:
+their colour frames come back with each chunk.
 """
 from __future__ import annotations
 
-import numpy as np
+from collections import deque
+from concurrent.futures import ThreadPoolExecutor
+from dataclasses import dataclass, field
+
 import torch
 
+from omp_bench.core import cores
 from omp_bench.run import window as obs_window
 from omp_bench.run.env_worker import WorkerEnv, env_settings
-
-OBS_KEYS = ("point_cloud", "agent_pos")
 
 
 def worker_factories(cfg, workers: int) -> list[WorkerEnv]:
@@ -23,50 +31,108 @@ def worker_factories(cfg, workers: int) -> list[WorkerEnv]:
     return [WorkerEnv(cfg.task, env_settings(cfg)) for _ in range(workers)]
 
 
-def make_vector_env(cfg, workers: int):
+def _one_worker(factory: WorkerEnv):
     from gymnasium.vector import AsyncVectorEnv, AutoresetMode
 
-    fns = worker_factories(cfg, workers)
-    # Spawned workers: forked ones hung at start (the parent's EGL and thread-pool state do not survive a fork).
-    # A script that evaluates with workers > 1 therefore needs the usual `if __name__ == "__main__":` guard.
-    # Resets are the caller's (each with its episode's seed), never automatic.
-    return AsyncVectorEnv(fns, context="spawn", autoreset_mode=AutoresetMode.DISABLED)
+    # Spawned, not forked: forked workers hung at start (the parent's EGL and thread-pool state do not survive a
+    # fork). A script that evaluates with workers > 1 therefore needs the usual `if __name__ == "__main__":` guard.
+    # Episodes are driven by calls (begin_episode, step_chunk), so the vector env's own reset/step are never used.
+    return AsyncVectorEnv([factory], context="spawn", autoreset_mode=AutoresetMode.DISABLED)
 
 
-def run_episodes(envs, policy, seeds: list[int], device, observe_every_step: bool = False) -> list[dict]:
-    """Episodes of `seeds`, N at a time; the last round pads with repeats of its last seed (results dropped)."""
-    n = envs.num_envs
-    length = envs.get_attr("episode_length")[0]
-    read = obs_window.read_steps(length, policy.n_obs_steps, policy.n_action_steps, every_step=observe_every_step)
-    results: list[dict] = []
-    policy.reset()
-    for start in range(0, len(seeds), n):
-        chunk = [int(s) for s in seeds[start:start + n]]
-        padded = chunk + [chunk[-1]] * (n - len(chunk))
-        results += _round(envs, policy, padded, length, device, read)[:len(chunk)]
+class WorkerPool:
+    """N one-environment AsyncVectorEnvs, started together (each waits for its worker's environment: started one
+    after another, the workers' start-ups would add up)."""
+
+    def __init__(self, cfg, workers: int):
+        with cores.one_thread_children(), ThreadPoolExecutor(workers) as starting:
+            self.envs = list(starting.map(_one_worker, worker_factories(cfg, workers)))
+        self.episode_length = self.envs[0].get_attr("episode_length")[0]
+
+    def __len__(self) -> int:
+        return len(self.envs)
+
+    @property
+    def processes(self) -> list:
+        return [p for env in self.envs for p in env.processes]
+
+    def close(self) -> None:
+        for env in self.envs:
+            env.close()
+
+
+def make_vector_env(cfg, workers: int) -> WorkerPool:
+    return WorkerPool(cfg, workers)
+
+
+@dataclass
+class _Episode:
+    """The main process's side of one episode in flight on a worker."""
+
+    index: int  # its place in the evaluation's seed list
+    seed: int
+    generator: torch.Generator
+    recorder: object = None  # a video.EpisodeRecorder, for a recorded episode
+    window: deque = None
+    rewards: list = field(default_factory=list)
+    flags: list = field(default_factory=list)
+    chunk: int = 0
+
+
+def run_episodes(pool: WorkerPool, policy, seeds: list[int], device, observe_every_step: bool = False,
+                 recorders: dict | None = None) -> list[dict]:
+    """One dict per episode (seed, success, success_steps, return), in the order of `seeds`. `recorders`: an
+    EpisodeRecorder per index of `seeds` whose episode is recorded (its frames rendered in colour)."""
+    from omp_bench.run.evaluate import episode_result, next_chunk
+
+    recorders = recorders or {}
+    read = obs_window.read_steps(pool.episode_length, policy.n_obs_steps, policy.n_action_steps,
+                                 every_step=observe_every_step).tolist()
+    results: list[dict | None] = [None] * len(seeds)
+    waiting = iter(range(len(seeds)))
+    active: dict[int, _Episode] = {}
+
+    def begin(worker: int) -> None:
+        index = next(waiting, None)
+        if index is None:
+            active.pop(worker, None)
+            return
+        seed = int(seeds[index])
+        policy.reset()
+        active[worker] = _Episode(index, seed, torch.Generator(device=device).manual_seed(seed), recorders.get(index))
+        pool.envs[worker].call_async("begin_episode", seed, read, active[worker].recorder is not None)
+
+    def decide(worker: int, episode: _Episode) -> None:
+        actions = next_chunk(policy, episode.window, episode.generator, device)
+        episode.chunk += 1
+        pool.envs[worker].call_async("step_chunk", actions, episode.recorder is not None)
+
+    for worker in range(min(len(pool), len(seeds))):
+        begin(worker)
+    while active:
+        for worker in list(active):  # in turn: while this one's reply is handled, the others step
+            episode = active[worker]
+            reply = pool.envs[worker].call_wait()[0]
+            if episode.window is None:  # the reset's observation
+                episode.window = deque([reply["obs"]] * policy.n_obs_steps, maxlen=policy.n_obs_steps)
+                if episode.recorder is not None:
+                    episode.recorder.frame(reply["frame"], 0, 0, False, False)
+                decide(worker, episode)
+                continue
+            _take_chunk(episode, reply)
+            if reply["done"]:
+                results[episode.index] = episode_result(episode.seed, reply["info"]["episode_success"],
+                                                        reply["info"]["success_steps"], episode.rewards)
+                begin(worker)
+            else:
+                decide(worker, episode)
     return results
 
 
-def _round(envs, policy, seeds: list[int], length: int, device, read) -> list[dict]:
-    n = len(seeds)
-    obs, _ = envs.reset(seed=seeds, options={"observe": read})
-    window = [obs] * policy.n_obs_steps
-    generators = [torch.Generator(device=device).manual_seed(s) for s in seeds]
-    returns = np.zeros(n)
-    steps = 0
-    while steps < length:
-        batch = {k: torch.from_numpy(np.stack([o[k] for o in window], axis=1)).to(device) for k in OBS_KEYS}
-        noise = torch.cat([torch.randn(1, policy.horizon, policy.action_dim, device=device, generator=g)
-                           for g in generators])
-        actions = policy.predict_action(batch, noise=noise)["action"].cpu().numpy()  # (n, Na, A)
-        obs_window.check_chunk(actions.shape[1], policy.n_action_steps)
-        for k in range(actions.shape[1]):
-            if steps >= length:
-                break
-            obs, reward, _, truncated, info = envs.step(actions[:, k])
-            window = window[1:] + [obs]  # zeros where not observed: such a step never reaches a window
-            returns += reward
-            steps += 1
-    assert truncated.all(), "every episode of a round ends at the same step"
-    return [{"seed": s, "success": float(info["episode_success"][i]), "success_steps": int(info["success_steps"][i]),
-             "return": float(returns[i])} for i, s in enumerate(seeds)]
+def _take_chunk(episode: _Episode, reply: dict) -> None:
+    for i, obs in enumerate(reply["obs"]):
+        episode.window.append(obs)  # None where not observed: such a step never reaches a window
+        episode.rewards.append(reply["reward"][i])
+        episode.flags.append(reply["success"][i])
+        if episode.recorder is not None:
+            episode.recorder.frame(reply["frames"][i], len(episode.flags), episode.chunk, i == 0, reply["success"][i])

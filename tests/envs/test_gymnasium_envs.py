@@ -92,9 +92,10 @@ class HandToGoalBox:
 
 @pytest.mark.slow
 def test_parallel_evaluation_equals_one_worker():
-    """Same seeds, same successes and success steps; returns equal to float rounding (a batch of one is summed by
-    a matrix-vector kernel, a batch of N by a matrix-matrix one, so actions agree to ~1e-6, not bitwise). Once with
-    an untrained network (which never succeeds) and once with a scripted policy that succeeds in some episodes."""
+    """Same seeds, successes, success steps and returns, exactly: every episode runs the policy at batch 1 with its
+    own generator, whichever worker it lands on (before run/vector_eval's pipelined workers the policy ran at batch
+    N, whose matrix-matrix kernels agreed with batch 1's only to ~1e-6). Once with an untrained network (which never
+    succeeds) and once with a scripted policy that succeeds in some episodes."""
     from omp_bench.bench.profiling import build
     from omp_bench.core.config import resolve
     from omp_bench.run.evaluate import Evaluator
@@ -102,7 +103,7 @@ def test_parallel_evaluation_equals_one_worker():
     cfg = resolve("omp-dde", "metaworld-reach", 0, "smoke", {"env": {"episode_length": 40}})
     torch.manual_seed(0)
     policies = {"network": build(cfg, "cpu").eval(), "scripted": HandToGoalBox(cfg)}
-    seeds = [7, 10, 11]  # 3 episodes on 2 workers: the last round is padded
+    seeds = [7, 10, 11]  # 3 episodes on 2 workers: one worker runs two
     results = {}
     for workers in (1, 2):
         evaluator = Evaluator(cfg, "cpu", workers=workers)
@@ -113,9 +114,7 @@ def test_parallel_evaluation_equals_one_worker():
             evaluator.close()
     for name in policies:
         serial, parallel = results[name, 1], results[name, 2]
-        for key in ("seed", "success", "success_steps"):
-            assert [e[key] for e in parallel] == [e[key] for e in serial], (name, key)
-        np.testing.assert_allclose([e["return"] for e in parallel], [e["return"] for e in serial], rtol=1e-4)
+        assert parallel == serial, name
         # the three episodes differ from each other: a seed mix-up could not pass
         assert len({round(e["return"], 3) for e in serial}) == 3, name
     # a success hard-coded to 0 (or 1) in either evaluator could not pass
