@@ -19,7 +19,7 @@ from pydantic.dataclasses import dataclass
 
 from omp_bench.core import resources
 from omp_bench.core.errors import UserError, unknown
-from omp_bench.core.validation import (Count, Flag, NonNegative, NonNegativeInt, Positive, Probability, Real, Text,
+from omp_bench.core.validation import (Count, CountOrAuto, Flag, NonNegative, NonNegativeInt, Positive, Probability, Real, Text,
                                        build, choice)
 
 Device = choice(r"auto|cpu|mps|cuda(:\d+)?", "auto, cpu, mps, cuda, cuda:N")
@@ -158,9 +158,10 @@ class EvalConfig:
     # true: new recorded seeds at every evaluation, drawn from (seed_base, run seed, epoch), as the references draw
     # fresh initial states; false: the same seeds at every evaluation (the clean protocol)
     fresh_seeds: Flag = True
-    # environments stepped in parallel (gymnasium AsyncVectorEnv, the policy batched across them); per-episode
-    # results equal one worker's (same seeds, same successes)
-    workers: Count = 1
+    # environment worker processes, the policy's calls overlapped with their steps (run/vector_eval.py); 1: the
+    # environment in the run's own process; auto: one per core the run is given (core/cores.py). Per-episode
+    # results equal one worker's exactly, so this is not in the config hash.
+    workers: CountOrAuto = "auto"
     # false: the run is never evaluated (a dataset without a simulator, docs/data.md): no success rate, the task a
     # label naming its folder, the kept checkpoints the latest ones (docs/protocol.md, "Training without evaluation")
     enabled: Flag = True

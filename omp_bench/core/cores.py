@@ -42,6 +42,12 @@ def share(runs_in_flight: int) -> int:
     return max(1, given() // max(1, runs_in_flight))
 
 
+def eval_workers(setting) -> int:
+    """eval.workers as a number: 'auto' is the cores this process was given (the environments fill them, while the
+    run's own process, which runs the policy between their steps, drops to one thread: `torch_threads`)."""
+    return given() if setting == "auto" else int(setting)
+
+
 def use(requested: int | None = None) -> int:
     """Set torch's intra-op threads to `requested` (a config's train.threads), else to the cores given; returns it."""
     import torch

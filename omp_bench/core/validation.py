@@ -31,6 +31,15 @@ Positive = Annotated[Real, Field(gt=0)]
 NonNegative = Annotated[Real, Field(ge=0)]
 Probability = Annotated[Real, Field(ge=0, le=1)]
 Count = Annotated[int, Strict(), Field(ge=1)]
+
+
+def _count_or_auto(value):
+    if value == "auto" or (isinstance(value, int) and not isinstance(value, bool) and value >= 1):
+        return value
+    raise PydanticCustomError("count_or_auto", "allowed: a whole number >= 1, or auto")
+
+
+CountOrAuto = Annotated[Union[int, str], PlainValidator(_count_or_auto)]  # e.g. eval.workers
 NonNegativeInt = Annotated[int, Strict(), Field(ge=0)]
 Flag = Annotated[bool, Strict()]
 Text = Annotated[str, Strict()]

@@ -98,7 +98,7 @@ class Evaluator:
         self.cfg = cfg
         self.device = device
         self.observe_every_step = observe_every_step
-        self.workers = int(workers or cfg.eval.workers)
+        self.workers = cores.eval_workers(workers or cfg.eval.workers)
         if self.workers > 1:
             from omp_bench.run import vector_eval
 

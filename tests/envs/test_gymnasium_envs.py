@@ -133,9 +133,10 @@ def test_eval_workers_leave_the_config_hash_alone():
     from omp_bench.core.config import resolve
 
     base = resolve("omp-dde", "metaworld-reach", 0, "smoke")
-    assert base.eval.workers == 1
-    assert resolve("omp-dde", "metaworld-reach", 0, "smoke", {"eval": {"workers": 4}}).config_hash() == \
-        base.config_hash()
+    assert base.eval.workers == "auto"  # one per core the run is given (before: 1, which earlier folders hold)
+    for workers in (1, 4):
+        assert resolve("omp-dde", "metaworld-reach", 0, "smoke", {"eval": {"workers": workers}}).config_hash() == \
+            base.config_hash()
 
 
 def test_a_script_that_never_closes_its_env_exits_quietly(tmp_path):

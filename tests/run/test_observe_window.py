@@ -1,6 +1,7 @@
 """Evaluation builds only the observations that enter the policy's window (run/window.py), with the same actions
 and per-episode results as building every one; the gymnasium environment's per-step contract is unchanged."""
 from collections import deque
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -125,3 +126,34 @@ def test_the_gymnasium_env_observes_every_step_unless_told():
             env.reset(seed=1, options={"observe": [True] * 4})
     finally:
         env.close()
+
+
+def test_auto_workers_follow_the_cores_and_share_them_on_one_thread_each(reach_policy, monkeypatch):
+    """eval.workers defaults to auto: one environment worker per core the run is given (before, one environment in
+    the run's process while the other core idled). The workers start with one thread each, Mesa's renderer
+    included (LP_NUM_THREADS=0), and the main process runs the policy on one thread while they step, then gets its
+    threads back for training. Fails on the code before core/cores.eval_workers and torch_threads."""
+    from omp_bench.run.evaluate import Evaluator
+
+    cfg, policy = reach_policy
+    assert cfg.eval.workers == "auto"
+    monkeypatch.setenv("OMP_BENCH_CORES", "2")
+    torch.set_num_threads(2)
+    seen = []
+
+    class ThreadsSeen(RecordingPolicy):
+        def predict_action(self, *args, **kwargs):
+            seen.append(torch.get_num_threads())
+            return super().predict_action(*args, **kwargs)
+
+    evaluator = Evaluator(cfg, "cpu")
+    try:
+        assert evaluator.workers == 2
+        for pid in (p.pid for p in evaluator.env.processes):
+            environ = dict(v.split("=", 1) for v in Path(f"/proc/{pid}/environ").read_text().split("\0") if "=" in v)
+            assert (environ.get("LP_NUM_THREADS"), environ.get("OMP_NUM_THREADS")) == ("0", "1")
+        evaluator.rollouts(ThreadsSeen(policy), [3, 4])
+        assert set(seen) == {1} and torch.get_num_threads() == 2
+    finally:
+        evaluator.close()
+        torch.set_num_threads(1)  # the rest of the suite: one thread
