@@ -1265,8 +1265,8 @@ def eval_cmd(run: Path = typer.Option(..., "--run", help="Run folder."),
                                             "of the top-5 checkpoints kept by train.keep_top_k)."),
              video: int = typer.Option(0, "--video", help="Write the first K episodes as MP4 beside the JSON."),
              device: Optional[str] = typer.Option(None, help="cuda, cpu ... (default: the run's device setting)."),
-             workers: Optional[int] = typer.Option(None, help="Environments stepped in parallel (gymnasium "
-                                                                "AsyncVectorEnv; default: the run's eval.workers).")):
+             workers: Optional[int] = typer.Option(None, help="Environment worker processes (default: the run's "
+                                                                "eval.workers; auto: one per core).")):
     """Re-evaluate a run's fixed checkpoint on fresh seeds; writes RUN/reeval-<checkpoint>.json."""
     from omp_bench.run import reeval
 
