@@ -12,7 +12,7 @@ import sys
 
 from omp_bench.bench import interleaved
 from omp_bench.core.config import resolve
-from omp_bench.run.vector_eval import worker_factories
+from omp_bench.run.env_worker import worker_factories
 
 WORKER = """
 import pickle, sys

@@ -11,6 +11,8 @@ from __future__ import annotations
 import os
 import signal
 import sys
+import time
+from concurrent.futures import ThreadPoolExecutor
 
 
 def env_settings(cfg) -> dict:
@@ -40,3 +42,64 @@ class WorkerEnv:
         if "torch" in sys.modules:  # imported by the parent's main module, which spawn imports again here
             sys.modules["torch"].set_num_threads(1)
         return gymnasium_env.make(self.task, **self.settings)
+
+
+def worker_factories(cfg, workers: int) -> list[WorkerEnv]:
+    """One environment factory per worker."""
+    return [WorkerEnv(cfg.task, env_settings(cfg)) for _ in range(workers)]
+
+
+def _one_worker(factory: WorkerEnv):
+    from gymnasium.vector import AsyncVectorEnv, AutoresetMode
+
+    # Spawned, not forked: forked workers hung at start (the parent's EGL and thread-pool state do not survive a
+    # fork). A script that evaluates with workers > 1 therefore needs the usual `if __name__ == "__main__":` guard.
+    # Episodes are driven by calls (begin_episode, step_chunk: run/vector_eval.py), never the vector env's reset/step.
+    return AsyncVectorEnv([factory], context="spawn", autoreset_mode=AutoresetMode.DISABLED)
+
+
+class WorkerPool:
+    """N environment worker processes, each a gymnasium AsyncVectorEnv of one environment. They start in the
+    background, together (building an AsyncVectorEnv waits for its worker's environment: one after another, the
+    start-ups would add up), while the caller goes on (reeval loads torch and the policy meanwhile); the first use
+    of `envs` waits for them. Their environment gives each worker one thread (core/cores.ONE_THREAD)."""
+
+    def __init__(self, cfg, workers: int):
+        import multiprocessing
+
+        from omp_bench.core import cores
+
+        before = set(multiprocessing.active_children())
+        self._starting = ThreadPoolExecutor(workers)
+        with cores.one_thread_children():  # each child reads it as it is spawned, in submit's threads: wait for that
+            self._futures = [self._starting.submit(_one_worker, f) for f in worker_factories(cfg, workers)]
+            while len(set(multiprocessing.active_children()) - before) < workers and \
+                    not any(f.done() for f in self._futures):  # a start that failed: its error comes with `envs`
+                time.sleep(0.005)
+        self._envs = None
+
+    @property
+    def envs(self) -> list:
+        if self._envs is None:
+            self._envs = [f.result() for f in self._futures]  # a worker that failed to start raises here
+            self._starting.shutdown()
+        return self._envs
+
+    @property
+    def episode_length(self) -> int:
+        return self.envs[0].get_attr("episode_length")[0]
+
+    def __len__(self) -> int:
+        return len(self._futures)
+
+    @property
+    def processes(self) -> list:
+        return [p for env in self.envs for p in env.processes]
+
+    def close(self) -> None:
+        for future in self._futures:
+            try:
+                future.result().close()
+            except Exception:  # a worker that never started has nothing to close
+                pass
+        self._starting.shutdown()

@@ -47,7 +47,8 @@ def _window_tensor(window: deque, device) -> dict:
 def next_chunk(policy, window: deque, generator: torch.Generator, device) -> np.ndarray:
     """The policy's next action chunk (n_action_steps, A) for one episode's observation window, its sampler noise
     from the episode's own generator: the one policy call of every evaluator (one environment or many)."""
-    actions = policy.predict_action(_window_tensor(window, device), generator=generator)["action"][0]
+    with torch.inference_mode():  # the same kernels as no_grad, less bookkeeping per op (7% of a smoke call)
+        actions = policy.predict_action(_window_tensor(window, device), generator=generator)["action"][0]
     obs_window.check_chunk(len(actions), policy.n_action_steps)
     return actions.cpu().numpy()
 
@@ -94,15 +95,16 @@ class Evaluator:
     (`vector_eval`), with per-episode results equal to one worker's. observe_every_step: build every step's
     observation, not only those the policy reads (the same results, slower: for comparisons)."""
 
-    def __init__(self, cfg, device, workers: int | None = None, observe_every_step: bool = False):
+    def __init__(self, cfg, device, workers: int | None = None, observe_every_step: bool = False, pool=None):
+        """pool: an env_worker.WorkerPool of `workers` started beforehand (reeval starts it before loading torch)."""
         self.cfg = cfg
         self.device = device
         self.observe_every_step = observe_every_step
         self.workers = cores.eval_workers(workers or cfg.eval.workers)
         if self.workers > 1:
-            from omp_bench.run import vector_eval
+            from omp_bench.run.env_worker import WorkerPool
 
-            self.env = vector_eval.WorkerPool(cfg, self.workers)
+            self.env = pool or WorkerPool(cfg, self.workers)
         else:
             self.env = tasks.make_env(cfg.task, cfg.env, n_points=cfg.env.points, horizon=cfg.horizon)
 

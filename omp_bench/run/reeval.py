@@ -17,6 +17,7 @@ from pathlib import Path
 from omp_bench.core import stack as envinfo
 from omp_bench.core import cores, rundir, store
 from omp_bench.core.errors import UserError, unknown
+from omp_bench.run import env_worker
 
 TOP = "top5"  # the top-k checkpoints re-evaluated together (train.keep_top_k must be at least 5)
 TOP_K = 5
@@ -131,20 +132,23 @@ def reevaluate(run_dir: Path, episodes: int = 100, checkpoint: str = "best", dev
     if cfg.without_simulator:
         raise UserError(f"run folder {run_dir} was trained on dataset {cfg.data.dataset} without a simulator "
                         f"(its task {cfg.task!r} is a label): there is no environment to evaluate it in")
-    import torch  # after the checks above: a bad option is refused without loading torch and the simulator
-
-    from omp_bench.model.conv import resolve_conv_impl
-    from omp_bench.report import scoring
-    from omp_bench.run.evaluate import Evaluator
-
-    cores.use(cfg.train.threads)  # as the run trained: the cores given (core/cores.py)
-    device = envinfo.resolve_device(device or cfg.train.device)
     targets = top_files(run_dir) if checkpoint == TOP else [(None, rundir.checkpoint_file(run_dir, checkpoint))]
     seeds = fresh_seeds(cfg, run_dir, episodes)
-    evaluator = Evaluator(cfg, device, workers=workers)
+    # the environment workers start now, while this process loads torch and the policy
+    workers = cores.eval_workers(workers or cfg.eval.workers)
+    pool = env_worker.WorkerPool(cfg, workers) if workers > 1 else None
     t0 = time.time()
-    rows = []
+    rows, evaluator = [], None
     try:
+        import torch  # after the checks above: a bad option is refused without loading torch and the simulator
+
+        from omp_bench.model.conv import resolve_conv_impl
+        from omp_bench.report import scoring
+        from omp_bench.run.evaluate import Evaluator
+
+        cores.use(cfg.train.threads)  # as the run trained: the cores given (core/cores.py)
+        device = envinfo.resolve_device(device or cfg.train.device)
+        evaluator = Evaluator(cfg, device, workers=workers, pool=pool)
         for epoch, path in targets:
             name = checkpoint if epoch is None else f"{checkpoint}-epoch{epoch}"
             cfg, policy, info = load_policy_file(run_dir, path, checkpoint, device)
@@ -154,7 +158,10 @@ def reevaluate(run_dir: Path, episodes: int = 100, checkpoint: str = "best", dev
                                     len(targets) * len(seeds))
             rows.append(checkpoint_result(info, per_episode))
     finally:
-        evaluator.close()
+        if evaluator is not None:
+            evaluator.close()  # and with it the pool
+        elif pool is not None:
+            pool.close()
     common = {"config_hash": cfg.config_hash(), "task": cfg.task, "method": cfg.method, "seed": cfg.seed,
               "episodes": len(seeds), "seeds": seeds, "seconds": round(time.time() - t0, 2),
               "workers": evaluator.workers, "seed_offset": SEED_OFFSET, "environment": envinfo.stack(

@@ -16,53 +16,12 @@ their colour frames come back with each chunk.
 from __future__ import annotations
 
 from collections import deque
-from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 
 import torch
 
-from omp_bench.core import cores
 from omp_bench.run import window as obs_window
-from omp_bench.run.env_worker import WorkerEnv, env_settings
-
-
-def worker_factories(cfg, workers: int) -> list[WorkerEnv]:
-    """One environment factory per worker, importing no torch when a worker unpickles it (run/env_worker)."""
-    return [WorkerEnv(cfg.task, env_settings(cfg)) for _ in range(workers)]
-
-
-def _one_worker(factory: WorkerEnv):
-    from gymnasium.vector import AsyncVectorEnv, AutoresetMode
-
-    # Spawned, not forked: forked workers hung at start (the parent's EGL and thread-pool state do not survive a
-    # fork). A script that evaluates with workers > 1 therefore needs the usual `if __name__ == "__main__":` guard.
-    # Episodes are driven by calls (begin_episode, step_chunk), so the vector env's own reset/step are never used.
-    return AsyncVectorEnv([factory], context="spawn", autoreset_mode=AutoresetMode.DISABLED)
-
-
-class WorkerPool:
-    """N one-environment AsyncVectorEnvs, started together (each waits for its worker's environment: started one
-    after another, the workers' start-ups would add up)."""
-
-    def __init__(self, cfg, workers: int):
-        with cores.one_thread_children(), ThreadPoolExecutor(workers) as starting:
-            self.envs = list(starting.map(_one_worker, worker_factories(cfg, workers)))
-        self.episode_length = self.envs[0].get_attr("episode_length")[0]
-
-    def __len__(self) -> int:
-        return len(self.envs)
-
-    @property
-    def processes(self) -> list:
-        return [p for env in self.envs for p in env.processes]
-
-    def close(self) -> None:
-        for env in self.envs:
-            env.close()
-
-
-def make_vector_env(cfg, workers: int) -> WorkerPool:
-    return WorkerPool(cfg, workers)
+from omp_bench.run.env_worker import WorkerPool
 
 
 @dataclass

@@ -12,7 +12,7 @@ import gymnasium
 import pytest
 
 from omp_bench.core.config import resolve
-from omp_bench.run import vector_eval
+from omp_bench.run import env_worker
 
 WORKER = """
 import pickle, sys
@@ -30,7 +30,7 @@ def test_a_worker_builds_its_environment_without_importing_torch():
     """Fails on the factory before run/env_worker (a partial of run.vector_eval._worker_env): unpickling it in the
     worker imported vector_eval, and with it torch."""
     cfg = resolve("omp-dde", "metaworld-reach", 0, "smoke")
-    factory = vector_eval.worker_factories(cfg, 1)[0]
+    factory = env_worker.worker_factories(cfg, 1)[0]
     out = subprocess.run([sys.executable, "-c", WORKER], input=pickle.dumps(factory), capture_output=True,
                          timeout=120)
     assert out.stdout.decode().split("\n")[0] == "PointCloudTaskEnv (128, 6) ['mujoco']", out.stderr.decode()[-2000:]
@@ -40,9 +40,9 @@ def test_a_worker_builds_its_environment_without_importing_torch():
                                          ("adroit-hammer", "reference")])
 def test_the_factory_in_its_own_process_gives_the_real_environments_spaces_alone(task, frame):
     cfg = resolve("omp-dde", task, 0, "smoke", {"env": {"pc_frame": frame, "image_size": 32}})
-    stand_in = vector_eval.worker_factories(cfg, 1)[0]()  # what AsyncVectorEnv builds in this process
+    stand_in = env_worker.worker_factories(cfg, 1)[0]()  # what AsyncVectorEnv builds in this process
     assert not hasattr(stand_in, "env")  # no simulator, no renderer
-    real = gymnasium.make(f"omp_bench/{task}", **vector_eval.env_settings(cfg))
+    real = gymnasium.make(f"omp_bench/{task}", **env_worker.env_settings(cfg))
     try:
         assert stand_in.observation_space == real.observation_space
         assert stand_in.action_space == real.action_space

@@ -119,10 +119,10 @@ def test_evaluation_workers_leave_ctrl_c_to_the_main_process():
     process stops the run and closes them; each printed a KeyboardInterrupt traceback before), and the one
     environment AsyncVectorEnv builds in the main process, for its spaces, leaves the main process's handler."""
     from omp_bench.core.config import resolve
-    from omp_bench.run import vector_eval
+    from omp_bench.run import env_worker
 
     before = signal.getsignal(signal.SIGINT)
-    envs = vector_eval.make_vector_env(resolve("omp-dde", "metaworld-reach", 0, "smoke"), 1)
+    envs = env_worker.WorkerPool(resolve("omp-dde", "metaworld-reach", 0, "smoke"), 1)
     try:
         assert signal.getsignal(signal.SIGINT) is before
         status = Path(f"/proc/{envs.processes[0].pid}/status").read_text()
