@@ -61,7 +61,7 @@ bench: install
 # The first thing to run on a lab's GPU machine: one row per check, each in a fresh process, met / not met
 # (paper-profile steps per method in fp32 and bf16, a killed-and-resumed run, host syncs per step, the EGL device a
 # run renders on, DDE's du/dt under real TF32 and bf16, disk per run, latency, du/dt speed) ->
-# results/bench/gpu_check.md. Without CUDA: the CPU rows at the smoke size, exit 0.
+# results/bench/gpu_check.md; exit 1 if a row is not met. Without CUDA: the CPU rows at the smoke size.
 gpu-check: install
 	$(BIN)/python -m omp_bench.bench.gpu_check --out results/bench/gpu_check.md
 

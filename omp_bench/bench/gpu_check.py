@@ -19,8 +19,8 @@ starts from another row's cache or still-alive optimiser), each printed with its
                                prints), and a paper-size run's end state; goal: within 5%, at most 3 GB
 - latency, dudt-speed          the latency profiler against its floor and the du/dt step comparison (issue 16)
 
-Without CUDA it says "no CUDA", runs the same rows on the CPU at the smoke size (labelled CPU: no GPU number), and
-exits 0. The report (results/bench/gpu_check.md) carries the device, the versions and how each number was obtained.
+It exits 1 when a row is not met (after writing the report, which says why), 0 otherwise. Without CUDA it says
+"no CUDA" and runs the same rows on the CPU at the smoke size (labelled CPU: no GPU number). The report (results/bench/gpu_check.md) carries the device, the versions and how each number was obtained.
 
     python -m omp_bench.bench.gpu_check [--out results/bench/gpu_check.md] [--device cpu --profile smoke]
                                         [--rows resume,egl-device]
@@ -428,6 +428,10 @@ def main(argv: list[str] | None = None) -> int:
               f"{'' if r.met is None else f' (goal: {r.goal})'}: {r.value}", flush=True)
     atomic_write_text(a.out, report(rows, o, no_cuda))
     print(f"wrote {a.out}")
+    failed = [r.name for r in rows if r.met is False]
+    if failed:  # a lab's first contact, or its CI, should stop here: the report says why
+        print(f"gpu-check: {len(failed)} of {len(rows)} rows not met: {', '.join(failed)}", file=sys.stderr)
+        return 1
     return 0
 
 

@@ -1,5 +1,6 @@
 """The interleaved timers, the latency floor, the du/dt comparison and `make gpu-check`'s script, on real (small)
 networks."""
+import os
 import subprocess
 import sys
 
@@ -89,6 +90,18 @@ def test_gpu_check_without_cuda_says_so_runs_the_cpu_rows_each_in_its_process_an
     assert summary["resume"][0] == "met" and "every tensor on the device" in summary["resume"][1]
     assert summary["egl-device"][0] == "met" and "frame rendered" in summary["egl-device"][1]
     assert "killed with SIGKILL" in report and "## How each row was obtained" in report
+
+
+def test_gpu_check_exits_1_naming_the_rows_not_met_after_writing_the_report(tmp_path):
+    """Fails on the code before: a row not met still exited 0, so a lab's first-contact script (or its CI) went on.
+    The stand-in for a broken machine is a real one: a renderer that cannot start (MUJOCO_GL names no backend), so
+    the EGL row's child crashes, which is that row's result."""
+    out = subprocess.run([sys.executable, "-m", "omp_bench.bench.gpu_check", "--out", str(tmp_path / "r.md"),
+                          "--rows", "egl-device"], capture_output=True, text=True, timeout=300,
+                         env={**os.environ, "MUJOCO_GL": "no-such-backend"})
+    assert out.returncode == 1, out.stdout + out.stderr
+    assert out.stderr.strip().splitlines()[-1] == "gpu-check: 1 of 1 rows not met: egl-device"
+    assert _summary((tmp_path / "r.md").read_text())["egl-device"][0] == "NOT MET"
 
 
 def test_gpu_check_refuses_an_unknown_row_in_one_line(capsys):
