@@ -89,58 +89,75 @@ def run_episode(env, policy, seed: int, device, recorder=None, observe_every_ste
     return episode_result(seed, env.episode_success(flags), sum(flags), rewards)
 
 
+def start_workers(cfg, workers: int, device):
+    """The worker processes of an evaluation on `workers` > 1: on the CPU, whole episodes with a copy of the policy
+    each (run/episode_pool.py); on a GPU, environments only, the policy in this process (run/vector_eval.py)."""
+    if torch.device(device).type == "cpu":
+        from omp_bench.run.episode_pool import EpisodePool
+
+        return EpisodePool(cfg, workers)
+    from omp_bench.run.env_worker import WorkerPool
+
+    return WorkerPool(cfg, workers)
+
+
 class Evaluator:
     """Holds the environment(s) for all of a run's evaluations (building one costs a renderer and a model).
-    eval.workers > 1: that many environment worker processes, the policy's calls overlapped with their steps
-    (`vector_eval`), with per-episode results equal to one worker's. observe_every_step: build every step's
-    observation, not only those the policy reads (the same results, slower: for comparisons)."""
+    eval.workers > 1: that many worker processes (`start_workers`), with per-episode results equal to one worker's.
+    observe_every_step: build every step's observation, not only those the policy reads (the same results, slower:
+    for comparisons)."""
 
     def __init__(self, cfg, device, workers: int | None = None, observe_every_step: bool = False, pool=None):
-        """pool: an env_worker.WorkerPool of `workers` started beforehand (reeval starts it before loading torch)."""
+        """pool: the workers (`start_workers`, or an env_worker.WorkerPool) started beforehand: reeval starts them
+        before loading torch and the policy."""
         self.cfg = cfg
         self.device = device
         self.observe_every_step = observe_every_step
         self.workers = cores.eval_workers(workers or cfg.eval.workers)
         if self.workers > 1:
-            from omp_bench.run.env_worker import WorkerPool
-
-            self.env = pool or WorkerPool(cfg, self.workers)
+            self.env = pool or start_workers(cfg, self.workers, device)
         else:
             self.env = tasks.make_env(cfg.task, cfg.env, n_points=cfg.env.points, horizon=cfg.horizon)
 
-    def rollouts(self, policy, seeds: list[int], recorders: dict | None = None) -> list[dict]:
-        """One dict per episode (seed, success, success_steps, return), in the order of `seeds`; `recorders`: a
-        video.EpisodeRecorder per index of `seeds` whose episode is recorded."""
-        recorders = recorders or {}
+    def rollouts(self, policy, seeds: list[int], videos: dict | None = None, label: str = "") -> list[dict]:
+        """One dict per episode (seed, success, success_steps, return), in the order of `seeds`; `videos`: the MP4
+        path of each index of `seeds` whose episode is recorded (its frames rendered in colour)."""
+        from omp_bench.run.episode_pool import EpisodePool
+        from omp_bench.run.video import EpisodeRecorder, write_mp4
+
+        videos = videos or {}
+        if isinstance(self.env, EpisodePool):  # the workers run the policy and write the videos too
+            return self.env.run(policy, seeds, self.observe_every_step, videos, label)
+        recorders = {i: EpisodeRecorder(self.env.episode_length, seeds[i], label) for i in videos}
         if self.workers > 1:
             from omp_bench.run import vector_eval
 
             # the main process shares the cores with its workers: the policy on one thread (core/cores.py)
             with cores.torch_threads(1):
-                return vector_eval.run_episodes(self.env, policy, seeds, self.device, self.observe_every_step,
-                                                recorders)
-        return [run_episode(self.env, policy, s, self.device, recorders.get(i), self.observe_every_step)
-                for i, s in enumerate(seeds)]
+                episodes = vector_eval.run_episodes(self.env, policy, seeds, self.device, self.observe_every_step,
+                                                    recorders)
+        else:
+            episodes = [run_episode(self.env, policy, s, self.device, recorders.get(i), self.observe_every_step)
+                        for i, s in enumerate(seeds)]
+        for i, recorder in recorders.items():
+            write_mp4(recorder.frames, videos[i])
+        return episodes
 
     def evaluate(self, policy, seeds: list[int], videos: int = 0, video_path=None, label: str = "") -> dict:
         """Success over seeded episodes; the first `videos` episodes are also written as MP4 to
         video_path(seed) (their frames are rendered in colour, which costs time: see run/video.py)."""
-        from omp_bench.run.video import EpisodeRecorder, write_mp4
-
         was_training = policy.training
         policy.eval()
         t0 = time.time()
-        length = self.env.episode_length
-        recorders = {i: EpisodeRecorder(length, s, label) for i, s in enumerate(seeds[:videos])}
-        episodes = self.rollouts(policy, seeds, recorders)
-        written = [str(write_mp4(r.frames, video_path(r.seed))) for r in recorders.values()]
+        paths = {i: video_path(s) for i, s in enumerate(seeds[:videos])}
+        episodes = self.rollouts(policy, seeds, paths, label)
         policy.train(was_training)
         successes = [e["success"] for e in episodes]
         return {"episodes": len(episodes), "successes": float(sum(successes)),
                 "success_rate": float(np.mean(successes)) if episodes else 0.0,
                 "seeds": [e["seed"] for e in episodes], "per_episode": successes,
                 "eval_seconds": round(time.time() - t0, 2), "workers": self.workers,
-                **({"videos": written} if written else {})}
+                **({"videos": [str(p) for p in paths.values()]} if paths else {})}
 
     def close(self) -> None:
         self.env.close()

@@ -1,4 +1,6 @@
-"""One evaluation's episodes on N environment worker processes, the policy's calls overlapped with their steps.
+"""One evaluation's episodes on N environment worker processes, the policy's calls overlapped with their steps: how a
+run on a GPU evaluates on N workers (one copy of the network serves them all; on the CPU the workers run whole
+episodes with their own copies instead: run/episode_pool.py).
 
 Each worker is a gymnasium AsyncVectorEnv of ONE `omp_bench/<task>` environment (spawned, built without torch:
 run/env_worker.py), not one AsyncVectorEnv of N: that one steps its environments in lock step, one step per round

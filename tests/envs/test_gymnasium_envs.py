@@ -98,6 +98,7 @@ def test_parallel_evaluation_equals_one_worker():
     succeeds) and once with a scripted policy that succeeds in some episodes."""
     from omp_bench.bench.profiling import build
     from omp_bench.core.config import resolve
+    from omp_bench.run.env_worker import WorkerPool
     from omp_bench.run.evaluate import Evaluator
 
     cfg = resolve("omp-dde", "metaworld-reach", 0, "smoke", {"env": {"episode_length": 40}})
@@ -105,20 +106,22 @@ def test_parallel_evaluation_equals_one_worker():
     policies = {"network": build(cfg, "cpu").eval(), "scripted": HandToGoalBox(cfg)}
     seeds = [7, 10, 11]  # 3 episodes on 2 workers: one worker runs two
     results = {}
-    for workers in (1, 2):
-        evaluator = Evaluator(cfg, "cpu", workers=workers)
+    for way in ("one", "episodes in workers", "environments in workers"):  # the CPU's and a GPU's parallel way
+        pool = WorkerPool(cfg, 2) if way == "environments in workers" else None
+        evaluator = Evaluator(cfg, "cpu", workers=1 if way == "one" else 2, pool=pool)
         try:
             for name, policy in policies.items():
-                results[name, workers] = evaluator.rollouts(policy, seeds)
+                results[name, way] = evaluator.rollouts(policy, seeds)
         finally:
             evaluator.close()
     for name in policies:
-        serial, parallel = results[name, 1], results[name, 2]
-        assert parallel == serial, name
+        serial = results[name, "one"]
+        assert results[name, "episodes in workers"] == serial, name
+        assert results[name, "environments in workers"] == serial, name
         # the three episodes differ from each other: a seed mix-up could not pass
         assert len({round(e["return"], 3) for e in serial}) == 3, name
     # a success hard-coded to 0 (or 1) in either evaluator could not pass
-    assert [e["success"] for e in results["scripted", 1]] == [1.0, 0.0, 1.0]
+    assert [e["success"] for e in results["scripted", "one"]] == [1.0, 0.0, 1.0]
 
 
 def test_eval_workers_below_one_is_refused_before_anything_runs(tmp_path):

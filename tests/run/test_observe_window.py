@@ -89,10 +89,13 @@ def test_one_worker_builds_fewer_observations_with_the_same_actions(reach_policy
 
 
 def test_parallel_workers_skip_too_with_the_same_actions(reach_policy):
+    """The environment workers of a GPU's evaluation (run/vector_eval.py, the policy in this process, where its
+    actions can be recorded), here on the CPU."""
+    from omp_bench.run.env_worker import WorkerPool
     from omp_bench.run.evaluate import Evaluator
 
     cfg, policy = reach_policy
-    evaluator = Evaluator(cfg, "cpu", workers=2)
+    evaluator = Evaluator(cfg, "cpu", workers=2, pool=WorkerPool(cfg, 2))
     try:
         out = both_ways(evaluator, policy, [3, 4, 5])  # the last round padded
     finally:
@@ -128,32 +131,68 @@ def test_the_gymnasium_env_observes_every_step_unless_told():
         env.close()
 
 
+class ThreadsSeen(RecordingPolicy):
+    """The torch threads of each policy call made in this process (a worker's copy appends to its own list)."""
+
+    seen: list = []
+
+    def predict_action(self, *args, **kwargs):
+        self.seen.append(torch.get_num_threads())
+        return super().predict_action(*args, **kwargs)
+
+
 def test_auto_workers_follow_the_cores_and_share_them_on_one_thread_each(reach_policy, monkeypatch):
-    """eval.workers defaults to auto: one environment worker per core the run is given (before, one environment in
-    the run's process while the other core idled). The workers start with one thread each, Mesa's renderer
-    included (LP_NUM_THREADS=0), and the main process runs the policy on one thread while they step, then gets its
-    threads back for training. Fails on the code before core/cores.eval_workers and torch_threads."""
+    """eval.workers defaults to auto: one worker per core the run is given (before, one environment in the run's
+    process while the other core idled). The workers start with one thread each, Mesa's renderer included
+    (LP_NUM_THREADS=0); where the policy stays in the main process (vector_eval, a GPU's evaluation), it runs on one
+    thread while they step, and the training gets its threads back afterwards. Fails on the code before
+    core/cores.eval_workers and torch_threads."""
+    from omp_bench.run.env_worker import WorkerPool
+    from omp_bench.run.episode_pool import EpisodePool
     from omp_bench.run.evaluate import Evaluator
 
     cfg, policy = reach_policy
     assert cfg.eval.workers == "auto"
     monkeypatch.setenv("OMP_BENCH_CORES", "2")
     torch.set_num_threads(2)
-    seen = []
-
-    class ThreadsSeen(RecordingPolicy):
-        def predict_action(self, *args, **kwargs):
-            seen.append(torch.get_num_threads())
-            return super().predict_action(*args, **kwargs)
-
-    evaluator = Evaluator(cfg, "cpu")
-    try:
-        assert evaluator.workers == 2
-        for pid in (p.pid for p in evaluator.env.processes):
+    seen = ThreadsSeen.seen = []
+    def one_thread_each(processes):
+        assert len(processes) == 2
+        for pid in (p.pid for p in processes):
             environ = dict(v.split("=", 1) for v in Path(f"/proc/{pid}/environ").read_text().split("\0") if "=" in v)
             assert (environ.get("LP_NUM_THREADS"), environ.get("OMP_NUM_THREADS")) == ("0", "1")
-        evaluator.rollouts(ThreadsSeen(policy), [3, 4])
+
+    try:
+        for pool in (None, WorkerPool(cfg, 2)):  # the CPU's default (whole episodes in the workers), the GPU's
+            evaluator = Evaluator(cfg, "cpu", pool=pool)
+            try:
+                assert evaluator.workers == 2
+                assert isinstance(evaluator.env, EpisodePool if pool is None else WorkerPool)
+                one_thread_each(evaluator.env.processes)
+                evaluator.rollouts(policy if pool is None else ThreadsSeen(policy), [3, 4])
+            finally:
+                evaluator.close()
         assert set(seen) == {1} and torch.get_num_threads() == 2
     finally:
-        evaluator.close()
         torch.set_num_threads(1)  # the rest of the suite: one thread
+
+
+def test_videos_recorded_in_the_workers_equal_those_of_one_environment(reach_policy, tmp_path):
+    """On the CPU the workers run whole episodes (run/episode_pool.py) and write their recorded episodes' MP4s
+    themselves: the same results and byte-identical videos as one environment in this process."""
+    from omp_bench.run.evaluate import Evaluator
+
+    cfg, policy = reach_policy
+    out = {}
+    for workers in (1, 2):
+        evaluator = Evaluator(cfg, "cpu", workers=workers)
+        try:
+            folder = tmp_path / str(workers)
+            folder.mkdir()
+            out[workers] = evaluator.evaluate(policy, [3, 4, 5], videos=2, video_path=lambda s: folder / f"{s}.mp4")
+        finally:
+            evaluator.close()
+    assert [Path(p).name for p in out[2]["videos"]] == ["3.mp4", "4.mp4"]
+    for name in ("3.mp4", "4.mp4"):
+        assert (tmp_path / "2" / name).read_bytes() == (tmp_path / "1" / name).read_bytes()
+    assert out[2]["per_episode"] == out[1]["per_episode"] and out[2]["seeds"] == out[1]["seeds"]

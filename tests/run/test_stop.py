@@ -114,17 +114,20 @@ def test_an_error_raised_while_a_stop_unwinds_the_run_is_recorded_as_stopped(sto
 
 
 @pytest.mark.slow
-def test_evaluation_workers_leave_ctrl_c_to_the_main_process():
+@pytest.mark.parametrize("kind", ["episodes (the CPU's)", "environments (a GPU's)"])
+def test_evaluation_workers_leave_ctrl_c_to_the_main_process(kind):
     """A terminal's Ctrl-C reaches every process of its group: eval.workers' processes ignore SIGINT (the main
     process stops the run and closes them; each printed a KeyboardInterrupt traceback before), and the one
     environment AsyncVectorEnv builds in the main process, for its spaces, leaves the main process's handler."""
     from omp_bench.core.config import resolve
-    from omp_bench.run import env_worker
+    from omp_bench.run import env_worker, episode_pool
 
     before = signal.getsignal(signal.SIGINT)
-    envs = env_worker.WorkerPool(resolve("omp-dde", "metaworld-reach", 0, "smoke"), 1)
+    pool = episode_pool.EpisodePool if kind.startswith("episodes") else env_worker.WorkerPool
+    envs = pool(resolve("omp-dde", "metaworld-reach", 0, "smoke"), 1)
     try:
         assert signal.getsignal(signal.SIGINT) is before
+        getattr(envs, "wait_ready", lambda: None)()  # an EpisodePool's workers start in the background
         status = Path(f"/proc/{envs.processes[0].pid}/status").read_text()
         ignored = int(re.search(r"SigIgn:\s*([0-9a-f]+)", status).group(1), 16)
         assert ignored & (1 << (signal.SIGINT - 1)), status
