@@ -2,7 +2,7 @@
 evaluates on N workers (eval.workers > 1).
 
 A worker (spawned, one thread: core/cores.ONE_THREAD) keeps its environment and the last policy it was handed, and
-runs `evaluate.run_episode`, the one-environment evaluator's own code, on each seed it is given, recording and
+runs `episode.run_episode`, the one-environment evaluator's own code, on each seed it is given, recording and
 writing the episode's video itself where asked. So per-episode results equal one worker's exactly, and the main
 process only waits: it neither runs the policy nor relays observations. The policy goes to the workers once per
 evaluation, as a file (torch.save of the module, in a folder of this pool's, removed afterwards), not once per
@@ -59,7 +59,7 @@ def _episode(cfg, policy_file: str, seed: int, observe_every_step: bool, video: 
     global _policy
     import torch
 
-    from omp_bench.run.evaluate import run_episode
+    from omp_bench.run.episode import run_episode
     from omp_bench.run.video import EpisodeRecorder, write_mp4
 
     torch.set_num_threads(1)

@@ -9,8 +9,8 @@ they stepped (the whole `reeval --workers 2` took 0.75x one worker's time). Here
 one worker while the others step, and a worker steps a whole action chunk per call (`PointCloudTaskEnv.step_chunk`):
 one round trip per decision.
 
-Every episode runs as `evaluate.run_episode` runs it on one environment: its sampler noise from its own generator
-seeded with its seed, the policy at batch 1 (`evaluate.next_chunk`), only the observations its window reads
+Every episode runs as `episode.run_episode` runs it on one environment: its sampler noise from its own generator
+seeded with its seed, the policy at batch 1 (`episode.next_chunk`), only the observations its window reads
 (run/window.py), its rewards summed in step order. So per-episode results equal one worker's exactly, whichever
 worker an episode lands on (tests/envs/test_gymnasium_envs.py). Recorded episodes (videos) run on the workers too:
 their colour frames come back with each chunk.
@@ -44,7 +44,7 @@ def run_episodes(pool: WorkerPool, policy, seeds: list[int], device, observe_eve
                  recorders: dict | None = None) -> list[dict]:
     """One dict per episode (seed, success, success_steps, return), in the order of `seeds`. `recorders`: an
     EpisodeRecorder per index of `seeds` whose episode is recorded (its frames rendered in colour)."""
-    from omp_bench.run.evaluate import episode_result, next_chunk
+    from omp_bench.run.episode import episode_result, next_chunk
 
     recorders = recorders or {}
     read = obs_window.read_steps(pool.episode_length, policy.n_obs_steps, policy.n_action_steps,

@@ -6,19 +6,26 @@ import torch
 from omp_bench.bench import eval_step, step_rate
 
 
-def test_a_stage_nested_in_another_counts_once():
-    clock = eval_step.StageClock()
-    inner = clock.timed(lambda: sum(range(20000)), "inner")
-    outer = clock.timed(lambda: [inner() for _ in range(3)], "outer")
-    outside = clock.timed(outer, "outside")  # wall of the whole call, all of it attributed below
-    import time
+def test_a_stage_nested_in_another_counts_once(monkeypatch):
+    """On a clock that the stages themselves advance (a real clock made this test flaky under load: a preemption
+    inside outer's own code outweighed its three inner calls): each stage gets exactly its own time."""
+    now = [0.0]
 
-    t0 = time.perf_counter()
+    class Clock:  # stands in for the time module eval_step reads, wall and CPU alike
+        perf_counter = process_time = staticmethod(lambda: now[0])
+
+    def advance(seconds):
+        now[0] += seconds
+
+    monkeypatch.setattr(eval_step, "time", Clock)
+    clock = eval_step.StageClock()
+    inner = clock.timed(lambda: advance(1.0), "inner")
+    outer = clock.timed(lambda: [advance(0.25) or inner() for _ in range(3)], "outer")
+    outside = clock.timed(lambda: advance(0.5) or outer(), "outside")
     outside()
-    total = time.perf_counter() - t0
     assert dict(clock.calls) == {"inner": 3, "outer": 1, "outside": 1}
-    assert sum(clock.wall.values()) <= total  # exclusive times add up to at most the whole
-    assert clock.wall["inner"] > clock.wall["outer"]  # outer's own loop is cheap next to its three inner calls
+    assert dict(clock.wall) == dict(clock.cpu) == {"inner": 3.0, "outer": 0.75, "outside": 0.5}
+    assert sum(clock.wall.values()) == now[0]  # the exclusive times add up to the whole
 
 
 def test_patch_everywhere_reaches_modules_that_imported_the_function_and_restores_them():

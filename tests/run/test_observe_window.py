@@ -168,6 +168,7 @@ def test_auto_workers_follow_the_cores_and_share_them_on_one_thread_each(reach_p
             try:
                 assert evaluator.workers == 2
                 assert isinstance(evaluator.env, EpisodePool if pool is None else WorkerPool)
+                getattr(evaluator.env, "wait_ready", lambda: None)()  # a process being spawned shows no environ yet
                 one_thread_each(evaluator.env.processes)
                 evaluator.rollouts(policy if pool is None else ThreadsSeen(policy), [3, 4])
             finally:
