@@ -19,8 +19,8 @@ from pydantic.dataclasses import dataclass
 
 from omp_bench.core import resources
 from omp_bench.core.errors import UserError, unknown
-from omp_bench.core.validation import (Count, CountOrAuto, Flag, NonNegative, NonNegativeInt, Positive, Probability, Real, Text,
-                                       build, choice)
+from omp_bench.core.validation import (Count, CountOrAuto, Flag, NonNegative, NonNegativeInt, Positive, Probability,
+                                       Real, Text, build, choice)
 
 Device = choice(r"auto|cpu|mps|cuda(:\d+)?", "auto, cpu, mps, cuda, cuda:N")
 SUCCESS_RULES = {"metaworld": ("any", "reference"), "adroit": ("end", "any"), "gym": ("any", "end")}

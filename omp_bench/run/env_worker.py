@@ -59,10 +59,11 @@ def _one_worker(factory: WorkerEnv):
 
 
 class WorkerPool:
-    """N environment worker processes, each a gymnasium AsyncVectorEnv of one environment. They start in the
-    background, together (building an AsyncVectorEnv waits for its worker's environment: one after another, the
-    start-ups would add up), while the caller goes on (loads torch and the policy, say); the first use of `envs`
-    waits for them. A GPU's evaluation workers (evaluate.start_workers; the CPU's are run/episode_pool.py). Their environment gives each worker one thread (core/cores.ONE_THREAD)."""
+    """N environment worker processes, each a gymnasium AsyncVectorEnv of one environment: a GPU's evaluation
+    workers (evaluate.start_workers; the CPU's are run/episode_pool.py). They start in the background, together
+    (building an AsyncVectorEnv waits for its worker's environment: one after another, the start-ups would add up),
+    while the caller goes on; the first use of `envs` waits for them. Their environment gives each worker one
+    thread (core/cores.ONE_THREAD)."""
 
     def __init__(self, cfg, workers: int):
         import multiprocessing
