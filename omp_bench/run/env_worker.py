@@ -58,9 +58,20 @@ def _one_worker(factory: WorkerEnv):
     return AsyncVectorEnv([factory], context="spawn", autoreset_mode=AutoresetMode.DISABLED)
 
 
+def start_workers(cfg, workers: int, device):
+    """The worker processes of an evaluation on `workers` > 1 and a resolved `device`: on the CPU, whole episodes with
+    a copy of the policy each (run/episode_pool.py); on a GPU, environments only, the policy in the main process
+    (run/vector_eval.py). Torch-free, so that reeval can start them before it imports torch."""
+    if str(device).split(":")[0] == "cpu":
+        from omp_bench.run.episode_pool import EpisodePool
+
+        return EpisodePool(cfg, workers)
+    return WorkerPool(cfg, workers)
+
+
 class WorkerPool:
     """N environment worker processes, each a gymnasium AsyncVectorEnv of one environment: a GPU's evaluation
-    workers (evaluate.start_workers; the CPU's are run/episode_pool.py). They start in the background, together
+    workers (start_workers; the CPU's are run/episode_pool.py). They start in the background, together
     (building an AsyncVectorEnv waits for its worker's environment: one after another, the start-ups would add up),
     while the caller goes on; the first use of `envs` waits for them. Their environment gives each worker one
     thread (core/cores.ONE_THREAD)."""

@@ -93,12 +93,6 @@ class EpisodePool:
             warming.result()
 
     @property
-    def episode_length(self) -> int:
-        from omp_bench.envs import tasks
-
-        return self.cfg.env.episode_length or tasks.get(self.cfg.task).episode_length
-
-    @property
     def processes(self) -> list:
         return list(self._pool._processes.values())  # the executor's own table of its worker processes
 

@@ -6,10 +6,10 @@ from __future__ import annotations
 import time
 
 import numpy as np
-import torch
 
 from omp_bench.core import cores
 from omp_bench.envs import tasks
+from omp_bench.run import env_worker
 from omp_bench.run.episode import run_episode
 
 
@@ -34,33 +34,21 @@ def evaluation_seeds(cfg, epoch: int) -> tuple[list[int], str]:
     return [FRESH_SEED_FLOOR + int(w) % FRESH_SEED_FLOOR for w in words], "fresh"
 
 
-def start_workers(cfg, workers: int, device):
-    """The worker processes of an evaluation on `workers` > 1: on the CPU, whole episodes with a copy of the policy
-    each (run/episode_pool.py); on a GPU, environments only, the policy in this process (run/vector_eval.py)."""
-    if torch.device(device).type == "cpu":
-        from omp_bench.run.episode_pool import EpisodePool
-
-        return EpisodePool(cfg, workers)
-    from omp_bench.run.env_worker import WorkerPool
-
-    return WorkerPool(cfg, workers)
-
-
 class Evaluator:
     """Holds the environment(s) for all of a run's evaluations (building one costs a renderer and a model).
-    eval.workers > 1: that many worker processes (`start_workers`), with per-episode results equal to one worker's.
+    eval.workers > 1: that many worker processes (`env_worker.start_workers`), with per-episode results equal to one worker's.
     observe_every_step: build every step's observation, not only those the policy reads (the same results, slower:
     for comparisons)."""
 
     def __init__(self, cfg, device, workers: int | None = None, observe_every_step: bool = False, pool=None):
-        """pool: the workers (`start_workers`, or an env_worker.WorkerPool) started beforehand: reeval starts them
+        """pool: the workers (`env_worker.start_workers`, or an env_worker.WorkerPool) started beforehand: reeval starts them
         before loading torch and the policy."""
         self.cfg = cfg
         self.device = device
         self.observe_every_step = observe_every_step
         self.workers = cores.eval_workers(workers or cfg.eval.workers)
         if self.workers > 1:
-            self.env = pool or start_workers(cfg, self.workers, device)
+            self.env = pool or env_worker.start_workers(cfg, self.workers, device)
         else:
             self.env = tasks.make_env(cfg.task, cfg.env, n_points=cfg.env.points, horizon=cfg.horizon)
 

@@ -17,7 +17,7 @@ from pathlib import Path
 from omp_bench.core import stack as envinfo
 from omp_bench.core import cores, rundir, store
 from omp_bench.core.errors import UserError, unknown
-from omp_bench.run.episode_pool import EpisodePool
+from omp_bench.run import env_worker
 
 TOP = "top5"  # the top-k checkpoints re-evaluated together (train.keep_top_k must be at least 5)
 TOP_K = 5
@@ -134,9 +134,10 @@ def reevaluate(run_dir: Path, episodes: int = 100, checkpoint: str = "best", dev
                         f"(its task {cfg.task!r} is a label): there is no environment to evaluate it in")
     targets = top_files(run_dir) if checkpoint == TOP else [(None, rundir.checkpoint_file(run_dir, checkpoint))]
     seeds = fresh_seeds(cfg, run_dir, episodes)
-    # on the CPU the workers start now, while this process loads torch and the policy (evaluate.start_workers)
-    workers = cores.eval_workers(workers or cfg.eval.workers)
-    pool = EpisodePool(cfg, workers) if workers > 1 and (device or cfg.train.device) == "cpu" else None
+    # the workers start now, while this process loads torch and the policy, where the device needs no torch to name
+    # ("auto" does: then the Evaluator starts them)
+    workers, requested = cores.eval_workers(workers or cfg.eval.workers), device or cfg.train.device
+    pool = env_worker.start_workers(cfg, workers, requested) if workers > 1 and requested != "auto" else None
     t0 = time.time()
     rows, evaluator = [], None
     try:
