@@ -692,6 +692,37 @@ def bench_reeval_workers(run: Optional[Path] = typer.Option(None, "--run", help=
     print(md)
 
 
+@bench_app.command("demo-job")
+def bench_demo_job(baseline: Path = typer.Option(..., "--baseline", help="Another checkout to compare with, set "
+                                                 "up with `make install` (git worktree add DIR COMMIT)."),
+                   rounds: int = typer.Option(2, min=1, help="Interleaved rounds (one job of each)."),
+                   out: Path = typer.Option(Path("results/bench/demo_job.md"), help="Markdown output.")):
+    """`make demo`'s job (after install) here against the same job in --baseline, interleaved: wall and CPU (with
+    the run's workers), the paired ratio, and each round's final success beside the baseline's Wilson interval."""
+    import subprocess
+    from dataclasses import asdict
+
+    from omp_bench.bench import demo_job, interleaved, profiling
+    from omp_bench.core.store import atomic_write_text
+
+    demo_job.baseline_command(baseline)  # refused before any job runs
+    preflight.file_path(out, "--out")
+    commit = subprocess.run(["git", "-C", str(baseline), "rev-parse", "--short", "HEAD"], capture_output=True,
+                            text=True).stdout.strip() or "?"
+    label = f"baseline {commit}"
+    load = interleaved.LoadSpan()
+    with console.status(f"{rounds} interleaved rounds of make demo's job, here and in {baseline}"):
+        rows, finals = demo_job.compare_demo_job(baseline, rounds, label)
+    head = profiling.header("cpu")
+    head.update(job="omp-bench " + " ".join(demo_job.DEMO_JOB), baseline=f"{baseline} ({commit})",
+                rounds=rounds, load=load.text())
+    md = (profiling.markdown(head, [asdict(r) for r in rows], interleaved.COLUMNS) + "\n"
+          + profiling.markdown({"final success": "the last evaluation of each round's run"},
+                               demo_job.success_rows(finals), demo_job.SUCCESS_COLUMNS))
+    atomic_write_text(out, md)
+    print(md)
+
+
 @bench_app.command("dry-run")
 def bench_dry_run(suite: str = typer.Option("paper", help="Suite whose sweep is planned."),
                   methods: str = typer.Option("all", help="Methods, as `run --methods` takes them."),

@@ -123,6 +123,7 @@ CASES = [
     (["bench", "memory", "--out", "adir"], "--out adir is a folder"),
     (["bench", "memory", "--horizons", "4,x"], "got '4,x'"),
     (["bench", "train-step", "--profiles", "nope"], "unknown profile 'nope'"),
+    (["bench", "demo-job", "--baseline", "nowhere"], "--baseline nowhere: no .venv/bin/omp-bench there"),
     (["bench", "dry-run", "--suite", "nope"], "unknown suite 'nope'"),
     (["bench", "dry-run", "--methods", "nope"], "unknown method 'nope'"),
     (["bench", "dde-precision", "--down-dims", "30"], "--down-dims '30': positive multiples of 8"),

@@ -87,21 +87,23 @@ def child_cpu() -> float:
     return t.children_user + t.children_system
 
 
-def time_commands(commands: dict[str, list[str]], rounds: int, warmup: int = 1, timeout: float = 900,
-                  env: dict | None = None) -> dict[str, dict[str, np.ndarray]]:
+def time_commands(commands: dict[str, list[str] | Callable[[int], list[str]]], rounds: int, warmup: int = 1,
+                  timeout: float = 900, env: dict | None = None) -> dict[str, dict[str, np.ndarray]]:
     """time_interleaved of whole commands, each a fresh process: {clock: {name: seconds}}, its cpu clock the
-    child's own CPU time (and its children's: an evaluation's workers), not this process's. A command that fails
-    raises RuntimeError with the last line it printed."""
+    child's own CPU time (and its children's: an evaluation's workers), not this process's. A command may be a
+    function of the round (negative for a warm-up one), for a command that writes somewhere new each round. A
+    command that fails raises RuntimeError with the last line it printed."""
     cpu = {name: np.empty(rounds) for name in commands}
     at = [0]
 
     def command(name: str) -> Callable[[], None]:
         def run() -> None:
+            argv = commands[name](at[0]) if callable(commands[name]) else commands[name]
             c0 = child_cpu()
-            res = subprocess.run(commands[name], capture_output=True, text=True, timeout=timeout, env=env)
+            res = subprocess.run(argv, capture_output=True, text=True, timeout=timeout, env=env)
             if res.returncode != 0:
                 last = (res.stderr.strip().splitlines() or [f"exit status {res.returncode}"])[-1]
-                raise RuntimeError(f"{name}: {' '.join(commands[name])}: {last}")
+                raise RuntimeError(f"{name}: {' '.join(argv)}: {last}")
             if at[0] >= 0:
                 cpu[name][at[0]] = child_cpu() - c0
         return run

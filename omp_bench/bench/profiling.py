@@ -21,6 +21,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from omp_bench.core import allocator
 from omp_bench.core import stack as envinfo
 from omp_bench.envs import tasks
 from omp_bench.core.config import resolve
@@ -78,6 +79,7 @@ class TrainingStep:
 
 
 def training_step(cfg, policy, batch: dict) -> TrainingStep:
+    allocator.retain_freed_memory()  # as a training process allocates (core/allocator.py)
     optimizer, scheduler, ema = optimisation(cfg, policy, total_steps=10**6)  # its length changes no work
     return TrainingStep(cfg, policy, batch, optimizer, scheduler, ema)
 

@@ -19,7 +19,11 @@ class PointNet(nn.Module):
         self.project = nn.Sequential(nn.Linear(prev, out_dim), nn.LayerNorm(out_dim))
 
     def forward(self, points: torch.Tensor) -> torch.Tensor:  # (B, P, C) -> (B, out_dim)
-        return self.project(self.mlp(points).amax(dim=1))
+        # torch.max over points, as DP3 pools (pointnet_extractor.py: torch.max(x, 1)[0]): its backward sends each
+        # channel's gradient to the one point that holds the maximum. amax splits it among tied points (the zero
+        # pad's repeats) with a mask, a count and a division over the whole (B, P, C) feature: 6-10% of the quick
+        # training step on the CPU (docs/results.md). The weight gradients are equal but for rounding.
+        return self.project(self.mlp(points).max(dim=1).values)
 
 
 class DP3Encoder(nn.Module):

@@ -16,7 +16,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from omp_bench.core import cores, precision, preflight
+from omp_bench.core import allocator, cores, precision, preflight
 from omp_bench.core import stack as envinfo
 from omp_bench.core import rundir, store
 from omp_bench.core.config import RunConfig
@@ -146,13 +146,15 @@ def failure_message(exc: BaseException, run_dir: Path) -> str:
 
 def _train(cfg: RunConfig, run_dir: Path, device: str, show_progress: bool, on_event) -> dict:
     cores.use(cfg.train.threads)  # the cores this run is given (core/cores.py); environment.json records it
+    host_memory = allocator.retain_freed_memory()  # each step's freed tensors kept for the next (core/allocator.py)
     precision.apply_tf32(cfg.train.tf32)  # before anything runs on the device; recorded in environment.json
     rendering = egl_device.choose(device)  # before MuJoCo opens its first EGL display (demos, evaluation)
     environment = envinfo.stack(device, autocast="bf16" if cfg.train.amp else None, requested=cfg.train.device,
                                 dde_precision=cfg.objective.get("dde_precision")
                                 if cfg.objective.get("derivative") == "dde" else None,
                                 conv_impl=resolve_conv_impl(cfg.network.conv_impl, device), task=cfg.task)
-    environment = {**environment, "rendering": rendering, "method": methods.get(cfg.method).provenance()}
+    environment = {**environment, "rendering": rendering, "host_allocator": host_memory,
+                   "method": methods.get(cfg.method).provenance()}
     store.atomic_write_json(rundir.environment_file(run_dir), environment)
     if "device_choice" in environment:  # train.device auto: say where it trains, a silent CPU run costs days
         print(f"train.device {environment['device_choice']}", file=sys.stderr, flush=True)

@@ -1,0 +1,40 @@
+"""`omp-bench bench demo-job`: make demo's job here against a baseline checkout, interleaved."""
+import re
+import sys
+from pathlib import Path
+
+import pytest
+
+from omp_bench.bench import demo_job, interleaved
+from omp_bench.core.errors import UserError
+
+ROOT = Path(__file__).resolve().parents[2]
+
+
+def test_the_job_timed_is_the_one_make_demo_runs():
+    makefile = (ROOT / "Makefile").read_text()
+    recipe = re.search(r"^demo: install\n((?:\t.*\n)+)", makefile, re.M).group(1)
+    first = recipe.replace("\\\n", " ").splitlines()[0].split()
+    assert first[0] == "$(BIN)/omp-bench" and first[1:] == demo_job.DEMO_JOB
+
+
+def test_a_baseline_without_its_venv_is_refused_naming_what_to_do(tmp_path):
+    with pytest.raises(UserError, match=r"no \.venv/bin/omp-bench there; run `make install`"):
+        demo_job.baseline_command(tmp_path)
+
+
+def test_a_command_made_per_round_runs_with_each_rounds_own_arguments(tmp_path):
+    write = "import sys; open(sys.argv[1], 'w').write('x')"
+    commands = {name: (lambda r, n=name: [sys.executable, "-c", write, str(tmp_path / f"{n}-{r}")])
+                for name in ("a", "b")}
+    times = interleaved.time_commands(commands, rounds=2, warmup=1)
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["a--1", "a-0", "a-1", "b--1", "b-0", "b-1"]
+    assert all(len(times[clock][n]) == 2 for clock in ("wall", "cpu") for n in "ab")
+
+
+def test_this_checkouts_success_is_judged_against_the_baselines_interval_of_its_round():
+    finals = [(0, "baseline x", 0.65, 20), (0, demo_job.THIS, 0.70, 20),
+              (1, "baseline x", 0.65, 20), (1, demo_job.THIS, 0.10, 20)]
+    rows = demo_job.success_rows(finals)
+    assert [r["inside_baseline"] for r in rows] == ["-", "yes", "-", "NO"]
+    assert rows[0]["wilson"] == "[43%, 82%]"  # 13 of 20
