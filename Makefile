@@ -6,7 +6,7 @@ TORCH_SPEC ?= torch==2.13.0
 BIN := $(VENV)/bin
 export MUJOCO_GL ?= egl
 
-.PHONY: install sysdeps demo test test-fast test-cluster test-mutants bench gpu-check clean
+.PHONY: install sysdeps demo test test-fast test-cluster test-mutants bench bench-demo-job gpu-check clean
 
 install: $(VENV)/.installed
 
@@ -57,6 +57,15 @@ bench: install
 	$(BIN)/omp-bench bench startup --profile quick --rounds 5 --out results/bench/startup.md
 	$(BIN)/omp-bench bench reeval-workers --episodes 40 --workers 2 --rounds 3 --out results/bench/reeval_workers.md
 	$(BIN)/omp-bench bench dry-run --rounds 5 --out results/bench/dry_run.md
+
+# make demo's job here against the same job at BASELINE (a commit: by default de4d612, the last before issue 23's
+# speed work), checked out with its own venv under .bench-baseline/ (git worktree), in 3 interleaved rounds: about
+# 25 minutes on a 2-core CPU, apart from `make bench` for that -> results/bench/demo_job.md
+BASELINE ?= de4d612
+bench-demo-job: install
+	test -d .bench-baseline/$(BASELINE) || git worktree add --detach .bench-baseline/$(BASELINE) $(BASELINE)
+	$(MAKE) -C .bench-baseline/$(BASELINE) install
+	$(BIN)/omp-bench bench demo-job --baseline .bench-baseline/$(BASELINE) --rounds 3 --out results/bench/demo_job.md
 
 # The first thing to run on a lab's GPU machine: one row per check, each in a fresh process, met / not met
 # (paper-profile steps per method in fp32 and bf16, a killed-and-resumed run, host syncs per step, the EGL device a

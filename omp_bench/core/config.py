@@ -335,7 +335,7 @@ def check_keys(updates: dict, cls: type = None, where: str = "") -> None:
     sections = {f.name: f.default_factory for f in fields(cls) if is_dataclass(f.default_factory)}
     for key, value in updates.items():
         if key not in section:
-            raise unknown(f"config key '{where}{key}'", key, section)
+            raise unknown("config key", f"{where}{key}", section)
         if key in sections or key == "objective":
             if not isinstance(value, dict):
                 raise UserError(f"config key '{where}{key}' is a section; give it a mapping, not {value!r}")

@@ -136,3 +136,11 @@ def test_a_task_is_a_datasets_label_only_without_evaluation_and_with_a_dataset()
                             ("adroit-arm", nosim)):
         with pytest.raises(UserError, match=f"unknown task '{task}'"):
             resolve("omp-dde", task, 0, "smoke", overrides)
+
+
+def test_an_unknown_key_is_named_once_with_its_section():
+    """The message said the key twice ("unknown config key 'train.nope' 'nope'")."""
+    with pytest.raises(UserError) as err:
+        resolve("omp-dde", "metaworld-reach", 0, profile="smoke", overrides={"train": {"nope": 1}})
+    assert str(err.value).startswith("unknown config key 'train.nope'; allowed: ")
+    assert str(err.value).count("nope") == 1
