@@ -712,13 +712,13 @@ def bench_demo_job(baseline: Path = typer.Option(..., "--baseline", help="Anothe
     label = f"baseline {commit}"
     load = interleaved.LoadSpan()
     with console.status(f"{rounds} interleaved rounds of make demo's job, here and in {baseline}"):
-        rows, finals = demo_job.compare_demo_job(baseline, rounds, label)
+        rows, per_round = demo_job.compare_demo_job(baseline, rounds, label)
     head = profiling.header("cpu")
     head.update(job="omp-bench " + " ".join(demo_job.DEMO_JOB), baseline=f"{baseline} ({commit})",
                 rounds=rounds, load=load.text())
     md = (profiling.markdown(head, [asdict(r) for r in rows], interleaved.COLUMNS) + "\n"
-          + profiling.markdown({"final success": "the last evaluation of each round's run"},
-                               demo_job.success_rows(finals), demo_job.SUCCESS_COLUMNS))
+          + profiling.markdown({"per round": "final success is the run's last evaluation"},
+                               demo_job.round_rows(per_round), demo_job.ROUND_COLUMNS))
     atomic_write_text(out, md)
     print(md)
 

@@ -39,7 +39,8 @@ def final_evaluation(results: Path) -> dict:
 
 
 def compare_demo_job(baseline: Path, rounds: int, label: str) -> tuple[list[interleaved.InterleavedTiming], list]:
-    """(timings with the paired ratio to the baseline, per round: (name, final success, episodes))."""
+    """(timings with the paired ratio to the baseline, one dict per round: each checkout's wall seconds and final
+    evaluation)."""
     commands = {label: baseline_command(baseline), THIS: [sys.executable, "-m", "omp_bench.cli"]}
     with tempfile.TemporaryDirectory(prefix="omp-bench-demo-job-") as tmp:
         def job(name: str, folder: str):
@@ -47,30 +48,29 @@ def compare_demo_job(baseline: Path, rounds: int, label: str) -> tuple[list[inte
 
         times = interleaved.time_commands({label: job(label, "baseline"), THIS: job(THIS, "this")}, rounds,
                                           warmup=0, timeout=3600)
-        finals = []
-        for r in range(rounds):
-            for name, folder in ((label, "baseline"), (THIS, "this")):
-                rec = final_evaluation(Path(tmp) / f"{folder}-{r}")
-                finals.append((r, name, rec["success_rate"], rec["episodes"]))
-    return interleaved.summarise(times, reference=label), finals
+        per_round = [{"baseline_s": float(times["wall"][label][r]), "this_s": float(times["wall"][THIS][r]),
+                      "baseline": final_evaluation(Path(tmp) / f"baseline-{r}"),
+                      "this": final_evaluation(Path(tmp) / f"this-{r}")} for r in range(rounds)]
+    return interleaved.summarise(times, reference=label), per_round
 
 
-def success_rows(finals: list) -> list[dict]:
-    """Per round: each checkout's final success with its Wilson interval, and whether this checkout's lies inside
-    the baseline's interval of the same round."""
+def round_rows(per_round: list[dict]) -> list[dict]:
+    """Per round: both wall times and their ratio, each checkout's final success, the baseline's Wilson interval,
+    and whether this checkout's success lies inside it."""
     from omp_bench.report.scoring import wilson_interval
 
-    rows, baseline_ci = [], {}
-    for r, name, success, episodes in finals:
-        low, high = wilson_interval(success * episodes, episodes)
-        if name != THIS:
-            baseline_ci[r] = (low, high)
-        inside = "-" if name != THIS else ("yes" if baseline_ci[r][0] <= success <= baseline_ci[r][1] else "NO")
-        rows.append({"round": r, "checkout": name, "success": f"{success:.0%}", "episodes": episodes,
-                     "wilson": f"[{low:.0%}, {high:.0%}]", "inside_baseline": inside})
+    rows = []
+    for r, x in enumerate(per_round):
+        base, this = x["baseline"], x["this"]
+        low, high = wilson_interval(base["success_rate"] * base["episodes"], base["episodes"])
+        rows.append({"round": r, "baseline_s": f"{x['baseline_s']:.1f}", "this_s": f"{x['this_s']:.1f}",
+                     "ratio": f"{x['this_s'] / x['baseline_s']:.3f}",
+                     "baseline_success": f"{base['success_rate']:.0%} [{low:.0%}, {high:.0%}]",
+                     "this_success": f"{this['success_rate']:.0%} of {this['episodes']}",
+                     "inside": "yes" if low <= this["success_rate"] <= high else "NO"})
     return rows
 
 
-SUCCESS_COLUMNS = [("round", "round"), ("checkout", "checkout"), ("success", "final success"),
-                   ("episodes", "episodes"), ("wilson", "95% Wilson"),
-                   ("inside_baseline", "inside the baseline's interval")]
+ROUND_COLUMNS = [("round", "round"), ("baseline_s", "baseline wall (s)"), ("this_s", "this checkout wall (s)"),
+                 ("ratio", "this / baseline"), ("baseline_success", "baseline final success [95% Wilson]"),
+                 ("this_success", "this checkout's"), ("inside", "inside the baseline's interval")]

@@ -33,8 +33,11 @@ def test_a_command_made_per_round_runs_with_each_rounds_own_arguments(tmp_path):
 
 
 def test_this_checkouts_success_is_judged_against_the_baselines_interval_of_its_round():
-    finals = [(0, "baseline x", 0.65, 20), (0, demo_job.THIS, 0.70, 20),
-              (1, "baseline x", 0.65, 20), (1, demo_job.THIS, 0.10, 20)]
-    rows = demo_job.success_rows(finals)
-    assert [r["inside_baseline"] for r in rows] == ["-", "yes", "-", "NO"]
-    assert rows[0]["wilson"] == "[43%, 82%]"  # 13 of 20
+    def evaluation(success):
+        return {"success_rate": success, "episodes": 20}
+
+    per_round = [{"baseline_s": 300.0, "this_s": 180.0, "baseline": evaluation(0.65), "this": evaluation(0.70)},
+                 {"baseline_s": 280.0, "this_s": 170.0, "baseline": evaluation(0.65), "this": evaluation(0.10)}]
+    rows = demo_job.round_rows(per_round)
+    assert [r["inside"] for r in rows] == ["yes", "NO"]
+    assert rows[0]["baseline_success"] == "65% [43%, 82%]" and rows[0]["ratio"] == "0.600"  # 13 of 20
