@@ -714,7 +714,8 @@ def bench_demo_job(baseline: Path = typer.Option(..., "--baseline", help="Anothe
     with console.status(f"{rounds} interleaved rounds of make demo's job, here and in {baseline}"):
         rows, per_round = demo_job.compare_demo_job(baseline, rounds, label)
     head = profiling.header("cpu")
-    head.update(job="omp-bench " + " ".join(demo_job.DEMO_JOB), baseline=f"{baseline} ({commit})",
+    head.update(threads="each job's own (its environment.json)", job="omp-bench " + " ".join(demo_job.DEMO_JOB),
+                baseline=f"{baseline} ({commit})",
                 rounds=rounds, load=load.text())
     md = (profiling.markdown(head, [asdict(r) for r in rows], interleaved.COLUMNS) + "\n"
           + profiling.markdown({"per round": "final success is the run's last evaluation"},
