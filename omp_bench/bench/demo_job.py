@@ -14,9 +14,11 @@ from omp_bench.core import rundir
 from omp_bench.core.errors import UserError
 
 # What `make demo` runs after install (tests/bench/test_demo_job.py holds the Makefile's recipe to it).
-DEMO_TASK, DEMO_METHOD = "metaworld-drawer-close", "omp-dde"
-DEMO_JOB = ["run", "--tasks", DEMO_TASK, "--methods", DEMO_METHOD, "--seeds", "0", "--profile", "quick",
-            "--set", "train.epochs=25", "--set", "eval.video_episodes=2", "--experiment", "demo"]
+DEMO_RUN = rundir.RunKey("omp-dde", "", "metaworld-drawer-close", 0)  # the job's one run
+DEMO_EXPERIMENT = "demo"
+DEMO_JOB = ["run", "--tasks", DEMO_RUN.task, "--methods", DEMO_RUN.method, "--seeds", str(DEMO_RUN.seed),
+            "--profile", "quick", "--set", "train.epochs=25", "--set", "eval.video_episodes=2",
+            "--experiment", DEMO_EXPERIMENT]
 THIS = "this checkout"
 
 
@@ -31,7 +33,7 @@ def baseline_command(baseline: Path) -> list[str]:
 
 def final_evaluation(results: Path) -> dict:
     """The last evaluation line of the job's one run."""
-    run = results / "demo" / DEMO_METHOD / DEMO_TASK / "seed0"
+    run = DEMO_RUN.path(Path(results) / DEMO_EXPERIMENT)  # the run folder layout's own rule (core/rundir.py)
     lines = rundir.evaluations(run)
     if not lines:
         raise RuntimeError(f"the job wrote no evaluation in {run}")
@@ -43,14 +45,15 @@ def compare_demo_job(baseline: Path, rounds: int, label: str) -> tuple[list[inte
     evaluation)."""
     commands = {label: baseline_command(baseline), THIS: [sys.executable, "-m", "omp_bench.cli"]}
     with tempfile.TemporaryDirectory(prefix="omp-bench-demo-job-") as tmp:
-        def job(name: str, folder: str):
-            return lambda r: [*commands[name], *DEMO_JOB, "--results", str(Path(tmp) / f"{folder}-{r}")]
+        def results(name: str, r: int) -> Path:  # each checkout's own fresh folder each round
+            return Path(tmp) / f"{'this' if name == THIS else 'baseline'}-{r}"
 
-        times = interleaved.time_commands({label: job(label, "baseline"), THIS: job(THIS, "this")}, rounds,
-                                          warmup=0, timeout=3600)
+        times = interleaved.time_commands(
+            {name: (lambda r, name=name: [*argv, *DEMO_JOB, "--results", str(results(name, r))])
+             for name, argv in commands.items()}, rounds, warmup=0, timeout=3600)
         per_round = [{"baseline_s": float(times["wall"][label][r]), "this_s": float(times["wall"][THIS][r]),
-                      "baseline": final_evaluation(Path(tmp) / f"baseline-{r}"),
-                      "this": final_evaluation(Path(tmp) / f"this-{r}")} for r in range(rounds)]
+                      "baseline": final_evaluation(results(label, r)), "this": final_evaluation(results(THIS, r))}
+                     for r in range(rounds)]
     return interleaved.summarise(times, reference=label), per_round
 
 

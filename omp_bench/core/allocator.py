@@ -2,7 +2,7 @@
 
 A CPU training step allocates and frees the same large tensors every step (the quick step's encoder features,
 (128, 256, 128) float32, 16 MB each). glibc serves a block that large with mmap and returns it with munmap, and
-trims the heap's freed top back to the kernel, so each step faulted its memory in afresh: about 7,500-9,800 page
+trims the heap's freed top back to the kernel, so each step faulted its memory in afresh: about 7,100-9,800 page
 faults a quick step (2-core CPU), against about 650 with the settings below, which keep freed memory in the heap
 for the next step, as PyTorch's CUDA caching allocator keeps device memory (docs/results.md has the step times).
 The price is that the process's resident memory stays at its peak, which every step reaches again anyway.
@@ -39,6 +39,7 @@ def retain_freed_memory() -> str:
     mallopt.argtypes, mallopt.restype = [ctypes.c_int, ctypes.c_int], ctypes.c_int
     done = all(mallopt(param, value) == 1 for param, value in
                ((M_MMAP_THRESHOLD, MMAP_THRESHOLD), (M_TRIM_THRESHOLD, TRIM_THRESHOLD), (M_TOP_PAD, TOP_PAD)))
-    _applied = (f"glibc, freed memory kept: mmap threshold {MMAP_THRESHOLD >> 20} MiB, trim threshold "
-                f"{TRIM_THRESHOLD >> 20} MiB, top pad {TOP_PAD >> 20} MiB" if done else "system default (mallopt refused)")
+    kept = (f"glibc, freed memory kept: mmap threshold {MMAP_THRESHOLD >> 20} MiB, trim threshold "
+            f"{TRIM_THRESHOLD >> 20} MiB, top pad {TOP_PAD >> 20} MiB")
+    _applied = kept if done else "system default (mallopt refused)"
     return _applied
