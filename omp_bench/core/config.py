@@ -57,6 +57,9 @@ class NetworkConfig:
     pointcloud_feature_dim: Count = 64
     state_mlp_dims: Annotated[list[Count], Field(min_length=1)] = field(default_factory=lambda: [64, 64])
     use_pc_color: Flag = False
+    # the PointNet's weight gradients from every point, or from the points the max-pool picked (the others get
+    # none): auto = pooled-points on the CPU, all-points on CUDA (model/pointnet.py). The same gradients to rounding
+    pointnet_backward: Literal["auto", "all-points", "pooled-points"] = "auto"
 
     @property
     def pc_channels(self) -> int:
@@ -259,8 +262,10 @@ class RunConfig:
 # Settings that change what a run keeps, or how fast it runs, never what it measures: outside the hash, so a run
 # folder resumes with another value (and folders written before the setting existed keep their identity).
 # eval.workers: parallel episodes equal one worker's (tests/envs/test_gymnasium_envs.py). train.optimizer_impl: the
-# same AdamW and EMA update, equal to float rounding (tests/run/test_step.py).
+# same AdamW and EMA update, equal to float rounding (tests/run/test_step.py). network.pointnet_backward: the same
+# weight gradients, equal to float rounding (tests/model/test_pointnet.py).
 NOT_HASHED = {"train": ("keep_top_k", "kept_precision", "keep_resume_state", "optimizer_impl"),
+              "network": ("pointnet_backward",),
               "eval": ("video_episodes", "workers")}
 
 # Settings added after run folders were written: (section, key) -> the value every earlier folder ran with.

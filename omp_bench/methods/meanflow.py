@@ -127,7 +127,13 @@ class MeanFlow(Objective):
             view = (-1,) + (1,) * (z.dim() - 1)
             z_hi = z + (t_hi - t).view(view) * tangent
             z_lo = z + (t_lo - t).view(view) * tangent
-            return (self.u(net, z_hi, r, t_hi, cond) - self.u(net, z_lo, r, t_lo, cond)) / (t_hi - t_lo).view(view)
+            # both ends in one pass over twice the batch: the network's every sample is computed on its own (per-
+            # sample GroupNorm, no batch statistics), and one pass of 2n costs less than two of n where the
+            # operators' fixed costs weigh (on the CPU's small networks: 22 ms against 2 x 15, docs/results.md)
+            n = z.shape[0]
+            ends = self.u(net, torch.cat([z_hi, z_lo]), torch.cat([r, r]), torch.cat([t_hi, t_lo]),
+                          torch.cat([cond, cond]))
+            return (ends[:n] - ends[n:]) / (t_hi - t_lo).view(view)
 
     def one_pass_jvp(self, net) -> bool:
         """OMP-JVP's u and du/dt from one forward-mode pass: yes, except on a torch.compile'd UNet, whose compiled

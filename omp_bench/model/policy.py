@@ -28,7 +28,7 @@ class Policy(nn.Module):
                              f"exceeds horizon {self.horizon}")
         self.action_dim = action_dim
         self.encoder = DP3Encoder(state_dim, net_cfg.pointnet_dims, net_cfg.pointcloud_feature_dim,
-                                  net_cfg.state_mlp_dims, net_cfg.use_pc_color)
+                                  net_cfg.state_mlp_dims, net_cfg.use_pc_color, net_cfg.pointnet_backward)
         self.unet = ConditionalUnet1D(action_dim, self.encoder.out_dim * self.n_obs_steps, net_cfg.down_dims,
                                       net_cfg.kernel_size, net_cfg.n_groups, net_cfg.step_embed_dim,
                                       net_cfg.blocks_per_stage, net_cfg.mid_blocks,
