@@ -583,7 +583,8 @@ def bench_eval_step(method: str = typer.Option("omp-dde", help="Method whose (un
                     fps_rounds: int = typer.Option(5, min=1, help="Interleaved rounds of the FPS comparison."),
                     out: Path = typer.Option(Path("results/bench/eval_step.md"), help="Markdown output.")):
     """Where an evaluation decision's time goes (physics, render, read-back, crop, FPS, policy), beside the bare
-    physics step, and fpsample's exact FPS variants against today's on the clouds the rollout sampled."""
+    physics step, and today's exact FPS and fpsample's variants against fpsample.fps_sampling on the clouds the
+    rollout sampled."""
     from omp_bench.core.store import atomic_write_text
 
     _check_rollout_bench(method, task, profile, out)

@@ -5,8 +5,9 @@ read-back (mjr_readPixels and the renderer's depth conversion), the back-project
 sampling. Each piece's time is its own (exclusive: a piece called inside another counts once), per decision, wall
 and CPU time of this process (Mesa's software renderer draws on threads of its own, which CPU time includes).
 
-The clouds the rollout sampled are kept, and the exact FPS variants that fpsample offers are timed on them against
-today's (fpsample.fps_sampling) in interleaved rounds, with whether each returns the same indices.
+The clouds the rollout sampled are kept, and today's sampler (omp_bench/envs/fps.py) and the exact FPS variants that
+fpsample offers are timed on them against fpsample's exact loop (fpsample.fps_sampling, the evaluator's sampler
+before issue 23) in interleaved rounds, with whether each returns its indices.
 """
 from __future__ import annotations
 
@@ -163,13 +164,19 @@ def measure_eval_step(method: str, task: str, profile: str, episodes: int, episo
     return stages, totals, clouds
 
 
-# -- exact FPS: fpsample's variants against today's on the clouds the rollout sampled -----------------------------
+# -- exact FPS: today's (omp_bench.envs.fps) and fpsample's variants against fpsample's exact loop ---------------
+REFERENCE_FPS = "fpsample fps_sampling (the reference)"
+
+
 def fps_variants(n_points: int) -> dict[str, Callable[[np.ndarray, int], np.ndarray]]:
-    """fpsample's exact samplers, each from index 0 as omp_bench's farthest_point_sample starts; the bucket
-    (QuickFPS) ones at every kd-tree height 3..7 that the cloud allows."""
+    """Today's sampler and fpsample's exact ones, each from index 0 as omp_bench's farthest_point_sample starts;
+    the bucket (QuickFPS) ones at every kd-tree height 3..7 that the cloud allows."""
     import fpsample
 
-    variants = {"fps_sampling (today)": lambda x, n: fpsample.fps_sampling(x, n, start_idx=0),
+    from omp_bench.envs.fps import farthest_point_indices
+
+    variants = {REFERENCE_FPS: lambda x, n: fpsample.fps_sampling(x, n, start_idx=0),
+                "omp_bench.envs.fps (today, numba)": lambda x, n: farthest_point_indices(x, n, 0),
                 "bucket_fps_kdtree_sampling": lambda x, n: fpsample.bucket_fps_kdtree_sampling(x, n, start_idx=0)}
     for h in range(3, 8):
         if 2 ** h <= n_points:
@@ -180,7 +187,7 @@ def fps_variants(n_points: int) -> dict[str, Callable[[np.ndarray, int], np.ndar
 
 def compare_fps(clouds: list, rounds: int, max_clouds: int = 40):
     """(interleaved timings of each variant over the same clouds, in milliseconds per cloud, {variant: clouds with
-    today's indices}, clouds compared). Clouds with no more points than asked for are skipped (FPS returns all of them)."""
+    fpsample.fps_sampling's indices}, clouds compared). Clouds with no more points than asked for are skipped (FPS returns all of them)."""
     from omp_bench.bench import interleaved
 
     sampled = [(x, n) for x, n in clouds if len(x) > n]
@@ -188,14 +195,14 @@ def compare_fps(clouds: list, rounds: int, max_clouds: int = 40):
     if not sampled:
         return [], {}, 0
     variants = fps_variants(min(len(x) for x, _ in sampled))
-    today = [variants["fps_sampling (today)"](x, n) for x, n in sampled]
-    same = {name: sum(np.array_equal(f(x, n), ref) for (x, n), ref in zip(sampled, today))
+    reference = [variants[REFERENCE_FPS](x, n) for x, n in sampled]
+    same = {name: sum(np.array_equal(f(x, n), ref) for (x, n), ref in zip(sampled, reference))
             for name, f in variants.items()}
     calls = {name: (lambda f: lambda: [f(x, n) for x, n in sampled])(f) for name, f in variants.items()}
     times = interleaved.time_interleaved(calls, rounds, warmup=1)
     per_cloud_ms = {clock: {name: 1e3 * t / len(sampled) for name, t in by_name.items()}
                     for clock, by_name in times.items()}
-    return interleaved.summarise(per_cloud_ms, reference="fps_sampling (today)"), same, len(sampled)
+    return interleaved.summarise(per_cloud_ms, reference=REFERENCE_FPS), same, len(sampled)
 
 
 def markdown(stages: list[Stage], totals: dict, fps_rows, same: dict, compared: int, header: dict) -> str:
@@ -217,6 +224,6 @@ def markdown(stages: list[Stage], totals: dict, fps_rows, same: dict, compared: 
         rows = [{**asdict(r), "same": f"{same[r.name]}/{compared}"} for r in fps_rows]
         columns = [(key, title.replace("(s)", "(ms per cloud)")) for key, title in interleaved.COLUMNS]
         lines += [f"Exact FPS on {compared} of the clouds this rollout sampled ('same indices': clouds on which the "
-                  f"variant returns today's indices, in order):", "",
+                  f"variant returns fpsample.fps_sampling's indices, in order):", "",
                   table({"variants": len(same)}, rows, [*columns, ("same", "same indices")])]
     return "\n".join(lines) + "\n"

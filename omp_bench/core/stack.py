@@ -4,7 +4,7 @@ from __future__ import annotations
 import platform
 from importlib import metadata
 
-PACKAGES = ("torch", "numpy", "mujoco", "metaworld", "gymnasium", "gymnasium-robotics", "zarr", "fpsample",
+PACKAGES = ("torch", "numpy", "mujoco", "metaworld", "gymnasium", "gymnasium-robotics", "zarr", "fpsample", "numba",
             "diffusers", "omp-bench")
 
 

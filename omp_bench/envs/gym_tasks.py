@@ -218,11 +218,11 @@ def resample(cloud: np.ndarray, n_points: int) -> np.ndarray:
     until n_points. Repeating, not the built-in tasks' zero rows: PointNet max-pools over the points, so a repeat
     leaves the encoder's feature as it was, and a run stores, trains on and evaluates the same cloud whatever
     point counts its profile sets; a zero row would add a point at the origin where the counts differ."""
-    import fpsample
+    from omp_bench.envs.fps import farthest_point_indices
 
     cloud = np.asarray(cloud, dtype=np.float32)
-    order = fpsample.fps_sampling(np.ascontiguousarray(cloud[:, :3]), min(n_points, len(cloud)), start_idx=0)
-    return cloud[np.resize(order.astype(np.int64), n_points)]
+    order = farthest_point_indices(cloud[:, :3], min(n_points, len(cloud)), 0)
+    return cloud[np.resize(order, n_points)]
 
 
 class GymTaskEnv:

@@ -13,9 +13,10 @@ from dataclasses import dataclass
 
 os.environ.setdefault("MUJOCO_GL", "egl")
 
-import fpsample
 import mujoco
 import numpy as np
+
+from omp_bench.envs.fps import farthest_point_indices
 
 
 @dataclass(frozen=True)
@@ -55,7 +56,7 @@ def farthest_point_sample(xyz: np.ndarray, n: int, start_idx: int = 0) -> np.nda
     which is how a 1024-point stored cloud also serves a 512-point policy. Fewer points than n: all of them."""
     if len(xyz) <= n:
         return np.arange(len(xyz))
-    return fpsample.fps_sampling(np.ascontiguousarray(xyz, dtype=np.float32), n, start_idx=start_idx).astype(np.int64)
+    return farthest_point_indices(xyz, n, start_idx)  # fpsample.fps_sampling's indices (envs/fps.py)
 
 
 def make_cloud(xyz: np.ndarray, rgb: np.ndarray | None, box: CropBox, n_points: int) -> np.ndarray:

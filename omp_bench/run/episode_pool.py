@@ -47,11 +47,15 @@ def _environment(cfg):
 
 
 def _warm(cfg) -> None:
-    """In a worker, as the pool starts: torch and the environment, before the first episode needs them."""
+    """In a worker, as the pool starts: torch, the environment and FPS's machine code, before the first episode
+    needs them."""
     import torch
+
+    from omp_bench.envs import fps
 
     torch.set_num_threads(1)
     _environment(cfg)
+    fps.warm()
 
 
 def _episode(cfg, policy_file: str, seed: int, observe_every_step: bool, video: str | None, label: str) -> dict:

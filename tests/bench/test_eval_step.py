@@ -64,7 +64,8 @@ def test_eval_step_times_every_piece_of_real_episodes_and_compares_fps_variants(
         assert f"| {stage} |" in md
     decision = next(line for line in md.splitlines() if line.startswith("| policy (predict_action) |"))
     assert decision.split("|")[2].strip() == "1.00"  # one policy call a decision
-    today = next(line for line in md.splitlines() if line.startswith("| fps_sampling (today) | wall"))
-    same = today.split("|")[-2].strip()
-    assert same.split("/")[0] == same.split("/")[1] != "0"  # today's sampler agrees with itself on every cloud
+    for variant in ("fpsample fps_sampling (the reference)", "omp_bench.envs.fps (today, numba)"):
+        row = next(line for line in md.splitlines() if line.startswith(f"| {variant} | wall"))
+        same = row.split("|")[-2].strip()
+        assert same.split("/")[0] == same.split("/")[1] != "0"  # the reference's indices on every cloud
     assert "The bare physics step (mj_step" in md
