@@ -5,13 +5,13 @@ is skipped as done; the expert demos come from the shared cache (both checkouts 
 is training and evaluation, as `make demo` runs it once its demos exist."""
 from __future__ import annotations
 
-import sys
 import tempfile
 from pathlib import Path
 
 from omp_bench.bench import interleaved
 from omp_bench.core import rundir
 from omp_bench.core.errors import UserError
+from omp_bench.core.imports import own_module_command
 
 # What `make demo` runs after install (tests/bench/test_demo_job.py holds the Makefile's recipe to it).
 DEMO_RUN = rundir.RunKey("omp-dde", "", "metaworld-drawer-close", 0)  # the job's one run
@@ -43,14 +43,17 @@ def final_evaluation(results: Path) -> dict:
 def compare_demo_job(baseline: Path, rounds: int, label: str) -> tuple[list[interleaved.InterleavedTiming], list]:
     """(timings with the paired ratio to the baseline, one dict per round: each checkout's wall seconds and final
     evaluation)."""
-    commands = {label: baseline_command(baseline), THIS: [sys.executable, "-m", "omp_bench.cli"]}
+    commands = {label: baseline_command(baseline), THIS: own_module_command("omp_bench.cli")}
     with tempfile.TemporaryDirectory(prefix="omp-bench-demo-job-") as tmp:
         def results(name: str, r: int) -> Path:  # each checkout's own fresh folder each round
             return Path(tmp) / f"{'this' if name == THIS else 'baseline'}-{r}"
 
+        # Both start in the empty temporary folder: a checkout's run workers are `python -m` children, which import
+        # omp_bench from their working directory first (de4d612's do, having no -P), so started in the other
+        # checkout they would train with its code; from here each imports its own installation.
         times = interleaved.time_commands(
             {name: (lambda r, name=name: [*argv, *DEMO_JOB, "--results", str(results(name, r))])
-             for name, argv in commands.items()}, rounds, warmup=0, timeout=3600)
+             for name, argv in commands.items()}, rounds, warmup=0, timeout=3600, cwd=tmp)
         per_round = [{"baseline_s": float(times["wall"][label][r]), "this_s": float(times["wall"][THIS][r]),
                       "baseline": final_evaluation(results(label, r)), "this": final_evaluation(results(THIS, r))}
                      for r in range(rounds)]

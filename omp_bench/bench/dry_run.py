@@ -9,13 +9,13 @@ from __future__ import annotations
 
 import re
 import subprocess
-import sys
 import tempfile
 import time
 from pathlib import Path
 
 from omp_bench.bench import interleaved
 from omp_bench.core.errors import UserError
+from omp_bench.core.imports import own_module_command
 
 GOAL_CPU_S = 2.0
 
@@ -23,7 +23,7 @@ GOAL_CPU_S = 2.0
 def dry_run_once(args: list[str], results: Path) -> tuple[float, float, str]:
     """(wall s, CPU s, stdout) of one `omp-bench run ARGS --dry-run` in a fresh interpreter."""
     c0, t0 = interleaved.child_cpu(), time.perf_counter()
-    res = subprocess.run([sys.executable, "-m", "omp_bench.cli", "run", *args, "--dry-run", "--results",
+    res = subprocess.run([*own_module_command("omp_bench.cli"), "run", *args, "--dry-run", "--results",
                           str(results)], capture_output=True, text=True, timeout=600)
     wall, cpu = time.perf_counter() - t0, interleaved.child_cpu() - c0
     if res.returncode != 0:  # the run's own one-line refusal of a bad option (an unknown method, a bad seed list)

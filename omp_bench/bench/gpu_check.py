@@ -36,6 +36,8 @@ import time
 from dataclasses import asdict, dataclass
 from pathlib import Path
 
+from omp_bench.core.imports import own_module_command
+
 METHODS = ("omp-jvp", "omp-dde", "mp1", "flowpolicy", "dp3")
 TASK = "metaworld-reach"
 CPU_PROFILE = "smoke"  # the size of the CPU rows where there is no CUDA
@@ -145,7 +147,7 @@ def resume_row(o: Options) -> tuple:
 
     with tempfile.TemporaryDirectory(prefix="gpu-check-") as tmp:
         latest = Path(tmp) / "latest.pt"
-        child = subprocess.Popen([sys.executable, "-m", "omp_bench.bench.gpu_check", "--write-checkpoint",
+        child = subprocess.Popen([*own_module_command("omp_bench.bench.gpu_check"), "--write-checkpoint",
                                   str(latest), *_option_args(o)], stdout=subprocess.PIPE, text=True)
         try:
             said = child.stdout.readline().strip()
@@ -336,7 +338,7 @@ def run_row(name: str, o: Options) -> Row:
     """The row in a fresh interpreter; a crash is the row's result (not met, with its last error line)."""
     t0 = time.perf_counter()
     try:
-        out = subprocess.run([sys.executable, "-m", "omp_bench.bench.gpu_check", "--row", name, *_option_args(o)],
+        out = subprocess.run([*own_module_command("omp_bench.bench.gpu_check"), "--row", name, *_option_args(o)],
                              capture_output=True, text=True, timeout=ROW_TIMEOUT_S)
     except subprocess.TimeoutExpired:
         return Row(name, ROWS[name][0], False, f"timed out after {ROW_TIMEOUT_S} s", "", "", ROW_TIMEOUT_S)

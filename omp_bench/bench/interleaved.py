@@ -12,6 +12,7 @@ import os
 import subprocess
 import time
 from dataclasses import dataclass
+from pathlib import Path
 from typing import Callable
 
 import numpy as np
@@ -88,11 +89,13 @@ def child_cpu() -> float:
 
 
 def time_commands(commands: dict[str, list[str] | Callable[[int], list[str]]], rounds: int, warmup: int = 1,
-                  timeout: float = 900, env: dict | None = None) -> dict[str, dict[str, np.ndarray]]:
+                  timeout: float = 900, env: dict | None = None,
+                  cwd: Path | str | None = None) -> dict[str, dict[str, np.ndarray]]:
     """time_interleaved of whole commands, each a fresh process: {clock: {name: seconds}}, its cpu clock the
     child's own CPU time (and its children's: an evaluation's workers), not this process's. A command may be a
-    function of the round (negative for a warm-up one), for a command that writes somewhere new each round. A
-    command that fails raises RuntimeError with the last line it printed."""
+    function of the round (negative for a warm-up one), for a command that writes somewhere new each round. `cwd`:
+    the folder every command starts in (default: this process's). A command that fails raises RuntimeError with
+    the last line it printed."""
     cpu = {name: np.empty(rounds) for name in commands}
     at = [0]
 
@@ -100,7 +103,7 @@ def time_commands(commands: dict[str, list[str] | Callable[[int], list[str]]], r
         def run() -> None:
             argv = commands[name](at[0]) if callable(commands[name]) else commands[name]
             c0 = child_cpu()
-            res = subprocess.run(argv, capture_output=True, text=True, timeout=timeout, env=env)
+            res = subprocess.run(argv, capture_output=True, text=True, timeout=timeout, env=env, cwd=cwd)
             if res.returncode != 0:
                 last = (res.stderr.strip().splitlines() or [f"exit status {res.returncode}"])[-1]
                 raise RuntimeError(f"{name}: {' '.join(argv)}: {last}")

@@ -8,12 +8,12 @@ from __future__ import annotations
 import json
 import shutil
 import subprocess
-import sys
 import tempfile
 from pathlib import Path
 
 from omp_bench.bench import interleaved
 from omp_bench.core import rundir
+from omp_bench.core.imports import own_module_command
 
 SMOKE = ["--method", "omp-dde", "--task", "metaworld-reach", "--profile", "smoke", "--device", "cpu"]
 
@@ -23,7 +23,7 @@ def label(workers: int) -> str:
 
 
 def train_smoke_run(out: Path) -> Path:
-    res = subprocess.run([sys.executable, "-m", "omp_bench.cli", "train", *SMOKE, "--out", str(out)],
+    res = subprocess.run([*own_module_command("omp_bench.cli"), "train", *SMOKE, "--out", str(out)],
                          capture_output=True, text=True, timeout=3600)
     if res.returncode != 0:
         raise RuntimeError(f"training the smoke run failed: {(res.stderr.strip().splitlines() or ['?'])[-1]}")
@@ -40,7 +40,7 @@ def compare_reeval_workers(run: Path | None, episodes: int, workers: int, rounds
         for n in (1, workers):
             copies[n] = Path(tmp) / f"run-{n}"
             shutil.copytree(source, copies[n], ignore=shutil.ignore_patterns("reeval-*"))
-            cmds[label(n)] = [sys.executable, "-m", "omp_bench.cli", "reeval", "--run", str(copies[n]),
+            cmds[label(n)] = [*own_module_command("omp_bench.cli"), "reeval", "--run", str(copies[n]),
                               "--episodes", str(episodes), "--workers", str(n)]
         times = interleaved.time_commands(cmds, rounds, warmup=warmup)
         per_episode = [json.loads(rundir.reeval_file(copies[n], "best").read_text())["per_episode"]

@@ -15,7 +15,6 @@ from __future__ import annotations
 import random
 import shutil
 import subprocess
-import sys
 import tempfile
 import time
 from pathlib import Path
@@ -24,6 +23,7 @@ from omp_bench.bench import interleaved
 from omp_bench.bench.interleaved import child_cpu
 from omp_bench.core import rundir, store
 from omp_bench.core.errors import UserError
+from omp_bench.core.imports import own_module_command
 
 METHODS = ("omp-dde", "omp-jvp", "mp1", "flowpolicy", "dp3")
 EVALUATIONS, EPISODES, TRAIN_LINES, VIDEOS = 13, 20, 300, 2
@@ -86,7 +86,7 @@ def _mkdir(path: Path) -> Path:
 def report_once(results: Path, out: Path, reps: int, *extra: str) -> tuple[float, float]:
     """(wall s, CPU s) of one `omp-bench report` in a fresh interpreter."""
     c0, t0 = child_cpu(), time.perf_counter()
-    res = subprocess.run([sys.executable, "-m", "omp_bench.cli", "report", "--experiment", "bench", "--results",
+    res = subprocess.run([*own_module_command("omp_bench.cli"), "report", "--experiment", "bench", "--results",
                           str(results), "--out", str(out), "--reps", str(reps), *extra], capture_output=True,
                          text=True, timeout=3600)
     if res.returncode != 0:

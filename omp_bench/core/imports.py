@@ -92,3 +92,17 @@ def load_function(ref: str, what: str):
     if not callable(fn):
         raise UserError(f"{what}: {ref!r} is a {type(fn).__name__}, not a function")
     return fn
+
+
+def own_module_command(module: str) -> list[str]:
+    """argv of `python -m <module>` (one of omp-bench's own) that runs the omp-bench this process runs, whatever
+    folder it starts in. `python -m` puts its working directory first on sys.path, so a child started inside
+    another checkout (a second clone, a baseline worktree, its parent folder's `omp_bench/`) would import that
+    checkout's code: a run's worker would train with code its sweep never planned with. `-P` (Python 3.11+) leaves
+    the working directory out; it stays in where this process found omp-bench there (a source tree run in place,
+    not installed), where it is the same code."""
+    import omp_bench
+
+    root = os.path.dirname(os.path.dirname(os.path.abspath(omp_bench.__file__)))
+    safe = sys.version_info >= (3, 11) and os.path.realpath(root) != os.path.realpath(os.getcwd())
+    return [sys.executable, *(["-P"] if safe else []), "-m", module]

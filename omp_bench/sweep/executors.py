@@ -20,12 +20,12 @@ import os
 import re
 import signal
 import subprocess
-import sys
 import time
 from pathlib import Path
 
 from omp_bench.core import cores, preflight, rundir
 from omp_bench.core.errors import UserError, unknown
+from omp_bench.core.imports import own_module_command
 from omp_bench.sweep.handles import STOP_GRACE_S, ProcessHandle, RayHandle, RunHandle, SubmititHandle
 
 NAMES = ("local", "slurm", "ray")
@@ -47,7 +47,7 @@ class Executor:
 
 
 def worker_command(run_dir: Path, loggers: tuple[str, ...] = ()) -> list[str]:
-    return [sys.executable, "-m", "omp_bench.run.worker", str(run_dir),
+    return [*own_module_command("omp_bench.run.worker"), str(run_dir),
             *(arg for name in loggers for arg in ("--logger", name))]
 
 

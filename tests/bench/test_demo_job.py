@@ -41,3 +41,14 @@ def test_this_checkouts_success_is_judged_against_the_baselines_interval_of_its_
     rows = demo_job.round_rows(per_round)
     assert [r["inside"] for r in rows] == ["yes", "NO"]
     assert rows[0]["baseline_success"] == "65% [43%, 82%]" and rows[0]["ratio"] == "0.600"  # 13 of 20
+
+
+def test_commands_start_in_the_folder_given_not_this_checkout(tmp_path):
+    """bench demo-job starts both checkouts in an empty folder: a `python -m` child started in this checkout
+    would import this checkout's omp_bench, whichever venv it belongs to (the baseline's run workers are such
+    children), and so time this code twice."""
+    check = f"import os, sys; sys.exit(os.getcwd() != {str(tmp_path)!r})"
+    times = interleaved.time_commands({"a": [sys.executable, "-c", check]}, rounds=1, warmup=0, cwd=tmp_path)
+    assert len(times["wall"]["a"]) == 1
+    with pytest.raises(RuntimeError, match="exit status 1"):
+        interleaved.time_commands({"a": [sys.executable, "-c", check]}, rounds=1, warmup=0)

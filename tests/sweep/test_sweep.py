@@ -356,12 +356,27 @@ def test_failed_runs_are_recorded_and_do_not_stop_the_sweep(cli, tmp_path, smoke
         assert list(rundir.tensorboard_dir(run_dir).glob("events.out.tfevents.*"))
 
 
+def test_a_worker_started_inside_another_checkout_runs_this_omp_bench(tmp_path, monkeypatch):
+    """`python -m` imports from its working directory first: a sweep started in another clone (a baseline
+    worktree, its parent folder) had workers that trained with that clone's code. This one's worker runs."""
+    other = tmp_path / "other-checkout"
+    (other / "omp_bench" / "run").mkdir(parents=True)
+    (other / "omp_bench" / "__init__.py").write_text("raise SystemExit(\"the other checkout's omp_bench\")\n")
+    (other / "omp_bench" / "run" / "__init__.py").write_text("")
+    monkeypatch.chdir(other)
+    argv = executors.worker_command(tmp_path / "run")
+    res = subprocess.run([*argv, "--help"], capture_output=True, text=True, timeout=120, cwd=other)
+    assert res.returncode == 0, res.stderr
+    assert "python -m omp_bench.run.worker" in res.stdout
+
+
 def test_the_worker_reads_back_the_loggers_its_command_names(tmp_path):
     from omp_bench.run import worker
 
     argv = executors.worker_command(tmp_path, ("tensorboard", "wandb"))
-    assert argv[1:3] == ["-m", "omp_bench.run.worker"]
-    assert worker.parse_args(argv[3:]) == (str(tmp_path), ("tensorboard", "wandb"))
+    module = argv.index("-m") + 1
+    assert argv[module] == "omp_bench.run.worker"
+    assert worker.parse_args(argv[module + 1:]) == (str(tmp_path), ("tensorboard", "wandb"))
     assert worker.parse_args([str(tmp_path), "--tensorboard"]) == (str(tmp_path), ("tensorboard",))  # as before
     assert worker.parse_args([str(tmp_path)]) == (str(tmp_path), ())
     assert worker.logger_names(True) == ["tensorboard"] and worker.logger_names(False) == []  # a job pickled before
