@@ -5,8 +5,10 @@ is skipped as done; the expert demos come from the shared cache (both checkouts 
 is training and evaluation, as `make demo` runs it once its demos exist."""
 from __future__ import annotations
 
+import functools
 import tempfile
 from pathlib import Path
+from typing import Callable
 
 from omp_bench.bench import interleaved
 from omp_bench.core import rundir
@@ -40,6 +42,17 @@ def final_evaluation(results: Path) -> dict:
     return lines[-1]
 
 
+def round_commands(commands: dict[str, list[str]], results: Callable[[str, int], Path]) -> dict:
+    """{checkout: round -> argv}: each checkout's own omp-bench (`commands`) running make demo's job into its own
+    folder of the round (`results(checkout, round)`). Bound per checkout by functools.partial: a lambda in the
+    comprehension would see the loop's last argv, and time one checkout twice under both names."""
+    return {name: functools.partial(_job, argv, results, name) for name, argv in commands.items()}
+
+
+def _job(argv: list[str], results: Callable[[str, int], Path], name: str, r: int) -> list[str]:
+    return [*argv, *DEMO_JOB, "--results", str(results(name, r))]
+
+
 def compare_demo_job(baseline: Path, rounds: int, label: str) -> tuple[list[interleaved.InterleavedTiming], list]:
     """(timings with the paired ratio to the baseline, one dict per round: each checkout's wall seconds and final
     evaluation)."""
@@ -51,9 +64,8 @@ def compare_demo_job(baseline: Path, rounds: int, label: str) -> tuple[list[inte
         # Both start in the empty temporary folder: a checkout's run workers are `python -m` children, which import
         # omp_bench from their working directory first (de4d612's do, having no -P), so started in the other
         # checkout they would train with its code; from here each imports its own installation.
-        times = interleaved.time_commands(
-            {name: (lambda r, name=name: [*argv, *DEMO_JOB, "--results", str(results(name, r))])
-             for name, argv in commands.items()}, rounds, warmup=0, timeout=3600, cwd=tmp)
+        times = interleaved.time_commands(round_commands(commands, results), rounds, warmup=0, timeout=3600,
+                                          cwd=tmp)
         per_round = [{"baseline_s": float(times["wall"][label][r]), "this_s": float(times["wall"][THIS][r]),
                       "baseline": final_evaluation(results(label, r)), "this": final_evaluation(results(THIS, r))}
                      for r in range(rounds)]

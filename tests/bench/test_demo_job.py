@@ -43,6 +43,18 @@ def test_this_checkouts_success_is_judged_against_the_baselines_interval_of_its_
     assert rows[0]["baseline_success"] == "65% [43%, 82%]" and rows[0]["ratio"] == "0.600"  # 13 of 20
 
 
+def test_each_checkout_runs_its_own_omp_bench_into_its_own_folder(tmp_path):
+    """The baseline's rounds run the baseline's executable: a command list built with a lambda per checkout in one
+    comprehension ran the last checkout's executable for both (so 8ecfb03 timed this checkout against itself)."""
+    commands = {"baseline X": ["/baseline/.venv/bin/omp-bench"], demo_job.THIS: ["/this/python", "-m", "omp_bench.cli"]}
+    per_round = demo_job.round_commands(commands, lambda name, r: tmp_path / f"{name}-{r}")
+    for name, argv in commands.items():
+        for r in (0, 2):
+            got = per_round[name](r)
+            assert got[:len(argv)] == argv and got[len(argv):-2] == demo_job.DEMO_JOB
+            assert got[-2:] == ["--results", str(tmp_path / f"{name}-{r}")]
+
+
 def test_commands_start_in_the_folder_given_not_this_checkout(tmp_path):
     """bench demo-job starts both checkouts in an empty folder: a `python -m` child started in this checkout
     would import this checkout's omp_bench, whichever venv it belongs to (the baseline's run workers are such
