@@ -101,8 +101,6 @@ def own_module_command(module: str) -> list[str]:
     checkout's code: a run's worker would train with code its sweep never planned with. `-P` (Python 3.11+) leaves
     the working directory out; it stays in where this process found omp-bench there (a source tree run in place,
     not installed), where it is the same code."""
-    import omp_bench
-
-    root = os.path.dirname(os.path.dirname(os.path.abspath(omp_bench.__file__)))
+    root = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__))))  # above omp_bench/core/
     safe = sys.version_info >= (3, 11) and os.path.realpath(root) != os.path.realpath(os.getcwd())
     return [sys.executable, *(["-P"] if safe else []), "-m", module]

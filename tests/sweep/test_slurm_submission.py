@@ -18,7 +18,7 @@ GRES_REFUSAL = "sbatch: error: Invalid generic resource (gres) specification"
 
 def slurm_on_path(tmp_path, monkeypatch, sinfo: str | None = "debug*|(null)", sbatch_error: str = GRES_REFUSAL):
     """sinfo printing `sinfo` for `-h -o %P|%G` (None: a sinfo that cannot reach a controller), an sbatch that
-    refuses every job with `sbatch_error`, and the squeue / scontrol the executor looks for."""
+    refuses every job with `sbatch_error`, and the squeue / scontrol / srun the executor looks for."""
     bin_dir = tmp_path / "bin"
     bin_dir.mkdir(exist_ok=True)
     scripts = {
@@ -27,6 +27,7 @@ def slurm_on_path(tmp_path, monkeypatch, sinfo: str | None = "debug*|(null)", sb
         "sbatch": f"echo {sbatch_error!r} >&2; exit 1",
         "squeue": "exit 0",
         "scontrol": "exit 0",
+        "srun": "exit 0",  # submitit's SlurmExecutor refuses to start where no srun is on PATH (a fresh machine)
     }
     for name, body in scripts.items():
         path = bin_dir / name
