@@ -28,7 +28,7 @@ $(VENV)/.installed: pyproject.toml
 	$(BIN)/pip install -q -e ".[dev]"
 	touch $@
 
-# A real small benchmark job (about 3 min on a 2-core CPU after set-up, README): expert demos on Meta-World
+# A real small benchmark job (3-5 min on a 2-core CPU after set-up, README): expert demos on Meta-World
 # drawer-close, OMP-DDE trained with the quick profile for 25 epochs, evaluated on 20 seeded episodes.
 demo: install
 	$(BIN)/omp-bench run --tasks metaworld-drawer-close --methods omp-dde --seeds 0 --profile quick \
