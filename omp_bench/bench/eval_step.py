@@ -173,10 +173,11 @@ def fps_variants(n_points: int) -> dict[str, Callable[[np.ndarray, int], np.ndar
     the bucket (QuickFPS) ones at every kd-tree height 3..7 that the cloud allows."""
     import fpsample
 
-    from omp_bench.envs.fps import farthest_point_indices
+    from omp_bench.envs.pointcloud import farthest_point_sample
 
+    # today's row times the evaluator's own call (pointcloud.farthest_point_sample, envs/fps.py inside)
     variants = {REFERENCE_FPS: lambda x, n: fpsample.fps_sampling(x, n, start_idx=0),
-                "omp_bench.envs.fps (today, numba)": lambda x, n: farthest_point_indices(x, n, 0),
+                "omp_bench.envs.fps (today, numba)": lambda x, n: farthest_point_sample(x, n, 0),
                 "bucket_fps_kdtree_sampling": lambda x, n: fpsample.bucket_fps_kdtree_sampling(x, n, start_idx=0)}
     for h in range(3, 8):
         if 2 ** h <= n_points:

@@ -1,5 +1,5 @@
 """Exact farthest point sampling, compiled by numba: the indices fpsample.fps_sampling (1.0.2) returns, in its
-order, about 2.5x faster on the evaluator's clouds (docs/results.md).
+order, 2.1-2.7x faster on the evaluator's clouds (CPU time; docs/results.md).
 
 The same arithmetic as fpsample's exact loop, step for step: float32 squared distances summed x, y, z in that order
 (no fused multiply-add: numba compiles without fast-math), a point's distance to the chosen set lowered only when
